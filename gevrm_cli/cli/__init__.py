@@ -1,0 +1,1 @@
+"""The thin command-line layer: parse options, build a stage config, call the stage, render."""

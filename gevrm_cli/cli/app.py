@@ -1,0 +1,97 @@
+"""The `gevrm` root command: one readable list of every command group.
+
+gevrm --help
+gevrm ingest calvin path/to/task_D_D/training --out calvin_d.h5
+gevrm info calvin_d.h5 --validate
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import traceback
+
+import typer
+
+from gevrm_cli import __version__
+from gevrm_cli.cli.console import err
+from gevrm_cli.errors import GevrmError
+
+app = typer.Typer(
+    name="gevrm",
+    help="GEVRM toolkit: ingest robot data, train the video planner and goal-guided policy, "
+    "score generated goals, and evaluate robustness on the CALVIN protocol.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    pretty_exceptions_show_locals=False,
+    rich_markup_mode="rich",
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+_state = {"debug": False}
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"gevrm {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    debug: bool = typer.Option(False, "--debug", help="Show full tracebacks on errors."),
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
+) -> None:
+    _state["debug"] = debug or os.environ.get("GEVRM_DEBUG") == "1"
+
+
+def _register() -> None:
+    # Command modules import their heavy stages lazily, so `gevrm --help` stays fast.
+    from gevrm_cli.cli import info, ingest
+
+    app.add_typer(
+        ingest.app, name="ingest", help="Convert CALVIN, Bridge or teleop data into one gevrm HDF5 file."
+    )
+    app.command("info", help="Summarise (and with --validate, check) a gevrm HDF5 dataset.")(info.info)
+
+
+_register()
+
+
+def run(argv: list[str] | None = None) -> int:
+    """Run the CLI; return the exit code. User errors → one line on stderr and code 2."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv or os.environ.get("GEVRM_DEBUG") == "1"
+    try:
+        # standalone mode: Typer/Click handle usage errors (exit 2), --help and typer.Exit
+        # themselves and end with SystemExit; our own errors propagate to the table below.
+        app(args=argv, prog_name="gevrm", standalone_mode=True)
+    except SystemExit as e:
+        code = e.code
+        return code if isinstance(code, int) else (0 if code is None else 1)
+    except GevrmError as e:
+        if debug:
+            traceback.print_exc()
+        err.print(f"[red]error:[/red] {e}", highlight=False, markup=True, soft_wrap=True)
+        return e.exit_code
+    except KeyboardInterrupt:
+        err.print("interrupted")
+        return 130
+    except Exception as e:
+        if debug:
+            traceback.print_exc()
+        else:
+            err.print(
+                f"[red]error:[/red] internal error: {type(e).__name__}: {e} (rerun with --debug for the traceback)",
+                highlight=False,
+                soft_wrap=True,
+            )
+        return 1
+    return 0
+
+
+def main() -> None:
+    sys.exit(run())

@@ -1,0 +1,82 @@
+"""Image codecs and HDF5 filter options. Every codec decodes to the same uint8 (T, H, W, 3)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+
+from gevrm_cli.data.schema import CODECS
+from gevrm_cli.errors import ConfigError
+
+try:  # registers Blosc/Zstd filters; needed in every process that reads such files
+    import hdf5plugin
+except ImportError:  # pragma: no cover - hdf5plugin is a dependency, but keep gzip usable without it
+    hdf5plugin = None
+
+
+def check_codec(codec: str) -> str:
+    if codec not in CODECS:
+        raise ConfigError("--codec", codec, f"must be one of {', '.join(CODECS)}")
+    if codec in ("zstd", "lz4") and hdf5plugin is None:
+        raise ConfigError("--codec", codec, "needs hdf5plugin (pip install hdf5plugin), or use gzip/lzf")
+    return codec
+
+
+def filter_kwargs(codec: str) -> dict[str, Any]:
+    """h5py create_dataset keyword arguments for a lossless filter."""
+    if codec == "none":
+        return {}
+    if codec == "gzip":
+        return {"compression": "gzip", "compression_opts": 4, "shuffle": True}
+    if codec == "lzf":
+        return {"compression": "lzf", "shuffle": True}
+    if codec == "zstd":
+        return dict(hdf5plugin.Blosc(cname="zstd", clevel=3, shuffle=hdf5plugin.Blosc.SHUFFLE))
+    if codec == "lz4":
+        return dict(hdf5plugin.Blosc(cname="lz4", clevel=5, shuffle=hdf5plugin.Blosc.SHUFFLE))
+    raise ConfigError("codec", codec, "not a lossless HDF5 filter")
+
+
+def lowdim_codec(image_codec: str) -> str:
+    """Low-dim arrays are always stored losslessly; pick the filter matching the image choice."""
+    if image_codec in ("jpeg", "png"):
+        return "zstd" if hdf5plugin is not None else "gzip"
+    return image_codec
+
+
+def encode_image(img: np.ndarray, codec: str, quality: int = 95) -> np.ndarray:
+    """RGB uint8 (H, W, 3) → encoded bytes as a 1-D uint8 array."""
+    bgr = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2BGR)
+    if codec == "jpeg":
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    elif codec == "png":
+        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    else:
+        raise ConfigError("codec", codec, "not an image codec")
+    if not ok:
+        raise ValueError("image encoding failed")
+    return buf.reshape(-1)
+
+
+def encode_frames(frames: np.ndarray, codec: str, quality: int = 95) -> list[np.ndarray]:
+    return [encode_image(f, codec, quality) for f in frames]
+
+
+def decode_image(buf: np.ndarray) -> np.ndarray:
+    img = cv2.imdecode(np.asarray(buf, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError("corrupt image bytes")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def resize_frames(frames: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
+    """(T, H, W, 3) uint8 → (T, h, w, 3). INTER_AREA when shrinking (no aliasing), linear when growing."""
+    if size is None:
+        return frames
+    h, w = size
+    if frames.shape[1:3] == (h, w):
+        return frames
+    interp = cv2.INTER_AREA if (h < frames.shape[1] or w < frames.shape[2]) else cv2.INTER_LINEAR
+    return np.stack([cv2.resize(f, (w, h), interpolation=interp) for f in frames])

@@ -1,0 +1,1 @@
+"""Ingesters: one module per source format, all writing through data.writer.DatasetWriter."""

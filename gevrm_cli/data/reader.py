@@ -1,0 +1,232 @@
+"""Read a gevrm HDF5 dataset: format checks, index arrays, and codec-independent frame decoding.
+
+ds = open_dataset("calvin_d.h5")
+frames = ds.read_frames("rgb_static", 100, 116)   # uint8 (16, 200, 200, 3), whatever the codec
+acts = ds.read("rel_actions", 100, 116)          # (16, 7)
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from gevrm_cli.data import codecs as _codecs  # noqa: F401  (registers hdf5plugin filters)
+from gevrm_cli.data import schema as S
+from gevrm_cli.data.codecs import decode_image
+from gevrm_cli.errors import DatasetFormatError
+
+
+@dataclass(frozen=True)
+class LangTable:
+    """Language windows: rows [start, end) of episode ``episode``; ``ann`` instruction, ``task`` name."""
+
+    episode: np.ndarray
+    start: np.ndarray
+    end: np.ndarray
+    ann: list[str]
+    task: list[str]
+
+    def __len__(self) -> int:
+        return len(self.start)
+
+
+def _strs(ds: h5py.Dataset) -> list[str]:
+    return [s.decode() if isinstance(s, bytes) else str(s) for s in ds[...]]
+
+
+def check_format(f: h5py.File, path: str | Path) -> int:
+    fmt = f.attrs.get("format")
+    if fmt is None:
+        raise DatasetFormatError(
+            path, "not a gevrm dataset (no 'format' attribute); convert it with `gevrm ingest`"
+        )
+    fmt = fmt.decode() if isinstance(fmt, bytes) else str(fmt)
+    if fmt != S.FORMAT:
+        raise DatasetFormatError(path, f"format is {fmt!r}, expected {S.FORMAT!r}")
+    version = int(f.attrs.get("format_version", -1))
+    if version not in S.SUPPORTED_VERSIONS:
+        raise DatasetFormatError(
+            path,
+            f"format version {version} is not supported by this gevrm (supports {list(S.SUPPORTED_VERSIONS)}); "
+            "upgrade gevrm or re-ingest the source",
+        )
+    return version
+
+
+class GevrmFile:
+    """A read-only handle. Open lazily per DataLoader worker (h5py handles must not cross processes)."""
+
+    def __init__(self, path: str | Path, rdcc_nbytes: int = 64 * 2**20) -> None:
+        self.path = Path(path)
+        if not self.path.exists():
+            raise DatasetFormatError(self.path, "file not found")
+        partial = self.path.with_name(self.path.name + ".partial")
+        try:
+            self.f = h5py.File(self.path, "r", rdcc_nbytes=rdcc_nbytes)
+        except OSError as e:
+            hint = (
+                f" (an interrupted ingest left {partial.name}; rerun it with --resume)"
+                if partial.exists()
+                else ""
+            )
+            raise DatasetFormatError(
+                self.path, f"not a readable HDF5 file{hint}: {str(e).splitlines()[0]}"
+            ) from None
+        try:
+            self.version = check_format(self.f, self.path)
+        except DatasetFormatError:
+            self.f.close()
+            raise
+
+    # -------------------------------------------------------------- metadata
+    @cached_property
+    def attrs(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for k, v in self.f.attrs.items():
+            v = v.decode() if isinstance(v, bytes) else v
+            if isinstance(v, str) and k in ("action_space", "stats", "scene_names"):
+                v = json.loads(v)
+            out[k] = v.item() if isinstance(v, np.generic) else v
+        return out
+
+    @property
+    def fps(self) -> float:
+        return float(self.attrs.get("fps", 0.0))
+
+    @property
+    def stats(self) -> dict[str, Any]:
+        return self.attrs.get("stats", {})
+
+    @property
+    def scene_names(self) -> list[str]:
+        return list(self.attrs.get("scene_names", []))
+
+    @cached_property
+    def n_frames(self) -> int:
+        g = self.f[S.FRAMES]
+        for k in g:
+            return int(g[k].shape[0])
+        for k in self.f[S.CAMERAS]:
+            return int(self.f[S.CAMERAS][k].shape[0])
+        return 0
+
+    @cached_property
+    def episode_starts(self) -> np.ndarray:
+        return self.f[S.EPISODES]["start"][...]
+
+    @cached_property
+    def episode_lengths(self) -> np.ndarray:
+        return self.f[S.EPISODES]["length"][...]
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episode_starts)
+
+    @cached_property
+    def episode_scene(self) -> list[str]:
+        ids = self.f[S.EPISODES]["scene_id"][...]
+        names = self.scene_names
+        return [names[i] if i < len(names) else "" for i in ids]
+
+    @cached_property
+    def episode_source(self) -> list[str]:
+        return _strs(self.f[S.EPISODES]["source"])
+
+    @cached_property
+    def cameras(self) -> list[str]:
+        return list(self.f[S.CAMERAS].keys())
+
+    @cached_property
+    def keys(self) -> list[str]:
+        return list(self.f[S.FRAMES].keys())
+
+    def camera_info(self, name: str) -> dict[str, Any]:
+        ds = self._cam(name)
+        return {
+            "codec": str(ds.attrs.get("codec", "none")),
+            "quality": int(ds.attrs.get("quality", 0)),
+            "height": int(ds.attrs["height"]),
+            "width": int(ds.attrs["width"]),
+        }
+
+    @cached_property
+    def lang(self) -> LangTable:
+        g = self.f[S.LANG]
+        return LangTable(g["episode"][...], g["start"][...], g["end"][...], _strs(g["ann"]), _strs(g["task"]))
+
+    def lang_embeddings(self, name: str | None = None) -> np.ndarray | None:
+        g = self.f[S.LANG].get("emb")
+        if g is None or len(g) == 0:
+            return None
+        return g[name or next(iter(g.keys()))][...]
+
+    def meta(self, name: str) -> str | None:
+        g = self.f.get(S.META)
+        if g is None or name not in g:
+            return None
+        v = g[name][()]
+        return v.decode() if isinstance(v, bytes) else str(v)
+
+    # -------------------------------------------------------------- data
+    def _cam(self, name: str) -> h5py.Dataset:
+        try:
+            return self.f[S.CAMERAS][name]
+        except KeyError:
+            raise DatasetFormatError(
+                self.path, f"no camera {name!r} (has: {', '.join(self.cameras) or 'none'})"
+            ) from None
+
+    def read_frames(self, camera: str, start: int, stop: int, step: int = 1) -> np.ndarray:
+        """uint8 (T, H, W, 3) for rows start:stop:step, decoded the same way for every codec."""
+        ds = self._cam(camera)
+        if ds.dtype == np.uint8:
+            if step == 1:
+                return ds[start:stop]
+            return ds[start:stop][::step]
+        return np.stack([decode_image(ds[i]) for i in range(start, stop, step)])
+
+    def read_frame_rows(self, camera: str, rows: np.ndarray) -> np.ndarray:
+        """uint8 (len(rows), H, W, 3) at arbitrary sorted-or-not row indices."""
+        ds = self._cam(camera)
+        rows = np.asarray(rows)
+        if ds.dtype == np.uint8:
+            order = np.argsort(rows)
+            srt = rows[order]
+            if len(srt) and (np.diff(srt) >= 0).all() and srt[-1] - srt[0] + 1 <= 4 * len(srt):
+                block = ds[srt[0] : srt[-1] + 1]
+                out = block[srt - srt[0]]
+            else:
+                out = np.stack([ds[i] for i in srt])
+            res = np.empty_like(out)
+            res[order] = out
+            return res
+        return np.stack([decode_image(ds[int(i)]) for i in rows])
+
+    def read(self, key: str, start: int | None = None, stop: int | None = None) -> np.ndarray:
+        g = self.f[S.FRAMES]
+        if key not in g:
+            raise DatasetFormatError(self.path, f"no per-frame key {key!r} (has: {', '.join(self.keys)})")
+        return g[key][start:stop]
+
+    def episode_of_row(self, row: int) -> int:
+        return int(np.searchsorted(self.episode_starts, row, side="right") - 1)
+
+    def close(self) -> None:
+        if self.f.id.valid:
+            self.f.close()
+
+    def __enter__(self) -> GevrmFile:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_dataset(path: str | Path) -> GevrmFile:
+    return GevrmFile(path)

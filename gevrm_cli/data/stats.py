@@ -1,0 +1,35 @@
+"""Per-key statistics computed at ingest (mean/std/min/max, q01/q99), stored in the file's attrs."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def array_stats(x: np.ndarray, quantiles: bool = True) -> dict[str, Any]:
+    """Statistics over axis 0 of a (N, D) or (N,) array, as lists (JSON-ready)."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim == 1:
+        x = x[:, None]
+    x = x.reshape(len(x), -1)
+    if len(x) == 0:
+        return {"count": 0}
+    out: dict[str, Any] = {
+        "count": len(x),
+        "mean": x.mean(0).tolist(),
+        "std": x.std(0).tolist(),
+        "min": x.min(0).tolist(),
+        "max": x.max(0).tolist(),
+    }
+    if quantiles:
+        q = np.quantile(x, [0.01, 0.99], axis=0)
+        out["q01"], out["q99"] = q[0].tolist(), q[1].tolist()
+    return out
+
+
+def image_stats(frames: np.ndarray) -> dict[str, Any]:
+    """Per-channel mean/std of uint8 frames (T, H, W, 3) scaled to [0, 1]."""
+    # Every 2nd pixel of the sampled frames: the statistics are for normalisation, not exactness.
+    x = frames[:, ::2, ::2].reshape(-1, frames.shape[-1]).astype(np.float32) / 255.0
+    return {"count": int(frames.shape[0]), "mean": x.mean(0, dtype=np.float64).tolist(), "std": x.std(0, dtype=np.float64).tolist()}

@@ -1,0 +1,85 @@
+"""WindowDataset: windows stay inside episodes, goals are future frames, workers open lazily."""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from gevrm_cli.data.loader import GoalSpec, WindowDataset
+from gevrm_cli.data.reader import open_dataset
+from gevrm_cli.errors import ConfigError, DatasetFormatError
+
+
+def test_windows_never_cross_episodes(calvin_h5: Path) -> None:
+    ds = WindowDataset(calvin_h5, window=16, keys=("rel_actions", "robot_obs"))
+    assert len(ds) == (60 - 15) + (72 - 15)
+    with open_dataset(calvin_h5) as f:
+        for i in (0, 44, 45, len(ds) - 1):
+            s = ds[i]
+            assert s["rgb_static"].shape == (16, 3, 64, 64) and s["rgb_static"].dtype == torch.uint8
+            row = s["row"]
+            np.testing.assert_array_equal(s["rgb_static"].numpy().transpose(0, 2, 3, 1), f.read_frames("rgb_static", row, row + 16))
+            np.testing.assert_allclose(s["rel_actions"].numpy(), f.read("rel_actions", row, row + 16), rtol=1e-6)
+            start, length = f.episode_starts[s["episode"]], f.episode_lengths[s["episode"]]
+            assert start <= row and row + 16 <= start + length
+
+
+def test_stride_and_resize(calvin_h5: Path) -> None:
+    ds = WindowDataset(calvin_h5, window=5, stride=3, resize=(32, 32))
+    s = ds[0]
+    assert s["rgb_static"].shape == (5, 3, 32, 32)
+    assert len(ds) == (60 - 13 + 1) + (72 - 13 + 1)
+
+
+def test_lang_windows_and_goals(calvin_h5: Path) -> None:
+    ds = WindowDataset(calvin_h5, window=8, goal=GoalSpec("uniform", 1, 10), lang_only=True)
+    with open_dataset(calvin_h5) as f:
+        lang = f.lang
+        for i in range(0, len(ds), 7):
+            s = ds[i]
+            li = s["lang_index"]
+            assert s["instruction"] == lang.ann[li]
+            g = s["row"] + 7 + s["goal_offset"]
+            assert 1 <= s["goal_offset"] <= 10 or g == lang.end[li] - 1
+            assert g <= lang.end[li] - 1
+            np.testing.assert_array_equal(s["goal.rgb_static"].numpy().transpose(1, 2, 0), f.read_frames("rgb_static", g, g + 1)[0])
+    a, b = ds[3]["goal_offset"], ds[3]["goal_offset"]
+    assert a == b  # deterministic per (seed, epoch, index)
+    offs = {ds.goal_row(3)}
+    for e in range(10):
+        ds.set_epoch(e)
+        offs.add(ds.goal_row(3))
+    assert len(offs) > 1  # reseeded per epoch
+
+
+def test_fixed_and_last_goal(calvin_h5: Path) -> None:
+    ds = WindowDataset(calvin_h5, window=4, goal=GoalSpec("fixed", offset=5))
+    s = ds[0]
+    assert s["goal_offset"] == 5
+    last = WindowDataset(calvin_h5, window=4, goal=GoalSpec("last"))
+    assert last.goal_row(0) == 59
+
+
+def test_empty_selection_says_why(calvin_h5: Path) -> None:
+    with pytest.raises(DatasetFormatError, match="window 100 x stride 1 = 100 frames; longest kept episode 72"):
+        WindowDataset(calvin_h5, window=100)
+    with pytest.raises(DatasetFormatError, match="scenes A keep 0"):
+        WindowDataset(calvin_h5, window=4, scenes=("A",))
+    with pytest.raises(DatasetFormatError, match="no camera 'rgb_left'"):
+        WindowDataset(calvin_h5, cameras=("rgb_left",))
+    with pytest.raises(ConfigError):
+        GoalSpec("uniform", 5, 2)
+
+
+def test_pickles_without_handle_and_works_in_workers(calvin_h5: Path) -> None:
+    ds = WindowDataset(calvin_h5, window=4)
+    ds[0]
+    clone = pickle.loads(pickle.dumps(ds))
+    assert clone._f is None
+    dl = torch.utils.data.DataLoader(ds, batch_size=8, num_workers=2, shuffle=True, generator=torch.Generator().manual_seed(0))
+    batch = next(iter(dl))
+    assert batch["rgb_static"].shape == (8, 4, 3, 64, 64)

@@ -180,7 +180,10 @@ def calvin(
 
 InstrFromPathOpt = Annotated[
     bool,
-    typer.Option("--instruction-from-path", help="Give a trajectory without an instruction one made from its task folder name."),
+    typer.Option(
+        "--instruction-from-path",
+        help="Give a trajectory without an instruction one made from its task folder name.",
+    ),
 ]
 
 
@@ -188,15 +191,25 @@ InstrFromPathOpt = Annotated[
 def bridge(
     src: SrcArg,
     out_path: OutReq,
-    fmt: Annotated[Optional[str], typer.Option("--format", help="raw|numpy|rlds (default: detected from SRC).")] = None,
+    fmt: Annotated[
+        Optional[str], typer.Option("--format", help="raw|numpy|rlds (default: detected from SRC).")
+    ] = None,
     cameras: CamerasOpt = None,
     resize: ResizeOpt = None,
     codec: CodecOpt = "zstd",
     jpeg_quality: QualityOpt = 95,
     chunk_frames: ChunkOpt = 4,
     instruction_from_path: InstrFromPathOpt = False,
-    all_paraphrases: Annotated[bool, typer.Option("--all-paraphrases", help="One language window per lang.txt line (default: the first only).")] = False,
-    split: Annotated[Optional[str], typer.Option("--split", help="RLDS: only this split's shards (train, val; default: all).")] = None,
+    all_paraphrases: Annotated[
+        bool,
+        typer.Option(
+            "--all-paraphrases", help="One language window per lang.txt line (default: the first only)."
+        ),
+    ] = False,
+    split: Annotated[
+        Optional[str],
+        typer.Option("--split", help="RLDS/numpy: only this split (train, val; default: all)."),
+    ] = None,
     workers: WorkersOpt = 0,
     skip_bad: SkipBadOpt = False,
     resume: ResumeOpt = False,
@@ -216,7 +229,9 @@ def bridge(
     from gevrm_cli.data.ingest.bridge import BridgeOptions, ingest_bridge
 
     opts = BridgeOptions(
-        **common_kwargs(out_path, cameras, resize, codec, jpeg_quality, chunk_frames, workers, skip_bad, resume, overwrite),
+        **common_kwargs(
+            out_path, cameras, resize, codec, jpeg_quality, chunk_frames, workers, skip_bad, resume, overwrite
+        ),
         format=fmt,
         instruction_from_path=instruction_from_path,
         all_paraphrases=all_paraphrases,
@@ -236,7 +251,9 @@ def teleop(
     codec: CodecOpt = "zstd",
     jpeg_quality: QualityOpt = 95,
     chunk_frames: ChunkOpt = 4,
-    require_instruction: Annotated[bool, typer.Option("--require-instruction", help="Stop on a trajectory without instruction.txt.")] = False,
+    require_instruction: Annotated[
+        bool, typer.Option("--require-instruction", help="Stop on a trajectory without instruction.txt.")
+    ] = False,
     workers: WorkersOpt = 0,
     skip_bad: SkipBadOpt = False,
     resume: ResumeOpt = False,
@@ -255,7 +272,9 @@ def teleop(
     from gevrm_cli.data.ingest.teleop import TeleopOptions, ingest_teleop
 
     opts = TeleopOptions(
-        **common_kwargs(out_path, cameras, resize, codec, jpeg_quality, chunk_frames, workers, skip_bad, resume, overwrite),
+        **common_kwargs(
+            out_path, cameras, resize, codec, jpeg_quality, chunk_frames, workers, skip_bad, resume, overwrite
+        ),
         require_instruction=require_instruction,
     )
     with progress("frames", enabled=not as_json) as p:
@@ -288,7 +307,11 @@ def lerobot(
     """
     from gevrm_cli.data.ingest.lerobot import LeRobotOptions, ingest_lerobot
 
-    opts = LeRobotOptions(**common_kwargs(out_path, cameras, resize, codec, jpeg_quality, chunk_frames, workers, skip_bad, resume, overwrite))
+    opts = LeRobotOptions(
+        **common_kwargs(
+            out_path, cameras, resize, codec, jpeg_quality, chunk_frames, workers, skip_bad, resume, overwrite
+        )
+    )
     with progress("frames", enabled=not as_json) as p:
         summary = ingest_lerobot(src, opts, progress=p)
     render_summary(summary, as_json)

@@ -230,7 +230,11 @@ class WindowDataset(torch.utils.data.Dataset):
                 np.ascontiguousarray(self._frames(f, c, row).transpose(0, 3, 1, 2))
             )  # (T, 3, H, W)
         for k in self.keys:
-            src = self._lowdim[k][row : row + self.span] if self._lowdim is not None else f.read(k, row, row + self.span)
+            src = (
+                self._lowdim[k][row : row + self.span]
+                if self._lowdim is not None
+                else f.read(k, row, row + self.span)
+            )
             out[k] = torch.from_numpy(np.ascontiguousarray(src[:: self.stride], dtype=np.float32))
         if self.goal is not None:
             g = self.goal_row(i)

@@ -130,4 +130,8 @@ def make_calvin_split(
 if __name__ == "__main__":  # python -m gevrm_cli.data.samples OUT_DIR: a sample CALVIN split
     import sys
 
-    print(make_calvin_split(sys.argv[1] if len(sys.argv) > 1 else "runs/sample/training", static_size=200, gripper_size=84))
+    print(
+        make_calvin_split(
+            sys.argv[1] if len(sys.argv) > 1 else "runs/sample/training", static_size=200, gripper_size=84
+        )
+    )

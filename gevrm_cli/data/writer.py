@@ -85,7 +85,9 @@ class DatasetWriter:
             for p in (self.partial, self.sidecar):
                 if p.exists():
                     p.unlink()
-            self.f = h5py.File(self.partial, "w")  # no libver="latest": its v3 superblock flags block reopening after a kill
+            self.f = h5py.File(
+                self.partial, "w"
+            )  # no libver="latest": its v3 superblock flags block reopening after a kill
             self.f.attrs["format"] = S.FORMAT
             self.f.attrs["format_version"] = S.FORMAT_VERSION
             self.f.attrs["source_format"] = source_format

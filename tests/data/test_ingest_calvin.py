@@ -64,7 +64,9 @@ def test_language_windows_map_to_rows(calvin_split: Path, calvin_h5: Path) -> No
 
 
 @pytest.mark.parametrize("codec", ["gzip", "lzf", "none", "jpeg", "png"])
-def test_every_codec_decodes_the_same_way(calvin_split: Path, calvin_h5: Path, tmp_path: Path, codec: str) -> None:
+def test_every_codec_decodes_the_same_way(
+    calvin_split: Path, calvin_h5: Path, tmp_path: Path, codec: str
+) -> None:
     out = tmp_path / f"{codec}.h5"
     ingest_calvin(calvin_split, CalvinOptions(out=out, codec=codec, frame_range=(100, 140)))
     with open_dataset(out) as ds, open_dataset(calvin_h5) as ref:
@@ -80,7 +82,23 @@ def test_every_codec_decodes_the_same_way(calvin_split: Path, calvin_h5: Path, t
 
 def test_resize_and_camera_selection(calvin_split: Path, tmp_path: Path) -> None:
     out = tmp_path / "r.h5"
-    assert run(["ingest", "calvin", str(calvin_split), "--out", str(out), "--resize", "32x48", "--cameras", "rgb_static", "--json"]) == 0
+    assert (
+        run(
+            [
+                "ingest",
+                "calvin",
+                str(calvin_split),
+                "--out",
+                str(out),
+                "--resize",
+                "32x48",
+                "--cameras",
+                "rgb_static",
+                "--json",
+            ]
+        )
+        == 0
+    )
     with open_dataset(out) as ds:
         assert ds.cameras == ["rgb_static"]
         assert ds.read_frames("rgb_static", 0, 2).shape == (2, 32, 48, 3)
@@ -153,16 +171,30 @@ def _datasets(path: Path) -> dict[str, np.ndarray]:
 def test_resume_after_kill_equals_uninterrupted(tmp_path: Path) -> None:
     from gevrm_cli.data.samples import make_calvin_split
 
-    src = make_calvin_split(tmp_path / "big", segments=((0, 599), (1000, 1399)), static_size=32, gripper_size=16)
+    src = make_calvin_split(
+        tmp_path / "big", segments=((0, 599), (1000, 1399)), static_size=32, gripper_size=16
+    )
     ref = tmp_path / "ref.h5"
     ingest_calvin(src, CalvinOptions(out=ref))
     out = tmp_path / "out.h5"
-    cmd = [sys.executable, "-c", "from gevrm_cli.cli.app import main; main()", "ingest", "calvin", str(src), "--out", str(out), "--json"]
-    env = {**os.environ, "GEVRM_INGEST_ITEM_DELAY": "0.3"}
+    cmd = [
+        sys.executable,
+        "-c",
+        "from gevrm_cli.cli.app import main; main()",
+        "ingest",
+        "calvin",
+        str(src),
+        "--out",
+        str(out),
+        "--json",
+    ]
+    env = {**os.environ, "GEVRM_TEST_ITEM_DELAY": "0.3"}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     sidecar = out.with_name(out.name + ".partial.json")
     deadline = time.time() + 60
-    while time.time() < deadline and not (sidecar.exists() and json.loads(sidecar.read_text())["state"]["next_item"] >= 2):
+    while time.time() < deadline and not (
+        sidecar.exists() and json.loads(sidecar.read_text())["state"]["next_item"] >= 2
+    ):
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()

@@ -22,8 +22,12 @@ def test_windows_never_cross_episodes(calvin_h5: Path) -> None:
             s = ds[i]
             assert s["rgb_static"].shape == (16, 3, 64, 64) and s["rgb_static"].dtype == torch.uint8
             row = s["row"]
-            np.testing.assert_array_equal(s["rgb_static"].numpy().transpose(0, 2, 3, 1), f.read_frames("rgb_static", row, row + 16))
-            np.testing.assert_allclose(s["rel_actions"].numpy(), f.read("rel_actions", row, row + 16), rtol=1e-6)
+            np.testing.assert_array_equal(
+                s["rgb_static"].numpy().transpose(0, 2, 3, 1), f.read_frames("rgb_static", row, row + 16)
+            )
+            np.testing.assert_allclose(
+                s["rel_actions"].numpy(), f.read("rel_actions", row, row + 16), rtol=1e-6
+            )
             start, length = f.episode_starts[s["episode"]], f.episode_lengths[s["episode"]]
             assert start <= row and row + 16 <= start + length
 
@@ -46,7 +50,9 @@ def test_lang_windows_and_goals(calvin_h5: Path) -> None:
             g = s["row"] + 7 + s["goal_offset"]
             assert 1 <= s["goal_offset"] <= 10 or g == lang.end[li] - 1
             assert g <= lang.end[li] - 1
-            np.testing.assert_array_equal(s["goal.rgb_static"].numpy().transpose(1, 2, 0), f.read_frames("rgb_static", g, g + 1)[0])
+            np.testing.assert_array_equal(
+                s["goal.rgb_static"].numpy().transpose(1, 2, 0), f.read_frames("rgb_static", g, g + 1)[0]
+            )
     a, b = ds[3]["goal_offset"], ds[3]["goal_offset"]
     assert a == b  # deterministic per (seed, epoch, index)
     offs = {ds.goal_row(3)}
@@ -65,7 +71,9 @@ def test_fixed_and_last_goal(calvin_h5: Path) -> None:
 
 
 def test_empty_selection_says_why(calvin_h5: Path) -> None:
-    with pytest.raises(DatasetFormatError, match="window 100 x stride 1 = 100 frames; longest kept episode 72"):
+    with pytest.raises(
+        DatasetFormatError, match="window 100 x stride 1 = 100 frames; longest kept episode 72"
+    ):
         WindowDataset(calvin_h5, window=100)
     with pytest.raises(DatasetFormatError, match="scenes A keep 0"):
         WindowDataset(calvin_h5, window=4, scenes=("A",))
@@ -80,6 +88,8 @@ def test_pickles_without_handle_and_works_in_workers(calvin_h5: Path) -> None:
     ds[0]
     clone = pickle.loads(pickle.dumps(ds))
     assert clone._f is None
-    dl = torch.utils.data.DataLoader(ds, batch_size=8, num_workers=2, shuffle=True, generator=torch.Generator().manual_seed(0))
+    dl = torch.utils.data.DataLoader(
+        ds, batch_size=8, num_workers=2, shuffle=True, generator=torch.Generator().manual_seed(0)
+    )
     batch = next(iter(dl))
     assert batch["rgb_static"].shape == (8, 4, 3, 64, 64)

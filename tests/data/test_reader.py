@@ -34,7 +34,12 @@ def test_writer_streams_episodes_and_info_json(tmp_path: Path, capsys: pytest.Ca
     w = DatasetWriter(tmp_path / "t.h5", source_format="teleop", fps=5, codec="gzip")
     for e in range(3):
         n = 10 + e
-        w.add_episode({"actions": rng.normal(size=(n, 7)).astype(np.float32)}, {"cam0": rng.integers(0, 255, (n, 8, 8, 3), dtype=np.uint8)}, source=f"t{e}", scene="lab")
+        w.add_episode(
+            {"actions": rng.normal(size=(n, 7)).astype(np.float32)},
+            {"cam0": rng.integers(0, 255, (n, 8, 8, 3), dtype=np.uint8)},
+            source=f"t{e}",
+            scene="lab",
+        )
         w.add_lang(e, int(w.f["episodes/start"][e]), w.n_frames, f"task {e}", "t")
     with pytest.raises(DatasetFormatError, match="mismatched array lengths"):
         w.begin_episode()

@@ -14,12 +14,16 @@ from gevrm_cli.errors import UnsafePickleError
 
 
 class _Evil:
-    def __reduce__(self):  # noqa: ANN204
+    def __reduce__(self):
         return (os.system, ("touch /tmp/gevrm_pwned",))
 
 
 def test_plain_data_round_trips(tmp_path: Path) -> None:
-    data = {"a": [1, 2.5, "x", None, (3, 4)], "arr": np.arange(6, dtype=np.float32).reshape(2, 3), "s": {1, 2}}
+    data = {
+        "a": [1, 2.5, "x", None, (3, 4)],
+        "arr": np.arange(6, dtype=np.float32).reshape(2, 3),
+        "s": {1, 2},
+    }
     (tmp_path / "d.pkl").write_bytes(pickle.dumps(data, protocol=4))
     got = load_pickle(tmp_path / "d.pkl")
     np.testing.assert_array_equal(got["arr"], data["arr"])

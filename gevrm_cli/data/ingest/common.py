@@ -189,7 +189,7 @@ def run_ingest(
     if start and frames_of is not None and total is not None:
         progress.advance(sum(frames_of(it) for it in items[:start]))
     # Test hook: slow every item down so a test can kill the ingest mid-run.
-    delay = float(os.environ.get("GEVRM_INGEST_ITEM_DELAY", "0") or 0)
+    delay = float(os.environ.get("GEVRM_TEST_ITEM_DELAY", "0") or 0)
     try:
         for i, blk in enumerate(_blocks(remaining, read, opts.workers), start=start):
             if delay:

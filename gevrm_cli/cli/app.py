@@ -57,6 +57,11 @@ def _register() -> None:
     )
     app.command("info", help="Summarise (and with --validate, check) a gevrm HDF5 dataset.")(info.info)
 
+    from gevrm_cli.cli import metrics as metrics_cli
+
+    app.command("metrics", help="Score generated goals: FID, FVD, LPIPS, SSIM, PSNR (paper Table 1).")(
+        metrics_cli.metrics
+    )
 
 _register()
 

@@ -1,0 +1,283 @@
+"""FVD feature extractors (StyleGAN-V protocol, metrics.md §2.1) and the clip policy.
+
+Protocol: one 16-frame clip per video (the first 16 evaluated frames, as StyleGAN-V does for
+generated videos; the paired reference uses the same frames), uint8 input, each frame resized to
+224×224, mapped to [−1, 1] by x/255·2 − 1, 400-d Kinetics logits averaged over time, biased (1/N)
+covariance, Fréchet distance.
+
+Two detectors give that feature:
+
+* ``TorchScriptI3D``: StyleGAN-V's published ``i3d_torchscript.pt`` (a TorchScript port of tf.hub
+  ``deepmind/i3d-kinetics-400/1``), loaded with ``torch.jit.load`` on CPU and called exactly like
+  StyleGAN-V: ``detector(uint8 B×C×T×H×W, rescale=True, resize=True, return_features=True)``.
+* ``I3D``: our module, whose state dict follows piergiaj/pytorch-i3d's ``InceptionI3d`` key layout
+  (``Conv3d_1a_7x7.conv3d.weight``, ``Mixed_3b.b1b.bn.running_mean``, …, ``logits.conv3d.{weight,bias}``),
+  so VideoGPT/DIGAN's ``i3d_pretrained_400.pt`` (converted from the same tf.hub model) loads
+  strictly. Resize is bilinear (align_corners=False) outside the network. ``width`` < 1 builds a
+  narrower copy for tests.
+
+Clips shorter than 16 frames: ``short_clips="error"`` (default) refuses; ``"pad"`` repeats the last
+frame up to 16 (and the result says so). Our I3D needs ≥ 9 frames in any case (temporal stride 8
+then a 2-frame average pool).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from gevrm_cli.errors import DatasetFormatError
+
+FVD_FRAMES = 16
+FVD_SIZE = 224
+FVD_DIM = 400
+SHORT_CLIP_POLICIES = ("error", "pad")
+
+
+def select_clip(
+    videos: torch.Tensor, num_frames: int = FVD_FRAMES, short_clips: str = "error"
+) -> torch.Tensor:
+    """(B, T, H, W, 3) → (B, num_frames, H, W, 3): the first ``num_frames``, or padded per the policy."""
+    t = videos.shape[1]
+    if t >= num_frames:
+        return videos[:, :num_frames]
+    if short_clips == "pad":
+        # Documented deviation for short goal videos: repeat the last frame (never silently: the
+        # result records fvd.padded_frames).
+        pad = videos[:, -1:].expand(-1, num_frames - t, -1, -1, -1)
+        return torch.cat([videos, pad], dim=1)
+    raise ValueError(
+        f"FVD needs {num_frames}-frame clips (StyleGAN-V protocol) but the videos have {t} evaluated frames; "
+        "use --include-cond-frames or --short-clips pad (repeats the last frame, recorded in the output)"
+    )
+
+
+# ---------------------------------------------------------------- our I3D (piergiaj key layout)
+
+
+def _same_pad(size: int, k: int, s: int) -> tuple[int, int]:
+    # TF "SAME" padding: total = max(k − s, 0) if size % s == 0 else max(k − size % s, 0), front = total // 2.
+    total = max(k - s, 0) if size % s == 0 else max(k - size % s, 0)
+    return total // 2, total - total // 2
+
+
+def _pad_same(x: torch.Tensor, kernel: tuple[int, int, int], stride: tuple[int, int, int]) -> torch.Tensor:
+    t, h, w = x.shape[2:]
+    pt, ph, pw = (_same_pad(n, k, s) for n, k, s in zip((t, h, w), kernel, stride))
+    return F.pad(x, (*pw, *ph, *pt))
+
+
+class Unit3D(nn.Module):
+    """Conv3d (TF SAME padding) → BatchNorm3d(eps 0.001) → ReLU; keys ``conv3d.*``, ``bn.*``."""
+
+    def __init__(
+        self,
+        cin: int,
+        cout: int,
+        kernel: tuple[int, int, int] = (1, 1, 1),
+        stride: tuple[int, int, int] = (1, 1, 1),
+        bn: bool = True,
+        bias: bool = False,
+        relu: bool = True,
+    ) -> None:
+        super().__init__()
+        self.kernel, self.stride, self.relu = kernel, stride, relu
+        self.conv3d = nn.Conv3d(cin, cout, kernel_size=kernel, stride=stride, padding=0, bias=bias)
+        if bn:
+            self.bn = nn.BatchNorm3d(cout, eps=0.001, momentum=0.01)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.conv3d(_pad_same(x, self.kernel, self.stride))
+        if hasattr(self, "bn"):
+            x = self.bn(x)
+        return F.relu(x) if self.relu else x
+
+
+class MaxPool3dSame(nn.Module):
+    def __init__(self, kernel: tuple[int, int, int], stride: tuple[int, int, int]) -> None:
+        super().__init__()
+        self.kernel, self.stride = kernel, stride
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # Zero padding as in piergiaj's port; inputs are post-ReLU (≥ 0) so it equals TF's −inf padding.
+        return F.max_pool3d(_pad_same(x, self.kernel, self.stride), self.kernel, self.stride)
+
+
+class InceptionModule(nn.Module):
+    """Branches b0 (1×1), b1a→b1b (1×1→3×3×3), b2a→b2b (1×1→3×3×3), b3a→b3b (max pool→1×1)."""
+
+    def __init__(self, cin: int, c: tuple[int, int, int, int, int, int]) -> None:
+        super().__init__()
+        self.b0 = Unit3D(cin, c[0])
+        self.b1a = Unit3D(cin, c[1])
+        self.b1b = Unit3D(c[1], c[2], (3, 3, 3))
+        self.b2a = Unit3D(cin, c[3])
+        self.b2b = Unit3D(c[3], c[4], (3, 3, 3))
+        self.b3a = MaxPool3dSame((3, 3, 3), (1, 1, 1))
+        self.b3b = Unit3D(cin, c[5])
+        self.out_channels = c[0] + c[2] + c[4] + c[5]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat(
+            [self.b0(x), self.b1b(self.b1a(x)), self.b2b(self.b2a(x)), self.b3b(self.b3a(x))], dim=1
+        )
+
+
+# Inception-v1 I3D channel table (Carreira & Zisserman 2017; piergiaj's InceptionI3d).
+_MIXED = {
+    "Mixed_3b": (64, 96, 128, 16, 32, 32),
+    "Mixed_3c": (128, 128, 192, 32, 96, 64),
+    "Mixed_4b": (192, 96, 208, 16, 48, 64),
+    "Mixed_4c": (160, 112, 224, 24, 64, 64),
+    "Mixed_4d": (128, 128, 256, 24, 64, 64),
+    "Mixed_4e": (112, 144, 288, 32, 64, 64),
+    "Mixed_4f": (256, 160, 320, 32, 128, 128),
+    "Mixed_5b": (256, 160, 320, 32, 128, 128),
+    "Mixed_5c": (384, 192, 384, 48, 128, 128),
+}
+
+
+@dataclass(frozen=True)
+class I3DConfig:
+    """Architecture of our I3D."""
+
+    width: float = 1.0
+    """Channel multiplier; 1.0 is the published network (only 1.0 loads published weights)."""
+    num_classes: int = FVD_DIM
+    """Logit size; Kinetics-400 → 400 (the FVD feature)."""
+
+    def __post_init__(self) -> None:
+        if not 0 < self.width <= 1:
+            raise ValueError(f"I3DConfig.width={self.width}: must be in (0, 1]")
+        if self.num_classes < 1:
+            raise ValueError(f"I3DConfig.num_classes={self.num_classes}: must be ≥ 1")
+
+
+class I3D(nn.Module):
+    """InceptionI3d; ``forward`` takes (B, 3, T, 224, 224) in [−1, 1], returns (B, num_classes) logits averaged over time."""
+
+    def __init__(self, cfg: I3DConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg = cfg or I3DConfig()
+
+        def ch(n: int) -> int:
+            return max(1, round(n * cfg.width))
+
+        self.Conv3d_1a_7x7 = Unit3D(3, ch(64), (7, 7, 7), (2, 2, 2))
+        self.MaxPool3d_2a_3x3 = MaxPool3dSame((1, 3, 3), (1, 2, 2))
+        self.Conv3d_2b_1x1 = Unit3D(ch(64), ch(64))
+        self.Conv3d_2c_3x3 = Unit3D(ch(64), ch(192), (3, 3, 3))
+        self.MaxPool3d_3a_3x3 = MaxPool3dSame((1, 3, 3), (1, 2, 2))
+        cin = ch(192)
+        for name, c in _MIXED.items():
+            if name == "Mixed_4b":
+                self.MaxPool3d_4a_3x3 = MaxPool3dSame((3, 3, 3), (2, 2, 2))
+            if name == "Mixed_5b":
+                self.MaxPool3d_5a_2x2 = MaxPool3dSame((2, 2, 2), (2, 2, 2))
+            mod = InceptionModule(cin, tuple(ch(v) for v in c))
+            setattr(self, name, mod)
+            cin = mod.out_channels
+        self.logits = Unit3D(cin, cfg.num_classes, bn=False, bias=True, relu=False)
+        self._order = [
+            "Conv3d_1a_7x7",
+            "MaxPool3d_2a_3x3",
+            "Conv3d_2b_1x1",
+            "Conv3d_2c_3x3",
+            "MaxPool3d_3a_3x3",
+            "Mixed_3b",
+            "Mixed_3c",
+            "MaxPool3d_4a_3x3",
+            "Mixed_4b",
+            "Mixed_4c",
+            "Mixed_4d",
+            "Mixed_4e",
+            "Mixed_4f",
+            "MaxPool3d_5a_2x2",
+            "Mixed_5b",
+            "Mixed_5c",
+        ]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for name in self._order:
+            x = getattr(self, name)(x)  # ends at (B, 1024, T/8, 7, 7)
+        if x.shape[2] < 2 or x.shape[3] < 7 or x.shape[4] < 7:
+            raise ValueError(
+                f"I3D: input too small for the [2, 7, 7] average pool (features {tuple(x.shape[2:])})"
+            )
+        x = F.avg_pool3d(x, kernel_size=(2, 7, 7), stride=1)  # (B, 1024, T', 1, 1)
+        x = self.logits(x)  # dropout is identity in eval; (B, classes, T', 1, 1)
+        return x.squeeze(4).squeeze(3).mean(dim=2)  # logits averaged over time (VideoGPT's FVD feature)
+
+
+def random_i3d(seed: int = 0, width: float = 1.0) -> I3D:
+    """Random He-normal weights (tests/benchmarks only)."""
+    g = torch.Generator().manual_seed(seed)
+    m = I3D(I3DConfig(width=width))
+    with torch.no_grad():
+        for mod in m.modules():
+            if isinstance(mod, nn.Conv3d):
+                mod.weight.copy_(
+                    torch.randn(mod.weight.shape, generator=g) * (2.0 / mod.weight[0].numel()) ** 0.5
+                )
+                if mod.bias is not None:
+                    mod.bias.zero_()
+    return m.eval()
+
+
+# ---------------------------------------------------------------- detectors: uint8 videos → 400-d
+
+
+class OwnI3DDetector:
+    """Our I3D with StyleGAN-V preprocessing. ``__call__`` on uint8 (B, T, H, W, 3) → (B, 400) float32."""
+
+    implementation = "gevrm I3D (piergiaj layout), bilinear resize to 224, x/255*2-1"
+
+    def __init__(self, model: I3D, device: str | torch.device = "cpu") -> None:
+        self.model = model.eval().to(device)
+        self.device = torch.device(device)
+
+    @torch.inference_mode()
+    def __call__(self, videos: torch.Tensor) -> torch.Tensor:
+        b, t, h, w, _ = videos.shape
+        x = videos.to(self.device).permute(0, 1, 4, 2, 3).reshape(b * t, 3, h, w).float()  # (B·T, 3, H, W)
+        if (h, w) != (FVD_SIZE, FVD_SIZE):
+            x = F.interpolate(x, size=(FVD_SIZE, FVD_SIZE), mode="bilinear", align_corners=False)
+        x = x / 255.0 * 2.0 - 1.0
+        x = x.reshape(b, t, 3, FVD_SIZE, FVD_SIZE).permute(0, 2, 1, 3, 4)  # (B, 3, T, 224, 224)
+        return self.model(x).float().cpu()
+
+
+class TorchScriptI3D:
+    """StyleGAN-V's ``i3d_torchscript.pt``, called as StyleGAN-V calls it (uint8, rescale and resize inside)."""
+
+    implementation = "StyleGAN-V i3d_torchscript.pt (rescale=True, resize=True, return_features=True)"
+
+    def __init__(self, path: str | Path, device: str | torch.device = "cpu") -> None:
+        try:
+            # TorchScript archives hold code + tensors, not arbitrary pickles; map to CPU first.
+            # The published detector only exists as TorchScript, so torch's deprecation notice is moot.
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)
+                self.model = torch.jit.load(str(path), map_location="cpu").eval().to(device)
+        except Exception as e:
+            raise DatasetFormatError(
+                path, f"cannot be loaded as TorchScript ({type(e).__name__}: {e})"
+            ) from e
+        self.device = torch.device(device)
+
+    @torch.inference_mode()
+    def __call__(self, videos: torch.Tensor) -> torch.Tensor:
+        x = videos.to(self.device).permute(0, 4, 1, 2, 3).contiguous()  # (B, 3, T, H, W) uint8
+        feats = self.model(x, rescale=True, resize=True, return_features=True)
+        return feats.float().reshape(videos.shape[0], -1).cpu()
+
+
+def min_frames_for_own_i3d() -> int:
+    """Smallest T our I3D accepts: after three stride-2 stages (SAME padding) T′ = ⌈T/8⌉ must be ≥ 2."""
+    return next(t for t in range(1, 64) if math.ceil(math.ceil(math.ceil(t / 2) / 2) / 2) >= 2)

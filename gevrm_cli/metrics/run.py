@@ -1,0 +1,471 @@
+"""`gevrm metrics`: score generated goal images/videos against the ground truth.
+
+    cfg = MetricsConfig(generated=Path("runs/generate/goals.h5"), metrics=("fid", "lpips", "ssim", "psnr"))
+    result = compute_metrics(cfg, progress=bar)
+    write_json("metrics.json", result.to_dict())
+
+One streaming pass over the videos (``batch_videos`` at a time): per-frame metrics (LPIPS, SSIM,
+PSNR) are kept per (video, frame); FID/FVD features go into float64 running sums (one
+``FeatureStats`` per side and split), so memory does not grow with N. Which frames are scored:
+the first ``condition_frames`` of each video are the given context, identical on both sides, and
+are left out by default (``exclude_cond_frames``), as CLOVER scores only predicted frames.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gevrm_cli.errors import ConfigError, GevrmError, MissingWeightsError
+from gevrm_cli.metrics import report
+from gevrm_cli.metrics.fid import FID_DIMS, FIDInceptionV3
+from gevrm_cli.metrics.frechet import FeatureStats, frechet_from_stats
+from gevrm_cli.metrics.fvd import (
+    FVD_DIM,
+    FVD_FRAMES,
+    I3D,
+    SHORT_CLIP_POLICIES,
+    OwnI3DDetector,
+    TorchScriptI3D,
+    select_clip,
+)
+from gevrm_cli.metrics.inputs import Inputs, open_inputs
+from gevrm_cli.metrics.lpips import LPIPS, LPIPS_MIN_SIZE, load_lpips_with_weights, uint8_to_lpips_input
+from gevrm_cli.metrics.ssim_psnr import PSNR_CAP_DB, psnr_uint8, ssim_uint8
+from gevrm_cli.metrics.weights import (
+    FID_INCEPTION,
+    I3D_TORCHSCRIPT,
+    I3D_VIDEOGPT,
+    VIDEOGPT_I3D_SOURCE,
+    ResolvedWeights,
+    find_weights,
+    load_strict,
+    load_torch_state_dict,
+)
+from gevrm_cli.progress import Progress, ensure
+
+log = logging.getLogger(__name__)
+
+METRICS = ("fid", "fvd", "fvd_pair", "lpips", "ssim", "psnr")
+DEFAULT_METRICS = ("fid", "fvd", "lpips", "ssim", "psnr")
+# Sample floors. Below MIN a distributional score is refused (unless force); below STABLE it is
+# computed with a warning: the covariance is rank-deficient and FD is biased upward (metrics.md §1.4).
+FID_MIN_SAMPLES, FID_STABLE_SAMPLES = 50, 2048
+FVD_MIN_CLIPS, FVD_STABLE_CLIPS = 16, FVD_DIM
+FORCED_MIN_SAMPLES = 2  # a covariance needs two samples, --force or not
+
+IMPLEMENTATIONS = {
+    "ssim": "gevrm torch float64; Gaussian 11 taps σ 1.5, valid window, population covariance, K1 0.01 K2 0.03, "
+    "per RGB channel, data range 1 (= skimage gaussian_weights=True, use_sample_covariance=False)",
+    "psnr": f"gevrm torch float64; per frame on [0, 1], 10·log10(1/MSE) capped at {PSNR_CAP_DB:g} dB",
+    "lpips": "gevrm LPIPS v0.1 alex (lpips 0.1.4 layout); input [-1, 1], spatial average",
+    "fid": "gevrm pytorch-fid InceptionV3 (TF 2015-12-05 graph); bilinear resize 299 (no antialias), 2x-1; "
+    "unbiased covariance; eigh-based Fréchet distance in float64",
+    "fvd_pair": "||f_g − f_r||² of the FVD clip features per video (common_metrics' N = 1 FVD)",
+}
+
+
+@dataclass
+class MetricsConfig:
+    """Settings of one `gevrm metrics` run."""
+
+    generated: Path
+    """Generated-goals HDF5 (generated + reference side by side) or a folder of generated videos/images."""
+    reference: Path | None = None
+    """Ground truth when it is not inside ``generated``: a folder or a generated-goals HDF5."""
+    metrics: tuple[str, ...] = DEFAULT_METRICS
+    """Which of fid, fvd, fvd_pair, lpips, ssim, psnr to compute."""
+    weights_dir: Path | None = None
+    """Folder searched first for pretrained weights (then the torch hub cache)."""
+    download: bool = False
+    """Download missing weights (sha256-checked) instead of failing."""
+    verify_weights: bool = True
+    """Check weight hashes; False only for tests with random weights (results say so)."""
+    per_timestep: bool = False
+    """Also report each metric's curve over the evaluated frames."""
+    exclude_cond_frames: bool = True
+    """Leave the given condition frames out of every metric."""
+    condition_frames: int | None = None
+    """Override the number of condition frames (default: the file's attr, 0 for folders)."""
+    short_clips: str = "error"
+    """FVD clips shorter than 16 frames: "error" or "pad" (repeat the last frame)."""
+    fid_dims: int = 2048
+    """Inception feature size (2048 = standard pool3 FID; 64/192/768 are not comparable)."""
+    splits: int = 1
+    """Disjoint random splits of the videos for FID/FVD ± std (1 = no std)."""
+    force: bool = False
+    """Compute FID/FVD even below the sample floors."""
+    batch_videos: int = 8
+    """Videos read per step."""
+    batch_frames: int = 32
+    """Frames (or clips × 4) per network forward."""
+    device: str = "cpu"
+    """torch device (cpu, cuda, auto)."""
+    seed: int = 0
+    """Seed of the split assignment."""
+
+    def __post_init__(self) -> None:
+        self.generated = Path(self.generated)
+        self.reference = None if self.reference is None else Path(self.reference)
+        self.metrics = tuple(self.metrics)
+        if not self.metrics:
+            raise ConfigError("metrics", "", f"choose at least one of {', '.join(METRICS)}")
+        unknown = [m for m in self.metrics if m not in METRICS]
+        if unknown:
+            raise ConfigError(
+                "metrics", ",".join(self.metrics), f"unknown {unknown}; choose from {', '.join(METRICS)}"
+            )
+        if len(set(self.metrics)) != len(self.metrics):
+            raise ConfigError("metrics", ",".join(self.metrics), "lists a metric twice")
+        if self.short_clips not in SHORT_CLIP_POLICIES:
+            raise ConfigError("short_clips", self.short_clips, f"must be one of {SHORT_CLIP_POLICIES}")
+        if self.fid_dims not in FID_DIMS:
+            raise ConfigError("fid_dims", self.fid_dims, f"must be one of {FID_DIMS}")
+        if self.splits < 1:
+            raise ConfigError("splits", self.splits, "must be ≥ 1")
+        if self.condition_frames is not None and self.condition_frames < 0:
+            raise ConfigError("condition_frames", self.condition_frames, "must be ≥ 0")
+        for name in ("batch_videos", "batch_frames"):
+            if getattr(self, name) < 1:
+                raise ConfigError(name, getattr(self, name), "must be ≥ 1")
+        if self.device == "auto":
+            self.device = "cuda" if torch.cuda.is_available() else "cpu"
+
+
+@dataclass
+class Networks:
+    """The metric networks of one run (built from weights by ``load_networks``, or injected by tests)."""
+
+    fid: FIDInceptionV3 | None = None
+    lpips: LPIPS | None = None
+    fvd: OwnI3DDetector | TorchScriptI3D | None = None
+    weights: dict[str, list[ResolvedWeights]] = field(default_factory=dict)
+    notes: dict[str, str] = field(default_factory=dict)
+    """Per-metric implementation notes that replace the defaults (e.g. "random weights")."""
+
+
+def _load_fvd_detector(cfg: MetricsConfig) -> tuple[OwnI3DDetector | TorchScriptI3D, ResolvedWeights]:
+    try:
+        rw = find_weights(I3D_TORCHSCRIPT, cfg.weights_dir, download=False, verify=cfg.verify_weights)
+        return TorchScriptI3D(rw.path, cfg.device), rw
+    except MissingWeightsError as e_ts:
+        try:
+            rw = find_weights(I3D_VIDEOGPT, cfg.weights_dir, download=False, verify=cfg.verify_weights)
+        except MissingWeightsError as e_vg:
+            if cfg.download:
+                rw = find_weights(I3D_TORCHSCRIPT, cfg.weights_dir, download=True, verify=cfg.verify_weights)
+                return TorchScriptI3D(rw.path, cfg.device), rw
+            searched = list(dict.fromkeys(e_ts.searched + e_vg.searched))
+            raise MissingWeightsError(
+                f"{I3D_TORCHSCRIPT.filename} (or {I3D_VIDEOGPT.filename} from {VIDEOGPT_I3D_SOURCE})",
+                searched,
+                I3D_TORCHSCRIPT.url,
+            ) from e_vg
+        model = I3D()
+        load_strict(model, load_torch_state_dict(rw.path), rw.path, "I3D (piergiaj/VideoGPT layout)")
+        return OwnI3DDetector(model, cfg.device), rw
+
+
+def load_networks(cfg: MetricsConfig) -> Networks:
+    """Find, check and load the weights the chosen metrics need (SSIM/PSNR need none)."""
+    net = Networks()
+    find = {"download": cfg.download, "verify": cfg.verify_weights}
+    if "fid" in cfg.metrics:
+        rw = find_weights(FID_INCEPTION, cfg.weights_dir, **find)
+        m = FIDInceptionV3(cfg.fid_dims)
+        load_strict(m, load_torch_state_dict(rw.path), rw.path, "pytorch-fid InceptionV3")
+        net.fid, net.weights["fid"] = m.eval().to(cfg.device), [rw]
+    if "lpips" in cfg.metrics:
+        m, rws = load_lpips_with_weights(cfg.weights_dir, **find)
+        net.lpips, net.weights["lpips"] = m.to(cfg.device), rws
+    if "fvd" in cfg.metrics or "fvd_pair" in cfg.metrics:
+        det, rw = _load_fvd_detector(cfg)
+        net.fvd, net.weights["fvd"] = det, [rw]
+    return net
+
+
+@dataclass
+class MetricsResult:
+    """Everything a run measured, as plain data (``to_dict`` is the JSON written next to it)."""
+
+    summaries: dict[str, report.MetricSummary]
+    per_video: list[dict[str, object]]
+    inputs: dict[str, object]
+    counts: dict[str, object]
+    settings: dict[str, object]
+    weights: dict[str, list[dict[str, object]]]
+    warnings: list[str]
+    lossy: list[str]
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "format": "gevrm-metrics",
+            "format_version": 1,
+            "metrics": {k: v.to_dict() for k, v in self.summaries.items()},
+            **self.counts,
+            "inputs": self.inputs,
+            "lossy_inputs": self.lossy,
+            "settings": self.settings,
+            "weights": self.weights,
+            "warnings": self.warnings,
+            "per_video": self.per_video,
+        }
+
+
+def _check_floor(
+    name: str, per_split: int, stable: int, floor: int, force: bool, unit: str, warnings: list[str]
+) -> None:
+    if per_split < FORCED_MIN_SAMPLES:
+        raise GevrmError(
+            f"{name}: {per_split} {unit} per side (per split) — a covariance needs at least {FORCED_MIN_SAMPLES}"
+        )
+    if per_split < floor and not force:
+        raise GevrmError(
+            f"{name}: only {per_split} {unit} per side (per split), below the floor of {floor}; the score would be "
+            f"dominated by small-N bias — add --force to compute it anyway"
+        )
+    if per_split < stable:
+        msg = (
+            f"{name}: N = {per_split} {unit} per side (< {stable}): the covariance is rank-deficient and the score is "
+            f"biased upward; compare only with scores at the same N"
+        )
+        warnings.append(msg)
+        log.info(msg)  # also in result.warnings, which the CLI prints
+
+
+def _batched(fn, *tensors: torch.Tensor, size: int) -> torch.Tensor:
+    """Apply ``fn`` over the first axis in chunks of ``size``; concatenates the (B, ...) outputs."""
+    n = tensors[0].shape[0]
+    return torch.cat([fn(*(t[i : i + size] for t in tensors)) for i in range(0, n, size)])
+
+
+def compute_metrics(
+    cfg: MetricsConfig, progress: Progress | None = None, networks: Networks | None = None
+) -> MetricsResult:
+    """Score ``cfg.generated`` against its reference; see the module docstring for the protocol."""
+    progress = ensure(progress)
+    inputs: Inputs = open_inputs(cfg.generated, cfg.reference)
+    try:
+        return _compute(cfg, inputs, progress, networks)
+    finally:
+        inputs.close()
+
+
+def _compute(
+    cfg: MetricsConfig, inputs: Inputs, progress: Progress, networks: Networks | None
+) -> MetricsResult:
+    gen, ref = inputs.generated, inputs.reference
+    n, (t_all, h, w) = gen.n, gen.shape
+    cond = cfg.condition_frames if cfg.condition_frames is not None else (gen.condition_frames or 0)
+    if cond > t_all:
+        raise ConfigError("condition_frames", cond, f"exceeds the {t_all} frames per video of {gen.path}")
+    t0 = cond if cfg.exclude_cond_frames else 0
+    te = t_all - t0
+    if te <= 0:
+        raise GevrmError(
+            f"{gen.path}: all {t_all} frames are condition frames; nothing to score (use --include-cond-frames)"
+        )
+    metrics = cfg.metrics
+    want_fvd = "fvd" in metrics or "fvd_pair" in metrics
+    warnings: list[str] = []
+    if "ssim" in metrics and (h < 11 or w < 11):
+        raise GevrmError(f"{gen.path}: frames are {h}×{w}; SSIM's 11×11 window needs at least 11×11")
+    if "lpips" in metrics and (h < LPIPS_MIN_SIZE or w < LPIPS_MIN_SIZE):
+        raise GevrmError(
+            f"{gen.path}: frames are {h}×{w}; LPIPS' AlexNet needs at least {LPIPS_MIN_SIZE}×{LPIPS_MIN_SIZE}"
+        )
+    if want_fvd and te < FVD_FRAMES:
+        if cfg.short_clips == "error":
+            raise GevrmError(
+                f"{gen.path}: FVD needs {FVD_FRAMES}-frame clips but the videos have {te} evaluated frames; use "
+                "--include-cond-frames or --short-clips pad (repeats the last frame, recorded in the output)"
+            )
+        msg = f"fvd: clips padded from {te} to {FVD_FRAMES} frames by repeating the last frame (--short-clips pad)"
+        warnings.append(msg)
+        log.info(msg)  # also in result.warnings
+    if "fid" in metrics:
+        _check_floor(
+            "fid", n * te // cfg.splits, FID_STABLE_SAMPLES, FID_MIN_SAMPLES, cfg.force, "frames", warnings
+        )
+    if "fvd" in metrics:
+        _check_floor("fvd", n // cfg.splits, FVD_STABLE_CLIPS, FVD_MIN_CLIPS, cfg.force, "clips", warnings)
+    net = networks if networks is not None else load_networks(cfg)
+    lossy = [f"{role}: {src.lossy}" for role, src in (("generated", gen), ("reference", ref)) if src.lossy]
+    for msg in lossy:
+        log.info("lossy input — %s; pixel metrics include compression error", msg)
+
+    # Split assignment for the ± of FID/FVD: video v goes to split split_of[v].
+    split_of = np.empty(n, dtype=np.int64)
+    split_of[np.random.default_rng(cfg.seed).permutation(n)] = np.arange(n) % cfg.splits
+    want_fid = "fid" in metrics
+    # One (generated, reference) pair of running sums per split; per timestep only when asked
+    # (each holds two D×D float64 matrices: 64 MB at D = 2048).
+    fid_stats = (
+        [(FeatureStats(cfg.fid_dims), FeatureStats(cfg.fid_dims)) for _ in range(cfg.splits)]
+        if want_fid
+        else []
+    )
+    fid_t = (
+        [(FeatureStats(cfg.fid_dims), FeatureStats(cfg.fid_dims)) for _ in range(te)]
+        if want_fid and cfg.per_timestep
+        else []
+    )
+    fvd_stats = (
+        [(FeatureStats(FVD_DIM), FeatureStats(FVD_DIM)) for _ in range(cfg.splits)] if want_fvd else []
+    )
+    per_frame = {m: np.zeros((n, te)) for m in report.PER_FRAME if m in metrics}
+    pair = np.zeros(n)
+    dev = torch.device(cfg.device)
+
+    def lp(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        return net.lpips(uint8_to_lpips_input(x.to(dev)), uint8_to_lpips_input(y.to(dev))).double().cpu()
+
+    def inc(x: torch.Tensor) -> torch.Tensor:  # uint8 (B, H, W, 3) → (B, D) Inception features
+        return net.fid(x.to(dev).permute(0, 3, 1, 2).float() / 255.0).cpu()
+
+    progress.start(n, "scoring videos")
+    with torch.inference_mode():
+        for i in range(0, n, cfg.batch_videos):
+            j = min(i + cfg.batch_videos, n)
+            g = torch.from_numpy(gen.read(i, j))[:, t0:]  # (b, Te, H, W, 3) uint8
+            r = torch.from_numpy(ref.read(i, j))[:, t0:]
+            b = j - i
+            fg, fr = g.reshape(b * te, h, w, 3), r.reshape(b * te, h, w, 3)  # (b·Te, H, W, 3)
+            if "ssim" in per_frame:
+                per_frame["ssim"][i:j] = (
+                    _batched(ssim_uint8, fg.to(dev), fr.to(dev), size=cfg.batch_frames)
+                    .cpu()
+                    .reshape(b, te)
+                    .numpy()
+                )
+            if "psnr" in per_frame:
+                per_frame["psnr"][i:j] = (
+                    _batched(psnr_uint8, fg.to(dev), fr.to(dev), size=cfg.batch_frames)
+                    .cpu()
+                    .reshape(b, te)
+                    .numpy()
+                )
+            if "lpips" in per_frame:
+                per_frame["lpips"][i:j] = _batched(lp, fg, fr, size=cfg.batch_frames).reshape(b, te).numpy()
+            if "fid" in metrics:
+                feats = [
+                    _batched(inc, x, size=cfg.batch_frames).reshape(b, te, -1) for x in (fg, fr)
+                ]  # (b, Te, D)
+                for s in range(cfg.splits):
+                    rows = torch.from_numpy(np.nonzero(split_of[i:j] == s)[0])
+                    for side in (0, 1):
+                        fid_stats[s][side].update(feats[side][rows].reshape(-1, cfg.fid_dims))
+                for t in range(len(fid_t)):
+                    for side in (0, 1):
+                        fid_t[t][side].update(feats[side][:, t])
+            if want_fvd:
+                clips = [select_clip(x, FVD_FRAMES, cfg.short_clips) for x in (g, r)]  # (b, 16, H, W, 3)
+                feats = [_batched(net.fvd, c, size=max(1, cfg.batch_frames // 4)) for c in clips]  # (b, 400)
+                pair[i:j] = (feats[0].double() - feats[1].double()).pow(2).sum(1).numpy()
+                for s in range(cfg.splits):
+                    rows = torch.from_numpy(np.nonzero(split_of[i:j] == s)[0])
+                    for side in (0, 1):
+                        fvd_stats[s][side].update(feats[side][rows])
+            progress.advance(b)
+
+    summaries: dict[str, report.MetricSummary] = {}
+    for m, vals in per_frame.items():
+        summaries[m] = report.summarize_per_frame(m, vals, net.notes.get(m, IMPLEMENTATIONS[m]))
+    if "fid" in metrics:
+        total = _merge_all([s for s, _ in fid_stats]), _merge_all([s for _, s in fid_stats])
+        split_vals = [frechet_from_stats(a, c, unbiased=True) for a, c in fid_stats] if cfg.splits > 1 else []
+        impl = net.notes.get("fid", IMPLEMENTATIONS["fid"]) + f"; dims {cfg.fid_dims}"
+        summaries["fid"] = report.summarize_splits(
+            "fid", frechet_from_stats(*total, unbiased=True), split_vals, total[0].n, impl
+        )
+        if fid_t:
+            curve = [frechet_from_stats(a, c, unbiased=True) if a.n >= 2 else None for a, c in fid_t]
+            summaries["fid"].per_timestep = {"value": curve}
+    if "fvd" in metrics:
+        total = _merge_all([s for s, _ in fvd_stats]), _merge_all([s for _, s in fvd_stats])
+        # StyleGAN-V's FVD: biased (1/N) covariance.
+        split_vals = (
+            [frechet_from_stats(a, c, unbiased=False) for a, c in fvd_stats] if cfg.splits > 1 else []
+        )
+        impl = (
+            net.notes.get("fvd", net.fvd.implementation)
+            + f"; {FVD_FRAMES}-frame clips (first evaluated frames), biased covariance"
+        )
+        summaries["fvd"] = report.summarize_splits(
+            "fvd", frechet_from_stats(*total, unbiased=False), split_vals, n, impl
+        )
+        if te < FVD_FRAMES:
+            summaries["fvd"].notes.append(
+                f"clips padded from {te} to {FVD_FRAMES} frames (last frame repeated)"
+            )
+    if "fvd_pair" in metrics:
+        summaries["fvd_pair"] = report.MetricSummary(
+            name="fvd_pair",
+            mean=float(pair.mean()),
+            std=float(pair.std()),
+            n=n,
+            std_over=report.STD_OVER["fvd_pair"],
+            implementation=net.notes.get("fvd_pair", IMPLEMENTATIONS["fvd_pair"])
+            + f"; detector: {net.fvd.implementation}",
+        )
+    if not cfg.per_timestep:
+        for s in summaries.values():
+            s.per_timestep = None
+    for m in report.DISTRIBUTIONAL:
+        if m in summaries and cfg.splits == 1:
+            summaries[m].notes.append(
+                "one split: no std (use --splits K for mean ± std over K disjoint subsets)"
+            )
+
+    per_video = []
+    for v in range(n):
+        rec: dict[str, object] = {"index": v, "name": gen.names[v]}
+        for k, vals in gen.info.items():
+            rec[k] = vals[v]
+        for m, vals in per_frame.items():
+            rec[m] = float(vals[v].mean())
+            rec[f"{m}_per_frame"] = vals[v].tolist()
+        if "fvd_pair" in metrics:
+            rec["fvd_pair"] = float(pair[v])
+        per_video.append(rec)
+
+    return MetricsResult(
+        summaries=summaries,
+        per_video=per_video,
+        inputs={"generated": gen.describe(), "reference": ref.describe(), "generated_attrs": gen.attrs},
+        counts={
+            "n_videos": n,
+            "frames_per_video": t_all,
+            "evaluated_frames": te,
+            "condition_frames": cond,
+            "resolution": [h, w],
+        },
+        settings={
+            "metrics": list(metrics),
+            "exclude_cond_frames": cfg.exclude_cond_frames,
+            "first_scored_frame": t0,
+            "short_clips": cfg.short_clips,
+            "fvd_frames": FVD_FRAMES,
+            "fid_dims": cfg.fid_dims,
+            "splits": cfg.splits,
+            "seed": cfg.seed,
+            "force": cfg.force,
+            "device": cfg.device,
+            "verify_weights": cfg.verify_weights,
+            "psnr_cap_db": PSNR_CAP_DB,
+        },
+        weights={k: [rw.to_dict() for rw in v] for k, v in net.weights.items()},
+        warnings=warnings,
+        lossy=lossy,
+    )
+
+
+def _merge_all(parts: list[FeatureStats]) -> FeatureStats:
+    out = parts[0]
+    for p in parts[1:]:
+        out = out.merge(p)
+    return out

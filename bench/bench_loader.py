@@ -55,22 +55,35 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         half = args.frames // 2
-        src = make_calvin_split(tmp / "training", segments=((0, half - 1), (10_000, 10_000 + half - 1)), static_size=args.size, gripper_size=84)
+        src = make_calvin_split(
+            tmp / "training",
+            segments=((0, half - 1), (10_000, 10_000 + half - 1)),
+            static_size=args.size,
+            gripper_size=84,
+        )
         segs = [(0, half - 1), (10_000, 10_000 + half - 1)]
-        picks = [(int(rng.integers(2)), int(rng.integers(0, half - args.window))) for _ in range(args.windows)]
+        picks = [
+            (int(rng.integers(2)), int(rng.integers(0, half - args.window))) for _ in range(args.windows)
+        ]
         starts = [segs[e][0] + o for e, o in picks]
         rows = [e * half + o for e, o in picks]
         base = npz_windows(src, starts, args.window)
-        print(f"machine: {__import__('platform').processor() or 'cpu'}, {__import__('os').cpu_count()} cores; {args.frames} frames {args.size}px")
+        print(
+            f"machine: {__import__('platform').processor() or 'cpu'}, {__import__('os').cpu_count()} cores; {args.frames} frames {args.size}px"
+        )
         print(f"{'reader':<22}{'windows/s':>12}{'vs npz':>10}{'ingest frames/s':>18}{'MiB':>9}")
-        print(f"{'per-frame npz':<22}{base:>12.1f}{1.0:>10.1f}{'':>18}{sum(p.stat().st_size for p in src.glob('*.npz')) / 2**20:>9.1f}")
+        print(
+            f"{'per-frame npz':<22}{base:>12.1f}{1.0:>10.1f}{'':>18}{sum(p.stat().st_size for p in src.glob('*.npz')) / 2**20:>9.1f}"
+        )
         for codec in ("zstd", "lz4", "gzip", "lzf", "none", "jpeg"):
             out = tmp / f"{codec}.h5"
             t0 = time.perf_counter()
             s = ingest_calvin(src, CalvinOptions(out=out, codec=codec))
             ing = s.frames / (time.perf_counter() - t0)
             rate = h5_windows(out, rows, args.window)
-            print(f"{'hdf5 ' + codec:<22}{rate:>12.1f}{rate / base:>10.1f}{ing:>18.0f}{out.stat().st_size / 2**20:>9.1f}")
+            print(
+                f"{'hdf5 ' + codec:<22}{rate:>12.1f}{rate / base:>10.1f}{ing:>18.0f}{out.stat().st_size / 2**20:>9.1f}"
+            )
         out = tmp / "zstd_w2.h5"
         t0 = time.perf_counter()
         s = ingest_calvin(src, CalvinOptions(out=out, codec="zstd", workers=2))

@@ -28,6 +28,9 @@ def atomic_path(final: str | Path, suffix: str | None = None) -> Iterator[Path]:
     fd, tmp = tempfile.mkstemp(prefix=f".{final.name}.", suffix=suffix or ".tmp", dir=final.parent)
     os.close(fd)
     tmp_path = Path(tmp)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp_path, 0o666 & ~umask)  # mkstemp makes 0600; results are ordinary files
     try:
         yield tmp_path
         os.replace(tmp_path, final)
@@ -89,15 +92,17 @@ def git_hash() -> str | None:
 
 def run_metadata() -> dict[str, Any]:
     """What makes a result reproducible: versions of the toolkit and its main dependencies."""
+    # importlib.metadata reads versions without importing torch/rerun (seconds per process).
+    from importlib import metadata
+
     from gevrm_cli import __version__
 
     versions: dict[str, str | None] = {}
-    for mod in ("torch", "numpy", "h5py", "pybullet", "rerun"):
+    for dist in ("torch", "numpy", "h5py", "pybullet", "rerun-sdk", "opencv-python-headless"):
         try:
-            m = __import__(mod)
-            versions[mod] = getattr(m, "__version__", "unknown")
-        except Exception:
-            versions[mod] = None
+            versions[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            versions[dist] = None
     return {
         "gevrm_version": __version__,
         "git": git_hash(),

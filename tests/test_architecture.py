@@ -20,13 +20,21 @@ def _imports(path: Path) -> set[str]:
 
 
 def test_nothing_imports_the_cli() -> None:
-    offenders = [str(p.relative_to(PKG)) for p in PKG.rglob("*.py") if "cli" not in p.relative_to(PKG).parts[:1] for m in _imports(p) if m.startswith("gevrm_cli.cli")]
+    offenders = [
+        str(p.relative_to(PKG))
+        for p in PKG.rglob("*.py")
+        if "cli" not in p.relative_to(PKG).parts[:1] and p.name != "__main__.py"
+        for m in _imports(p)
+        if m.startswith("gevrm_cli.cli")
+    ]
     assert not offenders, f"stages must not import gevrm_cli.cli: {offenders}"
 
 
 def test_models_do_no_io_or_training_imports() -> None:
     bad = ("gevrm_cli.train", "gevrm_cli.evaluation", "gevrm_cli.viz", "gevrm_cli.data.ingest", "h5py")
-    offenders = [f"{p.name}: {m}" for p in (PKG / "models").glob("*.py") for m in _imports(p) if m.startswith(bad)]
+    offenders = [
+        f"{p.name}: {m}" for p in (PKG / "models").glob("*.py") for m in _imports(p) if m.startswith(bad)
+    ]
     assert not offenders, f"models must stay pure: {offenders}"
 
 

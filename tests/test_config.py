@@ -37,7 +37,13 @@ def test_recipe_then_overrides_then_fixed(tmp_path: Path) -> None:
     child = tmp_path / "child.yaml"
     child.write_text("inherit: base.yaml\nname: tiny\n")
     cfg = load_config(Cfg, child, ["optim.lr=3e-4", "use_ema=true", "sizes=[4,5]"], steps=7)
-    assert cfg.steps == 7 and cfg.name == "tiny" and cfg.optim.lr == 3e-4 and cfg.use_ema is True and cfg.sizes == [4, 5]
+    assert (
+        cfg.steps == 7
+        and cfg.name == "tiny"
+        and cfg.optim.lr == 3e-4
+        and cfg.use_ema is True
+        and cfg.sizes == [4, 5]
+    )
     assert cfg.optim.betas == (0.9, 0.999)
     save_config(cfg, tmp_path / "resolved.yaml")
     again = load_config(Cfg, tmp_path / "resolved.yaml")

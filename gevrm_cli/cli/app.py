@@ -56,12 +56,45 @@ def _register() -> None:
         ingest.app, name="ingest", help="Convert CALVIN, Bridge or teleop data into one gevrm HDF5 file."
     )
     app.command("info", help="Summarise (and with --validate, check) a gevrm HDF5 dataset.")(info.info)
+    from gevrm_cli.cli import doctor as doctor_cli
+    from gevrm_cli.cli import eval as eval_cli
 
+    app.command("eval")(eval_cli.eval_cmd)  # help and Examples come from the docstrings
+    app.command("doctor")(doctor_cli.doctor)
+    from gevrm_cli.cli import embed as embed_cli
+    from gevrm_cli.cli import generate as generate_cli
+    from gevrm_cli.cli import train as train_cli
+
+    app.add_typer(
+        train_cli.app, name="train", help="Train the planner VAE, the planner DiT or the goal-guided policy."
+    )
+    app.command("generate", help="Sample goal videos with a trained planner into a generated-goals HDF5.")(
+        generate_cli.generate
+    )
+    from gevrm_cli.cli import encode as encode_cli
+
+    app.command("encode", help="VAE-encode training clips once, for fast planner training.")(
+        encode_cli.encode
+    )
+    app.command("embed", help="Export a policy's state encodings z, ẑ of a dataset (for the t-SNE view).")(
+        embed_cli.embed
+    )
     from gevrm_cli.cli import metrics as metrics_cli
 
     app.command("metrics", help="Score generated goals: FID, FVD, LPIPS, SSIM, PSNR (paper Table 1).")(
         metrics_cli.metrics
     )
+    from gevrm_cli.cli import viz as viz_cli
+
+    app.add_typer(
+        viz_cli.app, name="viz", help="Visualise datasets, goals, t-SNE and perturbations in rerun."
+    )
+    from gevrm_cli.cli import collect as collect_cli
+
+    app.command(
+        "collect", help="Collect scripted-expert play data in the CALVIN-like scenes (CALVIN format)."
+    )(collect_cli.collect)
+
 
 _register()
 

@@ -1,0 +1,61 @@
+"""`gevrm encode`: VAE-encode the training clips once, for fast planner training.
+
+gevrm encode --vae runs/vae --data mini.h5 --out mini_latents.h5 --set clips.frames=17 --set clips.size=64
+gevrm train planner --recipe recipes/minicalvin/planner.yaml --data mini_latents.h5 --vae runs/vae
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from gevrm_cli.cli.console import kv_table, out, progress
+from gevrm_cli.cli.options import JsonOpt, OverwriteOpt, RecipeOpt, SeedOpt, SetOpt
+from gevrm_cli.utils import to_json_text, write_json
+
+
+def encode(
+    vae: Annotated[Path, typer.Option("--vae", help="VAE checkpoint or run folder (`gevrm train vae`).")],
+    data: Annotated[Path, typer.Option("--data", help="Source gevrm HDF5 dataset.")],
+    out_path: Annotated[Path, typer.Option("--out", "-o", help="Latents HDF5 to write.")] = Path(
+        "latents.h5"
+    ),
+    recipe: RecipeOpt = None,
+    overrides: SetOpt = None,
+    seed: SeedOpt = 0,
+    device: Annotated[str, typer.Option("--device", help="cpu, cuda, cuda:1, auto.")] = "auto",
+    overwrite: OverwriteOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Encode every training clip with the VAE once; `gevrm train planner --data LATENTS` then skips the VAE.
+
+    Clip settings come from --set clips.* (or a recipe with a `clips:` section); use the planner
+    recipe's values. A JSON summary is written next to the output.
+
+    Examples:
+        gevrm encode --vae runs/vae --data mini.h5 --out mini_latents.h5 --set clips.frames=17 --set clips.size=64
+        gevrm encode --vae runs/calvin/vae --data calvin_abc.h5 --set clips.frames=51 --set clips.size=256 --device cuda
+    """
+    from gevrm_cli.config import load_config
+    from gevrm_cli.train.encode import EncodeConfig, encode_latents
+
+    cfg = load_config(
+        EncodeConfig,
+        recipe,
+        overrides,
+        vae=str(vae),
+        data=str(data),
+        out=str(out_path),
+        seed=seed,
+        device=device,
+        overwrite=overwrite,
+    )
+    with progress("clip", enabled=not as_json) as bar:
+        summary = encode_latents(cfg, progress=bar)
+    write_json(out_path.with_suffix(".json"), summary)
+    if as_json:
+        out.print_json(to_json_text(summary))
+    else:
+        out.print(kv_table("gevrm encode", summary))

@@ -1,0 +1,211 @@
+"""`gevrm eval`: closed-loop evaluation on the CALVIN protocol, clean and perturbed.
+
+gevrm eval --policy expert --chains 10 --static-size 0
+gevrm eval --policy random --chains 10 --perturb rotation --paired --out runs/eval_rot
+gevrm eval --policy mypkg.policy:MyPolicy --checkpoint ckpt/ --perturb all --workers 2 --resume
+torchrun --nproc-per-node 2 --no-python gevrm eval --policy expert --chains 100 --static-size 0
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from gevrm_cli.cli.console import err, out, progress
+from gevrm_cli.cli.options import JsonOpt, OverwriteOpt, RecipeOpt, ResumeOpt, SeedOpt, SetOpt, WorkersOpt
+
+
+@contextlib.contextmanager
+def _c_stdout_to_stderr() -> Iterator[None]:
+    """pybullet prints from C straight to fd 1; keep stdout clean for tables and --json."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def eval_cmd(
+    policy: Annotated[
+        str, typer.Option("--policy", "-p", help="expert, random, gevrm, or module:Class.")
+    ] = "expert",
+    checkpoint: Annotated[
+        Optional[str], typer.Option("--checkpoint", help="Policy checkpoint file or folder.")
+    ] = None,
+    chains: Annotated[
+        Optional[int], typer.Option("--chains", "-n", min=1, help="Chains of 5 instructions (CALVIN: 1000).")
+    ] = None,
+    perturb: Annotated[
+        Optional[str],
+        typer.Option(
+            "--perturb", help="none, shift, rotation, color, occlusion, noise, a comma list, or all."
+        ),
+    ] = None,
+    paired: Annotated[
+        bool, typer.Option("--paired", help="Run a clean control arm on the same chains and seeds.")
+    ] = False,
+    env: Annotated[
+        Optional[str], typer.Option("--env", help="builtin (pybullet mimic) or calvin (real calvin_env).")
+    ] = None,
+    calvin_root: Annotated[
+        Optional[Path],
+        typer.Option("--calvin-root", help="CALVIN split folder or calvin_env repo (--env calvin)."),
+    ] = None,
+    calvin_python: Annotated[
+        Optional[Path],
+        typer.Option("--calvin-python", help="Python that imports calvin_env (out of process)."),
+    ] = None,
+    scene: Annotated[Optional[str], typer.Option("--scene", help="Evaluation scene A-D (CALVIN: D).")] = None,
+    renderer: Annotated[Optional[str], typer.Option("--renderer", help="tiny or egl.")] = None,
+    static_size: Annotated[
+        Optional[int], typer.Option("--static-size", help="Static camera side (0: none).")
+    ] = None,
+    gripper_size: Annotated[
+        Optional[int], typer.Option("--gripper-size", help="Gripper camera side (0: none).")
+    ] = None,
+    ep_len: Annotated[
+        Optional[int], typer.Option("--ep-len", help="Steps per subtask (CALVIN: 360).")
+    ] = None,
+    video: Annotated[Optional[Path], typer.Option("--video", help="Write perturbed|clean mp4s here.")] = None,
+    video_count: Annotated[
+        Optional[int], typer.Option("--video-count", help="Chains per arm with video.")
+    ] = None,
+    device: Annotated[
+        Optional[str], typer.Option("--device", help="torch device for learned policies.")
+    ] = None,
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("runs/eval"),
+    seed: SeedOpt = 0,
+    workers: WorkersOpt = 0,
+    resume: ResumeOpt = False,
+    overwrite: OverwriteOpt = False,
+    rerun: Annotated[
+        bool,
+        typer.Option(
+            "--rerun", help="Stream rollouts to rerun (perturbed view, goal, actions, subtask events)."
+        ),
+    ] = False,
+    rerun_save: Annotated[
+        Optional[Path],
+        typer.Option("--rerun-save", help="With --rerun: the .rrd file (default OUT/rollouts.rrd)."),
+    ] = None,
+    rerun_serve: Annotated[
+        bool, typer.Option("--rerun-serve", help="With --rerun: serve on 127.0.0.1 instead.")
+    ] = False,
+    recipe: RecipeOpt = None,
+    overrides: SetOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Evaluate a policy closed-loop on CALVIN's 5-instruction chains, optionally under image perturbations.
+
+    Writes OUT/chains.jsonl (one line per finished chain, so --resume continues a killed run),
+    OUT/results.json and OUT/results.md (GEVRM Tab. 2/3 layout with 95 % intervals).
+
+    Examples:
+      gevrm eval --policy expert --chains 10 --static-size 0
+      gevrm eval --policy random --chains 20 --perturb rotation --paired --workers 2
+      gevrm eval --policy gevrm --checkpoint runs/policy/checkpoints/last --perturb all --resume
+      gevrm eval --policy expert --chains 2 --perturb rotation --rerun       # writes OUT/rollouts.rrd
+    """
+    from gevrm_cli.config import load_config
+    from gevrm_cli.evaluation.runner import EvalConfig, run_eval
+    from gevrm_cli.utils import to_json_text
+
+    cfg = load_config(
+        EvalConfig,
+        recipe,
+        overrides,
+        policy=policy,
+        checkpoint=checkpoint,
+        chains=chains,
+        perturb=perturb,
+        paired=paired or None,
+        env=env,
+        calvin_root=calvin_root,
+        calvin_python=calvin_python,
+        scene=scene,
+        renderer=renderer,
+        static_size=static_size,
+        gripper_size=gripper_size,
+        ep_len=ep_len,
+        video_dir=video,
+        video_count=video_count,
+        device=device,
+        out=out_dir,
+        seed=seed,
+        workers=workers,
+        resume=resume or None,
+        overwrite=overwrite or None,
+    )
+    rank0 = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 draws a bar
+    with contextlib.ExitStack() as stack:
+        observer = None
+        if rerun:
+            from gevrm_cli.viz.rollout import RolloutLogger
+            from gevrm_cli.viz.sinks import SinkOptions, open_recording
+
+            sinks = SinkOptions(
+                save=None if rerun_serve else (rerun_save or Path(cfg.out) / "rollouts.rrd"),
+                serve=rerun_serve,
+            )
+            Path(cfg.out).mkdir(parents=True, exist_ok=True)
+            observer = RolloutLogger(
+                stack.enter_context(open_recording("gevrm_eval", sinks, recording_name=f"eval {cfg.policy}"))
+            )
+        stack.enter_context(_c_stdout_to_stderr())
+        bar = stack.enter_context(progress("chain", enabled=not as_json and rank0))
+        result = run_eval(cfg, progress=bar, observer=observer)
+    if not result.complete:
+        err.print(
+            f"rank {result.rank}/{result.world_size}: shard done ({result.ran} chains run); rank 0 writes results"
+        )
+        return
+    if as_json:
+        typer.echo(to_json_text(result.report))
+        return
+    render_summary(result.report)
+    out.print(f"results: {result.results_json}  table: {result.results_md}")
+
+
+def render_summary(report: dict) -> None:
+    """The paper-style table on stdout (the same numbers as results.json)."""
+    from rich.table import Table
+
+    name = report["meta"]["policy"]["name"]
+    t = Table(title=f"CALVIN chains ({report['meta']['chains']} chains, policy {name})", title_justify="left")
+    deltas = any(report["delta_vs_clean"].values())
+    # Fits 80 columns: arm keys instead of the paper's titles (results.md has those); errors are a warning line.
+    cols = ["arm", "1", "2", "3", "4", "5", "avg len", "95% CI", *(["Δ clean"] if deltas else [])]
+    for col in cols:
+        t.add_column(col, justify="left" if col == "arm" else "right", no_wrap=True)
+    for arm, s in report["arms"].items():
+        lo, hi = s["avg_len_ci95"]
+        d = report["delta_vs_clean"].get(arm)
+        t.add_row(
+            arm,
+            *[f"{s['chain_sr'][i]:.2f}" for i in range(1, 6)],
+            f"{s['avg_len']:.2f}",
+            f"{lo:.2f}-{hi:.2f}",
+            *([f"{d['avg_len_delta']:+.2f}" if d else ""] if deltas else []),
+        )
+    avg = report.get("perturbed_average")
+    if avg:
+        sr = [f"{avg['chain_sr'][i]:.2f}" for i in range(1, 6)]
+        t.add_row("average", *sr, f"{avg['avg_len']:.2f}", "", *([""] if deltas else []))
+    out.print(t)
+    for w in report.get("warnings", []):
+        out.print(f"[yellow]warning:[/yellow] {w}")
+    if not report["comparable_to_published"]:
+        out.print(
+            "[yellow]not comparable to published numbers:[/yellow] "
+            + "; ".join(report["not_comparable_because"])
+        )

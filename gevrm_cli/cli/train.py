@@ -1,0 +1,169 @@
+"""`gevrm train`: train the planner's VAE, the planner's DiT, and the goal-guided policy.
+
+gevrm train vae --recipe recipes/minicalvin/vae.yaml --data mini.h5 --out runs/vae
+gevrm train planner --recipe recipes/minicalvin/planner.yaml --data mini.h5 --vae runs/vae --out runs/planner
+torchrun --nproc_per_node 2 -m gevrm_cli train planner --recipe ... --data ... --vae ...
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from gevrm_cli.cli.console import err, kv_table, out, progress
+from gevrm_cli.cli.options import JsonOpt, OutOpt, RecipeOpt, ResumeOpt, SetOpt
+from gevrm_cli.utils import to_json_text
+
+app = typer.Typer(no_args_is_help=True, help="Train the planner VAE, the planner DiT or the policy.")
+
+StepsOpt = Annotated[Optional[int], typer.Option("--steps", help="Training steps (overrides train.steps).")]
+OverwriteTrainOpt = Annotated[
+    bool, typer.Option("--overwrite", help="Delete existing checkpoints in --out first.")
+]
+InitOpt = Annotated[
+    Optional[Path],
+    typer.Option("--init", help="Start from these weights (a checkpoint folder or run folder)."),
+]
+
+
+def _main() -> bool:
+    from gevrm_cli.train.distributed import is_main_process
+
+    return is_main_process()
+
+
+def _render(title: str, summary: dict, as_json: bool) -> None:
+    from gevrm_cli.train.distributed import is_main_process
+
+    if not is_main_process():  # under torchrun only rank 0 reports
+        return
+    if as_json:
+        out.print_json(to_json_text(summary))
+    else:
+        out.print(kv_table(title, summary))
+
+
+@app.command("vae")
+def vae(
+    data: Annotated[Path, typer.Option("--data", help="A gevrm HDF5 dataset.")],
+    recipe: RecipeOpt = None,
+    overrides: SetOpt = None,
+    out_dir: OutOpt = Path("runs/vae"),
+    init: InitOpt = None,
+    steps: StepsOpt = None,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Random seed.")] = None,
+    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:1, auto.")] = None,
+    resume: ResumeOpt = False,
+    overwrite: OverwriteTrainOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Train (or fine-tune with --init) the planner's VAE pair: reconstruction + KL.
+
+    Examples:
+        gevrm train vae --recipe recipes/minicalvin/vae.yaml --data mini.h5 --out runs/vae
+        gevrm train vae --recipe recipes/calvin_abc_d/vae.yaml --data calvin_abc.h5 --set train.steps=30000
+    """
+    from gevrm_cli.config import load_config
+    from gevrm_cli.train.vae import VAETrainConfig, train_vae
+
+    fixed_train = {k: v for k, v in {"steps": steps, "seed": seed, "device": device}.items() if v is not None}
+    cfg = load_config(VAETrainConfig, recipe, overrides, data=str(data), init=str(init) if init else None)
+    cfg = _apply_train(cfg, fixed_train, out_dir, resume, overwrite)
+    with progress("step", enabled=not as_json and _main()) as bar:
+        result = train_vae(cfg, progress=bar)
+    _render("gevrm train vae", result.summary(), as_json)
+
+
+@app.command("planner")
+def planner(
+    data: Annotated[Path, typer.Option("--data", help="A gevrm HDF5 dataset (or `gevrm encode` latents).")],
+    vae_ckpt: Annotated[
+        Optional[Path],
+        typer.Option("--vae", help="VAE checkpoint from `gevrm train vae` (not needed with latents)."),
+    ] = None,
+    recipe: RecipeOpt = None,
+    overrides: SetOpt = None,
+    out_dir: OutOpt = Path("runs/planner"),
+    init: InitOpt = None,
+    steps: StepsOpt = None,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Random seed.")] = None,
+    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:1, auto.")] = None,
+    resume: ResumeOpt = False,
+    overwrite: OverwriteTrainOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Train the behavior planner (text- and frame-conditioned video DiT) with the rectified-flow loss.
+
+    Examples:
+        gevrm train planner --recipe recipes/minicalvin/planner.yaml --data mini.h5 --vae runs/vae --out runs/planner
+        gevrm train planner --recipe recipes/calvin_abc_d/planner.yaml --data calvin_abc.h5 --vae runs/vae \\
+            --set train.sharding=fsdp
+    """
+    from gevrm_cli.config import load_config
+    from gevrm_cli.train.planner import PlannerTrainConfig, train_planner
+
+    fixed_train = {k: v for k, v in {"steps": steps, "seed": seed, "device": device}.items() if v is not None}
+    cfg = load_config(
+        PlannerTrainConfig,
+        recipe,
+        overrides,
+        data=str(data),
+        vae=str(vae_ckpt) if vae_ckpt else None,
+        init=str(init) if init else None,
+    )
+    cfg = _apply_train(cfg, fixed_train, out_dir, resume, overwrite)
+    with progress("step", enabled=not as_json and _main()) as bar:
+        result = train_planner(cfg, progress=bar)
+    _render("gevrm train planner", result.summary(), as_json)
+
+
+def _apply_train(cfg, fixed: dict, out_dir: Path, resume: bool, overwrite: bool):
+    """Command-line options win over the recipe's `train:` section."""
+    import dataclasses
+
+    from gevrm_cli.errors import ConfigError
+
+    if resume and overwrite:
+        raise ConfigError("--resume", True, "cannot be combined with --overwrite")
+    train = dataclasses.replace(cfg.train, out=str(out_dir), resume=resume, overwrite=overwrite, **fixed)
+    return dataclasses.replace(cfg, train=train)
+
+
+# --- policy ----------------------------------------------------------------------------------
+
+
+@app.command("policy")
+def policy(
+    data: Annotated[Path, typer.Option("--data", help="A gevrm HDF5 dataset.")],
+    recipe: RecipeOpt = None,
+    overrides: SetOpt = None,
+    out_dir: OutOpt = Path("runs/policy"),
+    init: InitOpt = None,
+    steps: StepsOpt = None,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Random seed.")] = None,
+    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:1, auto.")] = None,
+    resume: ResumeOpt = False,
+    overwrite: OverwriteTrainOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Train the goal-guided policy: state alignment (J_ψ) + diffusion (or MLP) action head (J_φ).
+
+    Examples:
+        gevrm train policy --recipe recipes/minicalvin/policy.yaml --data mini.h5 --out runs/policy
+        gevrm train policy --recipe recipes/calvin_abc_d/policy.yaml --data calvin_abc.h5 --set model.sa_lambda=0
+        torchrun --nproc_per_node 2 -m gevrm_cli train policy --recipe recipes/minicalvin/policy.yaml --data mini.h5
+    """
+    from gevrm_cli.config import load_config
+    from gevrm_cli.train.policy import PolicyTrainConfig, train_policy
+
+    fixed_train = {k: v for k, v in {"steps": steps, "seed": seed, "device": device}.items() if v is not None}
+    cfg = load_config(PolicyTrainConfig, recipe, overrides, data=str(data), init=str(init) if init else None)
+    cfg = _apply_train(cfg, fixed_train, out_dir, resume, overwrite)
+    with progress("step", enabled=not as_json and _main()) as bar:
+        result = train_policy(cfg, progress=bar)
+    _render("gevrm train policy", result.summary(), as_json)
+
+
+__all__ = ["app", "err"]

@@ -1,0 +1,179 @@
+"""Policies the evaluator can run, by name (``expert``, ``random``, ``gevrm``) or as ``module:Class``.
+
+The interface is CALVIN's ``CalvinBaseModel`` (calvin.md §2.1): ``reset()`` before every subtask and
+``step(obs, instruction) -> (7,)`` relative action, where ``obs`` is the env's observation dict and
+``instruction`` the raw string. Optional hooks the rollout calls when present:
+
+* ``bind(env, task)`` before each subtask, for privileged policies (the scripted expert) that read the
+  simulator instead of pixels;
+* ``seed(seed)`` at the start of each chain, so a stochastic policy is a pure function of (seed, chain)
+  and results do not depend on how chains are spread over workers;
+* ``describe() -> dict`` for the policy identity written into every result file.
+
+A trained policy plugs in with one line in ``POLICY_FACTORIES`` (a lazy import inside the factory), or
+without touching gevrm as ``--policy mypkg.mymod:MyPolicy`` (constructed with ``checkpoint=``/``device=``
+when its ``__init__`` accepts them).
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from gevrm_cli.errors import ConfigError
+
+
+@runtime_checkable
+class Policy(Protocol):
+    def reset(self) -> None: ...
+
+    def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray: ...
+
+
+class ExpertPolicy:
+    """The privileged scripted expert (`sim.expert.ScriptedExpert`); needs the builtin env."""
+
+    def __init__(self) -> None:
+        self._expert: Any = None
+        self._env: Any = None
+
+    def bind(self, env: Any, task: str) -> None:
+        from gevrm_cli.sim.env import TabletopEnv
+        from gevrm_cli.sim.expert import ScriptedExpert
+
+        if not isinstance(env, TabletopEnv):
+            raise ConfigError(
+                "policy", "expert", "the scripted expert reads the simulator; use --env builtin"
+            )
+        if self._expert is None or env is not self._env:
+            self._expert, self._env = ScriptedExpert(env), env
+        self._expert.reset(task)
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
+        if self._expert is None:
+            raise RuntimeError("ExpertPolicy.step called before bind(env, task)")
+        return np.asarray(self._expert.act(obs), dtype=np.float64)
+
+    def describe(self) -> dict[str, Any]:
+        return {"name": "expert", "class": "gevrm_cli.sim.expert.ScriptedExpert", "privileged": True}
+
+
+class RandomPolicy:
+    """Uniform random relative actions in [-1, 1]^6 and a random ±1 gripper: the floor of the table."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def seed(self, seed: int) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
+        a = self._rng.uniform(-1.0, 1.0, size=7)
+        a[6] = 1.0 if a[6] > 0 else -1.0
+        return a
+
+    def describe(self) -> dict[str, Any]:
+        return {"name": "random", "class": f"{__name__}.RandomPolicy", "privileged": False}
+
+
+PolicyFactory = Callable[..., Any]
+
+
+def _gevrm_policy(checkpoint: str | None = None, device: str = "cpu") -> Any:
+    """GEVRM's closed loop (Algorithm 1); ``checkpoint`` is a policy checkpoint or a gevrm YAML."""
+    from gevrm_cli.train.policy import load_gevrm_policy
+
+    return load_gevrm_policy(checkpoint, device)
+
+
+# name -> factory(checkpoint=None | str, device="cpu"). Factories import their heavy modules lazily.
+POLICY_FACTORIES: dict[str, PolicyFactory] = {
+    "expert": lambda checkpoint=None, device="cpu": ExpertPolicy(),
+    "random": lambda checkpoint=None, device="cpu": RandomPolicy(),
+    "gevrm": _gevrm_policy,
+}
+
+
+def _check_policy(obj: Any, name: str) -> Any:
+    missing = [m for m in ("reset", "step") if not callable(getattr(obj, m, None))]
+    if missing:
+        raise ConfigError("policy", name, f"{type(obj).__name__} has no {' or '.join(missing)}() method")
+    return obj
+
+
+def load_policy(name: str, checkpoint: str | None = None, device: str = "cpu") -> Any:
+    """Build a policy from a registered name or ``module:Class`` (one importlib call, clear errors)."""
+    if name in POLICY_FACTORIES:
+        return _check_policy(POLICY_FACTORIES[name](checkpoint=checkpoint, device=device), name)
+    if ":" not in name:
+        known = ", ".join(sorted(POLICY_FACTORIES))
+        raise ConfigError("policy", name, f"unknown policy (known: {known}, or module:Class)")
+    module_name, _, attr = name.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as e:
+        raise ConfigError("policy", name, f"cannot import module {module_name!r}: {e}") from None
+    cls = getattr(module, attr, None)
+    if cls is None or not callable(cls):
+        raise ConfigError("policy", name, f"module {module_name!r} has no class {attr!r}")
+    try:
+        params = inspect.signature(cls).parameters
+    except (TypeError, ValueError):
+        params = {}
+    accepts_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    kwargs = {
+        k: v
+        for k, v in (("checkpoint", checkpoint), ("device", device))
+        if (k in params or accepts_any) and (v is not None or k == "device")
+    }
+    if checkpoint is not None and "checkpoint" not in kwargs:
+        raise ConfigError(
+            "policy", name, f"{attr}.__init__ takes no checkpoint= argument but --checkpoint was given"
+        )
+    return _check_policy(cls(**kwargs), name)
+
+
+def checkpoint_sha256(checkpoint: str | None) -> str | None:
+    """SHA-256 of a checkpoint file, or of ``model.safetensors`` (else all files) in a checkpoint folder."""
+    from gevrm_cli.utils import sha256_file
+
+    if not checkpoint:
+        return None
+    path = Path(checkpoint)
+    if path.is_file():
+        return sha256_file(path)
+    if path.is_dir():
+        model = path / "model.safetensors"
+        if model.is_file():
+            return sha256_file(model)
+        import hashlib
+
+        h = hashlib.sha256()
+        for f in sorted(p for p in path.rglob("*") if p.is_file()):
+            h.update(f.relative_to(path).as_posix().encode())
+            h.update(sha256_file(f).encode())
+        return h.hexdigest()
+    return None
+
+
+def policy_identity(policy: Any, name: str, checkpoint: str | None) -> dict[str, Any]:
+    """What ran: the name, the class, the checkpoint path and its hash, plus the policy's own describe()."""
+    ident: dict[str, Any] = {"name": name, "class": f"{type(policy).__module__}.{type(policy).__qualname__}"}
+    describe = getattr(policy, "describe", None)
+    if callable(describe):
+        ident.update(describe())
+        ident["name"] = name
+    ident["checkpoint"] = checkpoint
+    ident["checkpoint_sha256"] = checkpoint_sha256(checkpoint)
+    return ident

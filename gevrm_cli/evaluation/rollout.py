@@ -1,0 +1,324 @@
+"""One CALVIN chain, closed loop: reset once, five subtasks of up to 360 steps, stop at the first failure.
+
+This is the inner loop of ``calvin_agent/evaluation/evaluate_policy.py`` (calvin.md §2.1) with three
+additions: perturbations of the pixels the policy sees (never the instruction, the state vectors or what
+the oracle judges, user_needs.md §6 #2), an optional side-by-side video, and exceptions recorded as a
+failed chain instead of ending the evaluation.
+
+    env = BuiltinEvalEnv(scene="D", static_size=200)
+    result = run_chain(env, policy, chain=0, condition=cond, tasks=seq, arm="rotation",
+                       perturber=Perturber("rotation", seed=123), policy_seed=7)
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from gevrm_cli.errors import GevrmError
+from gevrm_cli.evaluation.sequences import EP_LEN, VALIDATION_INSTRUCTIONS
+
+log = logging.getLogger(__name__)
+
+
+class EvalEnv(Protocol):
+    """What the rollout needs from an environment (builtin pybullet or the real calvin_env)."""
+
+    raw: Any  # handed to a privileged policy's bind(env, task)
+
+    def reset_to(self, condition: dict[str, Any]) -> dict[str, Any]: ...
+
+    def step(self, action: np.ndarray) -> dict[str, Any]: ...
+
+    def start_subtask(self) -> None: ...
+
+    def solved(self, task: str) -> bool: ...
+
+    def describe(self) -> dict[str, Any]: ...
+
+    def close(self) -> None: ...
+
+
+class BuiltinEvalEnv:
+    """`sim.env.TabletopEnv` + `sim.tasks.Tasks` oracle + `sim.scene` initial conditions."""
+
+    def __init__(
+        self,
+        scene: str = "D",
+        static_size: int = 200,
+        gripper_size: int = 84,
+        renderer: str = "tiny",
+        seed: int = 0,
+        button_bug: bool = False,
+    ) -> None:
+        from gevrm_cli.sim.env import TabletopEnv
+        from gevrm_cli.sim.tasks import Tasks
+
+        self.scene = scene
+        self.raw = TabletopEnv(
+            scene=scene,
+            static_size=static_size,
+            gripper_size=gripper_size,
+            renderer=renderer,
+            seed=seed,
+            button_bug=button_bug,
+        )
+        self.oracle = Tasks()
+        import pybullet as pb
+
+        # What actually renders: the EGL plugin falls back to TinyRenderer when it cannot load.
+        self.renderer = "tiny" if self.raw._renderer == pb.ER_TINY_RENDERER else "egl"
+        self.render_fingerprint = self._fingerprint()
+        self._start_info: dict[str, Any] | None = None
+        self._info: dict[str, Any] | None = None
+
+    def _fingerprint(self) -> dict[str, Any]:
+        """Hash and mean colour of a fixed reference frame (chain 0's start, 64 px), so a result shows
+        when the pixels differ from another run's (renderer, GL stack, scene textures; user_needs.md §7.2)."""
+        import hashlib
+
+        from gevrm_cli.evaluation.sequences import get_sequences
+
+        self.reset_to(get_sequences()[0][0])
+        img = self.raw.render_static(size=64)
+        return {
+            "frame": "chain 0 start, static camera, 64x64",
+            "sha256": hashlib.sha256(img.tobytes()).hexdigest()[:16],
+            "mean_rgb": [round(float(v), 3) for v in img.reshape(-1, 3).mean(axis=0)],
+        }
+
+    def reset_to(self, condition: dict[str, Any]) -> dict[str, Any]:
+        from gevrm_cli.sim.scene import state_for_initial_condition
+
+        # rng=None: CALVIN's own FNV-1 seeding of the block slots and yaws (calvin.md §2.4).
+        robot_obs, scene_obs = state_for_initial_condition(self.scene, condition, None)
+        obs = self.raw.reset(robot_obs=robot_obs, scene_obs=scene_obs)
+        self._info = None
+        return obs
+
+    def step(self, action: np.ndarray) -> dict[str, Any]:
+        obs, _, _, info = self.raw.step(action)
+        self._info = info
+        return obs
+
+    def start_subtask(self) -> None:
+        self._start_info = self.raw.get_info() if self._info is None else self._info
+
+    def solved(self, task: str) -> bool:
+        if self._start_info is None or self._info is None:
+            return False
+        return bool(self.oracle.get_task_info_for_set(self._start_info, self._info, {task}))
+
+    def describe(self) -> dict[str, Any]:
+        import importlib.metadata
+
+        import pybullet
+
+        return {
+            "env": "builtin",
+            "env_class": "gevrm_cli.sim.env.TabletopEnv",
+            "scene": self.scene,
+            "renderer": self.renderer,
+            "static_size": self.raw.static_size,
+            "gripper_size": self.raw.gripper_size,
+            "button_bug": self.raw.button_bug,
+            "render_fingerprint": self.render_fingerprint,
+            "pybullet": importlib.metadata.version("pybullet"),
+            "pybullet_api_version": getattr(pybullet, "getAPIVersion", lambda: None)(),
+        }
+
+    def close(self) -> None:
+        self.raw.close()
+
+
+@dataclass
+class ChainResult:
+    """One (arm, chain) of an evaluation: plain data, one JSONL line."""
+
+    arm: str
+    chain: int
+    tasks: list[str]
+    initial_state: dict[str, Any]
+    completed: int  # 0..5 subtasks solved in a row (CALVIN's per-chain result)
+    steps: list[int] = field(default_factory=list)  # steps used per attempted subtask
+    error: str | None = None
+    policy_seed: int = 0
+    perturb_seed: int | None = None
+    perturb_params: list[Any] = field(default_factory=list)  # drawn at the first step of each subtask
+    elapsed_s: float = 0.0
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _plain(v: Any) -> Any:
+    """JSON-safe copy of perturbation parameters (numpy scalars/arrays become Python values)."""
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return v
+
+
+def instruction_for(task: str) -> str:
+    """CALVIN's rule: element [0] of the validation annotations (calvin.md §2.6); the task name if absent."""
+    return VALIDATION_INSTRUCTIONS.get(task, task)
+
+
+def check_action(action: Any) -> np.ndarray:
+    """A fresh float64 (7,) array with the gripper binarised to ±1 (calvin.md §3.3, §3.9 in-place scaling)."""
+    a = np.array(action, dtype=np.float64).reshape(-1)
+    if a.shape != (7,):
+        raise ValueError(f"policy returned an action of shape {np.shape(action)}, expected (7,)")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"policy returned a non-finite action {a.tolist()}")
+    a[6] = 1.0 if a[6] > 0 else -1.0
+    return a
+
+
+def policy_view(obs: dict[str, Any], perturber: Any, cameras: tuple[str, ...]) -> dict[str, Any]:
+    """The observation handed to the policy: perturbed pixels, untouched (copied) state vectors.
+
+    Only ``rgb_obs[cam]`` for ``cam`` in ``cameras`` goes through the perturber; ``robot_obs`` and
+    ``scene_obs`` are copies, so neither a perturbation nor a policy can change what the oracle sees.
+    """
+    rgb = {}
+    for name, img in obs.get("rgb_obs", {}).items():
+        rgb[name] = perturber(img.copy()) if perturber is not None and name in cameras else img.copy()
+    view = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in obs.items() if k != "rgb_obs"}
+    view["rgb_obs"] = rgb
+    return view
+
+
+class _Video:
+    """Streams ``perturbed | clean`` frames of the static camera into an mp4 (written atomically)."""
+
+    def __init__(self, path: Path, fps: int = 30) -> None:
+        self.path, self.fps = path, fps
+        self.tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
+        self.writer: Any = None
+
+    def add(self, seen: np.ndarray, clean: np.ndarray, label: str) -> None:
+        import cv2
+
+        frame = np.concatenate([seen, clean], axis=1)  # (H, 2W, 3)
+        frame = np.ascontiguousarray(frame[:, :, ::-1])  # RGB -> BGR for OpenCV
+        if frame.shape[0] >= 96:
+            cv2.putText(
+                frame, label, (4, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA
+            )
+        if self.writer is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fourcc = cv2.VideoWriter_fourcc(*"mp4v")
+            self.writer = cv2.VideoWriter(str(self.tmp), fourcc, self.fps, (frame.shape[1], frame.shape[0]))
+        self.writer.write(frame)
+
+    def close(self, keep: bool = True) -> None:
+        if self.writer is None:
+            return
+        self.writer.release()
+        if keep:
+            os.replace(self.tmp, self.path)
+        elif self.tmp.exists():
+            self.tmp.unlink()
+
+
+def run_chain(
+    env: EvalEnv,
+    policy: Any,
+    chain: int,
+    condition: dict[str, Any],
+    tasks: tuple[str, ...] | list[str],
+    arm: str = "clean",
+    perturber: Any = None,
+    perturb_seed: int | None = None,
+    policy_seed: int = 0,
+    ep_len: int = EP_LEN,
+    cameras: tuple[str, ...] = ("rgb_static",),
+    video_path: Path | None = None,
+    observer: Any = None,
+) -> ChainResult:
+    """Run one chain; never raises for a policy or env failure (recorded in ``ChainResult.error``).
+
+    ``observer`` (e.g. ``viz.rollout.RolloutLogger``) sees every step: ``start_chain(chain, tasks,
+    arm=)``, ``log_step(step, seen_rgb, clean_rgb, goal_frame, action)``, ``log_subtask(task, ok)``,
+    ``end_chain()``; it never changes what the policy sees.
+    """
+    t0 = time.perf_counter()
+    res = ChainResult(
+        arm=arm,
+        chain=chain,
+        tasks=list(tasks),
+        initial_state=dict(condition),
+        completed=0,
+        policy_seed=policy_seed,
+        perturb_seed=perturb_seed,
+    )
+    video = _Video(video_path) if video_path is not None else None
+    try:
+        seed_fn = getattr(policy, "seed", None)
+        if callable(seed_fn):
+            seed_fn(policy_seed)
+        obs = env.reset_to(condition)  # once per chain: subtasks continue from the previous end state
+        if observer is not None:
+            observer.start_chain(chain, [instruction_for(t) for t in tasks], arm=arm)
+        if perturber is not None:
+            perturber.reset("episode")
+        for k, task in enumerate(tasks):
+            lang = instruction_for(task)
+            policy.reset()
+            env.start_subtask()
+            bind = getattr(policy, "bind", None)
+            if callable(bind):
+                bind(env.raw, task)
+            if perturber is not None:
+                # redraws per subtask unless resample="episode" (noise redraws every step anyway)
+                perturber.reset("subtask")
+            ok = False
+            for step in range(ep_len):
+                seen = policy_view(obs, perturber, cameras)
+                if step == 0 and perturber is not None:
+                    res.perturb_params.append(_plain(getattr(perturber, "params", None)))
+                if video is not None and "rgb_static" in obs["rgb_obs"]:
+                    video.add(
+                        seen["rgb_obs"]["rgb_static"], obs["rgb_obs"]["rgb_static"], f"{k + 1}/5 {task}"
+                    )
+                action = check_action(policy.step(seen, lang))
+                if observer is not None:
+                    observer.log_step(
+                        step, seen["rgb_obs"], obs["rgb_obs"], getattr(policy, "goal_frame", None), action
+                    )
+                obs = env.step(action)
+                if env.solved(task):
+                    ok = True
+                    res.steps.append(step + 1)
+                    break
+            if observer is not None:
+                observer.log_subtask(task, ok)
+            if not ok:
+                res.steps.append(ep_len)
+                break
+            res.completed += 1
+    except GevrmError:
+        raise  # a user-fixable setup problem (e.g. the expert on calvin_env) is one clear error, not N failures
+    except Exception as e:  # a crashing policy or env is a failed chain, not a failed evaluation
+        res.error = f"{type(e).__name__}: {e}"
+        log.warning("chain %d (%s) failed with %s\n%s", chain, arm, res.error, traceback.format_exc())
+    finally:
+        if video is not None:
+            video.close(keep=True)
+        if observer is not None:
+            observer.end_chain()
+    res.elapsed_s = round(time.perf_counter() - t0, 3)
+    return res

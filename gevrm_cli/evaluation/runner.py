@@ -1,0 +1,481 @@
+"""``run_eval``: the CALVIN long-horizon protocol over chains, arms (clean + perturbations), workers and ranks.
+
+Every (arm, chain) unit is a pure function of the config, the chain index and the seed: the initial
+state comes from CALVIN's chain list, the policy is seeded with ``seed_for(seed, chain)`` (the same for the
+clean and the perturbed arm, so they are paired), the perturber with ``seed_for(seed, chain, kind)``.
+That makes the result independent of ``--workers``, of torchrun sharding and of kill/``--resume``:
+finished units are appended to ``chains*.jsonl`` as they finish and never rerun.
+
+    cfg = EvalConfig(policy="expert", chains=10, perturb="rotation", paired=True, out=Path("runs/eval"))
+    result = run_eval(cfg)            # result.report["arms"]["rotation"]["avg_len"]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import multiprocessing as mp
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gevrm_cli.config import to_dict
+from gevrm_cli.errors import ConfigError
+from gevrm_cli.evaluation import report as rep
+from gevrm_cli.evaluation.rollout import ChainResult, run_chain
+from gevrm_cli.evaluation.sequences import EP_LEN, NUM_SEQUENCES, eval_chains, sequences_sha256
+from gevrm_cli.perturb import PERTURBATIONS as PERTURBATION_KINDS
+from gevrm_cli.progress import Progress, ensure
+from gevrm_cli.utils import atomic_path, run_metadata, write_json
+
+log = logging.getLogger(__name__)
+
+PERTURB_CHOICES = ("none", *PERTURBATION_KINDS, "all")
+# Fields that change what a chain does; a --resume must match them (chains/workers/out/video may change).
+RESULT_FIELDS = (
+    "policy", "checkpoint", "seed", "resample", "cameras", "env", "scene", "renderer", "static_size",
+    "gripper_size", "button_bug", "ep_len", "calvin_root", "device",
+)  # fmt: skip
+
+
+@dataclass
+class EvalConfig:
+    """Closed-loop evaluation on the CALVIN protocol (calvin.md §2)."""
+
+    policy: str = "expert"
+    """Policy name (expert, random, gevrm) or module:Class."""
+    checkpoint: str | None = None
+    """Checkpoint file/folder handed to the policy factory."""
+    chains: int = NUM_SEQUENCES
+    """Chains of 5 instructions: the first N of CALVIN's 1000 (the protocol uses 1000)."""
+    seed: int = 0
+    """Seeds the policy and the perturbations per chain (initial states are CALVIN's own)."""
+    workers: int = 0
+    """Worker processes (0 = run in this process). Results do not depend on it."""
+    perturb: str = "none"
+    """none, one of shift/rotation/color/occlusion/noise, a comma list, or all (= clean + each)."""
+    paired: bool = False
+    """Also run the clean arm on the same chains and seeds as every perturbed arm."""
+    resample: str = "auto"
+    """When perturbation parameters are redrawn: auto (noise per step, the rest per subtask), subtask, episode, step."""
+    cameras: tuple[str, ...] = ("rgb_static",)
+    """Observation images the perturbation applies to."""
+    env: str = "builtin"
+    """builtin (gevrm's pybullet mimic), calvin (the real calvin_env), or module:factory (factory(cfg) -> EvalEnv)."""
+    scene: str = "D"
+    """Evaluation scene (CALVIN evaluates on D)."""
+    renderer: str = "tiny"
+    """tiny (CPU TinyRenderer) or egl."""
+    static_size: int = 200
+    """Static camera image side (CALVIN: 200)."""
+    gripper_size: int = 84
+    """Gripper camera image side (CALVIN: 84); 0 renders none."""
+    button_bug: bool = False
+    """Replicate the pinned calvin_env button bug (calvin.md §3.9)."""
+    ep_len: int = EP_LEN
+    """Step budget per subtask (CALVIN: 360)."""
+    out: Path = Path("runs/eval")
+    """Output folder: chains.jsonl, results.json, results.md, eval_config.json."""
+    resume: bool = False
+    """Continue the evaluation recorded in out."""
+    overwrite: bool = False
+    """Discard what out holds and start over."""
+    video_dir: Path | None = None
+    """Write perturbed|clean mp4s of the first video_count chains of each arm here."""
+    video_count: int = 3
+    """How many chains per arm get a video when video_dir is set."""
+    calvin_root: Path | None = None
+    """--env calvin: a CALVIN dataset split folder (with .hydra/merged_config.yaml) or the calvin_env repo."""
+    calvin_python: Path | None = None
+    """--env calvin: a Python that can import calvin_env, to run it out of process."""
+    device: str = "cpu"
+    """torch device for learned policies."""
+    shard_wait_s: float = 86400.0
+    """Under torchrun, how long rank 0 waits for the other ranks' chains before giving up."""
+
+    def __post_init__(self) -> None:
+        if self.chains < 1:
+            raise ConfigError("chains", self.chains, "must be >= 1")
+        if self.workers < 0:
+            raise ConfigError("workers", self.workers, "must be >= 0")
+        if self.ep_len < 1:
+            raise ConfigError("ep_len", self.ep_len, "must be >= 1")
+        if self.env not in ("builtin", "calvin") and ":" not in self.env:
+            raise ConfigError("env", self.env, "must be builtin, calvin or module:factory")
+        if self.renderer not in ("tiny", "egl"):
+            raise ConfigError("renderer", self.renderer, "must be tiny or egl")
+        if self.resample not in ("auto", "subtask", "episode", "step"):
+            raise ConfigError("resample", self.resample, "must be auto, subtask, episode or step")
+        if self.resume and self.overwrite:
+            raise ConfigError("resume", self.resume, "--resume and --overwrite exclude each other")
+        if self.env == "calvin" and self.calvin_root is None:
+            raise ConfigError("calvin_root", None, "--env calvin needs --calvin-root PATH")
+        if self.static_size < 0 or self.gripper_size < 0:
+            raise ConfigError("static_size", self.static_size, "image sizes must be >= 0")
+        self.cameras = tuple(self.cameras)
+        self.arms()  # validates perturb
+
+    def arms(self) -> list[str]:
+        """Arms in report order: clean first when it runs, then the perturbations."""
+        p = self.perturb.strip().lower()
+        if p == "none":
+            return ["clean"]
+        if p == "all":
+            return ["clean", *PERTURBATION_KINDS]
+        kinds = [k.strip() for k in p.split(",") if k.strip()]
+        bad = [k for k in kinds if k not in PERTURBATION_KINDS]
+        if bad or not kinds:
+            raise ConfigError(
+                "perturb", self.perturb, f"expected one of {', '.join(PERTURB_CHOICES)} or a comma list"
+            )
+        kinds = [k for k in PERTURBATION_KINDS if k in kinds]
+        return (["clean"] if self.paired else []) + kinds
+
+
+@dataclass
+class EvalResult:
+    """What ``run_eval`` returns: the report (plain numbers) and where it was written."""
+
+    report: dict[str, Any]
+    out: Path
+    results_json: Path | None
+    results_md: Path | None
+    complete: bool  # False on ranks > 0, which only ran their shard
+    rank: int = 0
+    world_size: int = 1
+    ran: int = 0  # units run now (not loaded from a previous run)
+    reused: int = 0
+    errors: list[str] = field(default_factory=list)
+
+
+def seed_for(seed: int, chain: int, kind: str | None = None) -> int:
+    """A 32-bit seed for (seed, chain[, perturbation]) via numpy's SeedSequence (stable across versions)."""
+    key = (chain,) if kind is None else (chain, 1 + PERTURBATION_KINDS.index(kind))
+    return int(np.random.SeedSequence(entropy=seed, spawn_key=key).generate_state(1)[0])
+
+
+def config_key(cfg: EvalConfig) -> str:
+    d = to_dict(cfg)
+    return hashlib.sha256(json.dumps({k: d[k] for k in RESULT_FIELDS}, sort_keys=True).encode()).hexdigest()[
+        :16
+    ]
+
+
+# ----------------------------------------------------------------------------------------- one unit
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _make_env(cfg: EvalConfig) -> Any:
+    if ":" in cfg.env:  # a plug-in env: one importlib call, like --policy module:Class
+        import importlib
+
+        module_name, _, attr = cfg.env.partition(":")
+        try:
+            factory = getattr(importlib.import_module(module_name), attr)
+        except (ImportError, AttributeError) as e:
+            raise ConfigError("env", cfg.env, f"cannot load the env factory: {e}") from None
+        return factory(cfg)
+    if cfg.env == "calvin":
+        from gevrm_cli.evaluation.calvin_env_adapter import make_calvin_env
+
+        return make_calvin_env(cfg)
+    from gevrm_cli.evaluation.rollout import BuiltinEvalEnv
+
+    return BuiltinEvalEnv(
+        cfg.scene, cfg.static_size, cfg.gripper_size, cfg.renderer, cfg.seed, cfg.button_bug
+    )
+
+
+def _make_perturber(cfg: EvalConfig, kind: str, seed: int) -> Any:
+    from gevrm_cli.perturb import Perturber
+
+    # auto: the perturb module's defaults (noise redrawn every step, the geometric ones per subtask)
+    return Perturber(kind, seed=seed, resample=None if cfg.resample == "auto" else cfg.resample)
+
+
+def _state(cfg: EvalConfig) -> dict[str, Any]:
+    """This process's env and policy, built once and reused across its units."""
+    from gevrm_cli.evaluation.policies import load_policy, policy_identity
+
+    key = config_key(cfg)
+    if _WORKER.get("key") != key:
+        _close_worker()
+        policy = load_policy(cfg.policy, cfg.checkpoint, cfg.device)
+        ident = policy_identity(policy, cfg.policy, cfg.checkpoint)  # hashes the checkpoint once per process
+        _WORKER.update(key=key, env=None, policy=policy, policy_id=ident)
+    if _WORKER["env"] is None:
+        _WORKER["env"] = _make_env(cfg)
+    return _WORKER
+
+
+def _close_worker() -> None:
+    env = _WORKER.pop("env", None)
+    if env is not None:
+        env.close()
+    _WORKER.clear()
+
+
+def run_unit(cfg: EvalConfig, arm: str, chain: int, observer: Any = None) -> dict[str, Any]:
+    """Run (arm, chain) in this process and return its JSONL record."""
+    condition, tasks = eval_chains(cfg.chains)[chain]
+    st = _state(cfg)
+    policy_seed = seed_for(cfg.seed, chain)
+    if "torch" in sys.modules:  # learned policies sample with torch's global generator
+        sys.modules["torch"].manual_seed(policy_seed)
+    perturber, perturb_seed = None, None
+    if arm != "clean":
+        perturb_seed = seed_for(cfg.seed, chain, arm)
+        perturber = _make_perturber(cfg, arm, perturb_seed)
+    video = None
+    if cfg.video_dir is not None and chain < cfg.video_count:
+        video = Path(cfg.video_dir) / f"{arm}_chain{chain:04d}.mp4"
+    res: ChainResult = run_chain(
+        st["env"], st["policy"], chain, condition, tasks, arm=arm, perturber=perturber,
+        perturb_seed=perturb_seed, policy_seed=policy_seed, ep_len=cfg.ep_len, cameras=cfg.cameras,
+        video_path=video, observer=observer,
+    )  # fmt: skip
+    record = res.to_json()
+    record["policy"] = st["policy_id"]
+    try:
+        record["env_info"] = st["env"].describe()
+    except Exception as e:  # a dead env cannot describe itself; the next unit rebuilds it
+        record["env_info"] = {"error": f"{type(e).__name__}: {e}"}
+    if perturber is not None:
+        record["perturb_resample"] = perturber.resample
+    if res.error is not None:
+        _close_worker()  # the env may be in a bad state: rebuild for the next unit
+    record["config_key"] = config_key(cfg)
+    return record
+
+
+def _unit_star(args: tuple[dict[str, Any], str, int]) -> dict[str, Any]:
+    cfg_dict, arm, chain = args
+    from gevrm_cli.config import from_dict
+
+    return run_unit(from_dict(EvalConfig, cfg_dict), arm, chain)
+
+
+# ----------------------------------------------------------------------------------------- files
+
+
+def _read_jsonl(path: Path) -> tuple[list[dict[str, Any]], bool]:
+    """Records of a JSONL file and whether it ended cleanly (a kill can leave half a line)."""
+    records, clean = [], True
+    if not path.exists():
+        return records, clean
+    for line in path.read_text().splitlines():
+        if not line.strip():
+            continue
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            clean = False
+    return records, clean
+
+
+def _load_done(out: Path, key: str) -> dict[tuple[str, int], dict[str, Any]]:
+    done: dict[tuple[str, int], dict[str, Any]] = {}
+    for path in sorted(out.glob("chains*.jsonl")):
+        for r in _read_jsonl(path)[0]:
+            if r.get("config_key") == key:
+                done.setdefault((r["arm"], int(r["chain"])), r)
+    return done
+
+
+def _append(path: Path, record: dict[str, Any]) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record, separators=(",", ":")) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _prepare_out(cfg: EvalConfig, own: Path, rank: int, world: int) -> None:
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    saved = out / "eval_config.json"
+    if cfg.overwrite:
+        targets = [own] + ([saved, out / "results.json", out / "results.md"] if rank == 0 else [])
+        if world == 1:
+            targets += list(out.glob("chains*.jsonl"))
+        for p in targets:
+            if p.exists():
+                p.unlink()
+        return
+    existing = _read_jsonl(own)[0] if own.exists() else []
+    if existing and not cfg.resume:
+        raise ConfigError(
+            "--out",
+            str(out),
+            f"holds an earlier evaluation ({own.name}); pass --resume to continue it or --overwrite",
+        )
+    if cfg.resume and saved.exists():
+        old = json.loads(saved.read_text())
+        new = to_dict(cfg)
+        diff = [k for k in RESULT_FIELDS if old.get(k) != new.get(k)]
+        if diff:
+            k = diff[0]
+            raise ConfigError(
+                k, new.get(k), f"differs from the run in {out} ({old.get(k)!r}); use another --out"
+            )
+    records, clean = _read_jsonl(own)
+    if not clean:  # drop the half-written last line so appended records start on a fresh line
+        with atomic_path(own) as tmp:
+            tmp.write_text("".join(json.dumps(r, separators=(",", ":")) + "\n" for r in records))
+
+
+def _meta(cfg: EvalConfig, chains: list[int], recs: list[dict[str, Any]]) -> dict[str, Any]:
+    from gevrm_cli.evaluation.policies import checkpoint_sha256
+
+    env_infos = [r.get("env_info", {}) for r in recs]
+    infos = {json.dumps(e, sort_keys=True) for e in env_infos}
+    first = env_infos[0] if env_infos else {}
+    policy = next((r["policy"] for r in recs if r.get("policy")), None) or {
+        "name": cfg.policy,
+        "checkpoint": cfg.checkpoint,
+        "checkpoint_sha256": checkpoint_sha256(cfg.checkpoint),
+    }
+    return {
+        **run_metadata(),
+        "policy": policy,
+        "env": first,
+        "env_consistent": len(infos) <= 1,
+        "seed": cfg.seed,
+        "chains": len(chains),
+        "chain_indices": chains,
+        "sequences_sha256": sequences_sha256(eval_chains(NUM_SEQUENCES)),
+        "chain_source": "first N of CALVIN get_sequences(1000)"
+        if cfg.chains <= NUM_SEQUENCES
+        else "get_sequences(N)",
+        "ep_len": cfg.ep_len,
+        "instruction_rule": "CALVIN validation annotation [0] per task",
+        "perturbed_cameras": list(cfg.cameras),
+        "perturbations": _perturbation_ranges(),
+        "resample": cfg.resample,
+        "config": to_dict(cfg),
+    }
+
+
+def _perturbation_ranges() -> dict[str, Any]:
+    """The severity constants of gevrm_cli.perturb, so a result names exactly what was applied."""
+    try:
+        from gevrm_cli import perturb
+    except ImportError:
+        return {}
+    names = (
+        "MAX_SHIFT",
+        "MAX_ROTATION",
+        "MAX_COLOR_FACTOR",
+        "BLOCK_SIDE",
+        "REFERENCE_SIZE",
+        "DEFAULT_RESAMPLE",
+    )
+    return {n.lower(): getattr(perturb, n) for n in names if hasattr(perturb, n)}
+
+
+def _shard_env() -> tuple[int, int]:
+    try:
+        rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+    except ValueError:
+        raise ConfigError("RANK/WORLD_SIZE", os.environ.get("RANK"), "must be integers") from None
+    if world < 1 or not 0 <= rank < world:
+        raise ConfigError("RANK", rank, f"must be in [0, WORLD_SIZE={world})")
+    return rank, world
+
+
+# ----------------------------------------------------------------------------------------- driver
+
+
+def run_eval(cfg: EvalConfig, progress: Progress | None = None, observer: Any = None) -> EvalResult:
+    """Evaluate ``cfg.policy`` on ``cfg.chains`` CALVIN chains for every arm; write and return the report.
+
+    ``observer`` (a live rerun logger, see ``run_chain``) needs the chains in this process.
+    """
+    progress = ensure(progress)
+    if observer is not None and cfg.workers > 0:
+        raise ConfigError(
+            "--workers",
+            cfg.workers,
+            "a live recording (--rerun) runs chains in this process: use --workers 0",
+        )
+    rank, world = _shard_env()
+    out = Path(cfg.out)
+    own = out / ("chains.jsonl" if world == 1 else f"chains.rank{rank}.jsonl")
+    _prepare_out(cfg, own, rank, world)
+    if rank == 0:
+        write_json(out / "eval_config.json", to_dict(cfg))
+    arms = cfg.arms()
+    key = config_key(cfg)
+    all_chains = list(range(cfg.chains))
+    mine = [c for c in all_chains if c % world == rank]
+    units = [(a, c) for c in mine for a in arms]  # chain-major: a killed run leaves paired arms together
+    done = _load_done(out, key)
+    todo = [u for u in units if u not in done]
+    reused = len(units) - len(todo)
+    progress.start(len(units), f"eval {cfg.policy} ({', '.join(arms)})")
+    if reused:
+        progress.advance(reused)
+        progress.log(f"resuming: {reused} of {len(units)} chains already in {out}")
+    mine_done = {u: done[u] for u in units if u in done}
+
+    def on_result(record: dict[str, Any]) -> None:
+        _append(own, record)
+        mine_done[(record["arm"], record["chain"])] = record
+        lens = [r["completed"] for (a, _), r in mine_done.items() if a == arms[0]]
+        errs = sum(1 for r in mine_done.values() if r.get("error"))
+        progress.advance(1, avg_len=float(np.mean(lens)) if lens else 0.0, errors=errs)
+
+    if todo and cfg.workers > 0:
+        cfg_dict = to_dict(cfg)
+        ctx = mp.get_context("spawn")  # a fresh interpreter per worker: no forked pybullet or torch state
+        with ctx.Pool(processes=min(cfg.workers, len(todo))) as pool:
+            for record in pool.imap_unordered(_unit_star, [(cfg_dict, a, c) for a, c in todo], chunksize=1):
+                on_result(record)
+    elif todo:
+        try:
+            for a, c in todo:
+                on_result(run_unit(cfg, a, c, observer))
+        finally:
+            _close_worker()
+
+    errors = sorted({r["error"] for r in mine_done.values() if r.get("error")})
+    if rank != 0:
+        recs = list(mine_done.values())
+        # No run metadata here (it imports torch and rerun just for their versions): rank 0 writes it.
+        partial = rep.build_report(
+            recs, arms, {"policy": {"name": cfg.policy}, "ep_len": cfg.ep_len, "chains": len(mine)}
+        )
+        return EvalResult(partial, out, None, None, False, rank, world, len(todo), reused, errors)
+
+    expected = {(a, c) for c in all_chains for a in arms}
+    records = _load_done(out, key) if world > 1 else dict(mine_done)
+    deadline = time.monotonic() + cfg.shard_wait_s
+    while world > 1 and not expected <= set(records):
+        if time.monotonic() > deadline:
+            missing = len(expected - set(records))
+            raise ConfigError(
+                "WORLD_SIZE", world, f"rank 0 waited {cfg.shard_wait_s:.0f}s; {missing} chains missing"
+            )
+        time.sleep(0.25)
+        records = _load_done(out, key)
+    recs = [records[u] for u in sorted(expected, key=lambda u: (u[1], arms.index(u[0])))]
+    report = rep.build_report(recs, arms, _meta(cfg, all_chains, recs))
+    results_json = write_json(out / "results.json", report)
+    results_md = out / "results.md"
+    with atomic_path(results_md) as tmp:
+        tmp.write_text(rep.markdown(report))
+    errors = sorted({r["error"] for r in recs if r.get("error")})
+    return EvalResult(report, out, results_json, results_md, True, rank, world, len(todo), reused, errors)
+
+
+def replace(cfg: EvalConfig, **changes: Any) -> EvalConfig:
+    """``dataclasses.replace`` that re-validates (used by the CLI and the benchmark)."""
+    return dataclasses.replace(cfg, **changes)

@@ -1,0 +1,249 @@
+"""What the goal-guided policies share: config, state encoders f_ψ / f_ψ', state alignment, action normaliser.
+
+GEVRM paper §4.2: the current static-camera RGB image ``x`` and the goal image ``x_goal`` go through
+*separate* ResNet-34 encoders ``f_ψ`` and ``f_ψ'`` (late fusion; the bridge policy instead stacks
+obs and goal into one 6-channel input), are L2-normalised to ``z`` and ``ẑ`` (Eq. 1), aligned by
+prototype contrastive learning (Eq. 3), and decoded into an action chunk. The training objective
+is ``J = J_φ + λ J_ψ`` (Eq. 5); ``sa_lambda = 0`` is the "no SA" ablation (no prototypes built).
+
+Actions: CALVIN relative actions are used as they are (``action_norm="none"``, gripper ±1, the sign
+taken at execution); Bridge/teleop actions are normalised by the dataset statistics
+(``action_norm="normal"``), which are stored in this config and therefore travel in the checkpoint.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from gevrm_cli.models.alignment import AlignmentConfig, StateAlignment
+from gevrm_cli.models.resnet import ResNetConfig, ResNetEncoder
+
+
+@dataclass
+class ScoreNetConfig:
+    """DDPM and score network (GEVRM appendix "Goal-guided policy training hyperparameters")."""
+
+    diffusion_steps: int = 20
+    """K, the number of diffusion steps."""
+    beta_schedule: Literal["cosine", "linear"] = "cosine"
+    """Noise schedule (cosine: Nichol & Dhariwal 2021, s = 0.008)."""
+    time_dim: int = 32
+    """Learnable Fourier time features."""
+    num_blocks: int = 3
+    """MLP-ResNet blocks."""
+    hidden_dim: int = 256
+    """MLP-ResNet width (each block expands to 4x inside)."""
+    dropout: float = 0.1
+    """Dropout at the start of each block."""
+    use_layer_norm: bool = True
+    """LayerNorm inside each block."""
+    clip_sample: float = 2.0
+    """Clip the sample to ±this after every reverse step (jaxrl_m: ±2)."""
+
+    def __post_init__(self) -> None:
+        if self.diffusion_steps < 1:
+            raise ValueError(f"diffusion_steps={self.diffusion_steps}: must be >= 1")
+        if self.time_dim < 2 or self.time_dim % 2:
+            raise ValueError(f"time_dim={self.time_dim}: must be even and >= 2")
+        if self.num_blocks < 0 or self.hidden_dim < 1 or not 0.0 <= self.dropout < 1.0:
+            raise ValueError("num_blocks >= 0, hidden_dim >= 1 and 0 <= dropout < 1 required")
+
+
+@dataclass
+class PolicyModelConfig:
+    """Architecture + action handling of a goal-guided policy; saved as config.json in checkpoints."""
+
+    kind: Literal["diffusion", "mlp"] = "diffusion"
+    """diffusion (GEVRM) or mlp (the deterministic baseline of the paper's Table 7)."""
+    encoder: ResNetConfig = field(default_factory=ResNetConfig)
+    """Architecture of f_ψ and f_ψ'."""
+    shared_encoder: bool = False
+    """Use one encoder for current and goal state (the paper uses two)."""
+    alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
+    """State alignment (prototypes, Sinkhorn)."""
+    sa_lambda: float = 1.0
+    """λ in J = J_φ + λ J_ψ (Eq. 5); 0 is the "no SA" ablation."""
+    score: ScoreNetConfig = field(default_factory=ScoreNetConfig)
+    """Score network / MLP head (the MLP reuses the MLP-ResNet trunk without time or noise inputs)."""
+    action_dim: int = 7
+    """Action size (CALVIN: 6 relative EE + gripper)."""
+    horizon: int = 4
+    """Predicted action chunk length (SuSIE CALVIN act_pred_horizon 4; 1 for Bridge)."""
+    image_size: int = 200
+    """Square input resolution of the static camera (CALVIN rgb_static 200)."""
+    action_norm: Literal["none", "normal"] = "none"
+    """none: CALVIN relative actions as they are; normal: (a - mean) / std with the dataset stats."""
+    action_mean: list[float] | None = None
+    """Per-dimension action mean (from the dataset stats at ingest) for action_norm=normal."""
+    action_std: list[float] | None = None
+    """Per-dimension action std for action_norm=normal."""
+    gripper_index: int | None = 6
+    """Which action dimension is the gripper (None: no gripper)."""
+    gripper_binarize: bool = True
+    """At execution, gripper = -1 if value < 0 else +1 (CALVIN: -1 close, +1 open)."""
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1 or self.action_dim < 1 or self.image_size < 8:
+            raise ValueError(
+                f"horizon={self.horizon}, action_dim={self.action_dim}, image_size={self.image_size}"
+            )
+        if self.sa_lambda < 0:
+            raise ValueError(f"sa_lambda={self.sa_lambda}: must be >= 0")
+        # action_norm=normal with no stats yet is allowed: training fills them from the dataset.
+        if (self.action_mean is None) != (self.action_std is None):
+            raise ValueError("action_mean and action_std must be given together")
+        for name in ("action_mean", "action_std"):
+            v = getattr(self, name)
+            if v is not None and len(v) != self.action_dim:
+                raise ValueError(f"{name}={v!r}: needs {self.action_dim} values")
+        if self.action_std is not None and min(self.action_std) <= 0:
+            raise ValueError(f"action_std={self.action_std!r}: must be > 0")
+        if self.gripper_index is not None and not 0 <= self.gripper_index < self.action_dim:
+            raise ValueError(f"gripper_index={self.gripper_index}: outside 0..{self.action_dim - 1}")
+
+
+class ActionNormalizer(nn.Module):
+    """(a − mean) / std and back, with the stats as buffers (they also live in the config)."""
+
+    def __init__(self, cfg: PolicyModelConfig) -> None:
+        super().__init__()
+        self.enabled = cfg.action_norm == "normal"
+        if self.enabled and cfg.action_mean is None:
+            raise ValueError(
+                "action_norm=normal needs action_mean/action_std (training takes them from the dataset stats)"
+            )
+        mean = torch.tensor(cfg.action_mean if self.enabled else [0.0] * cfg.action_dim, dtype=torch.float32)
+        std = torch.tensor(cfg.action_std if self.enabled else [1.0] * cfg.action_dim, dtype=torch.float32)
+        self.register_buffer("mean", mean, persistent=False)
+        self.register_buffer("std", std, persistent=False)
+
+    def normalize(self, a: torch.Tensor) -> torch.Tensor:
+        return (a - self.mean) / self.std if self.enabled else a
+
+    def unnormalize(self, a: torch.Tensor) -> torch.Tensor:
+        return a * self.std + self.mean if self.enabled else a
+
+
+def preprocess_images(images: torch.Tensor, size: int) -> torch.Tensor:
+    """uint8 (B, H, W, 3) or float (B, 3, H, W) in [0, 1] → float (B, 3, size, size) in [0, 1]."""
+    if images.dtype == torch.uint8:
+        if images.ndim != 4 or images.shape[-1] != 3:
+            raise ValueError(f"expected uint8 images (B, H, W, 3), got {tuple(images.shape)}")
+        images = images.permute(0, 3, 1, 2).float() / 255.0  # (B, 3, H, W)
+    if images.shape[-2:] != (size, size):
+        images = F.interpolate(
+            images, size=(size, size), mode="bilinear", align_corners=False, antialias=True
+        )
+    return images
+
+
+class MLPResNet(nn.Module):
+    """jaxrl_m MLPResNet: Dense(hidden) → blocks [dropout, LN, Dense(4h), swish, Dense(h), +res] → swish → Dense."""
+
+    def __init__(self, in_dim: int, out_dim: int, cfg: ScoreNetConfig) -> None:
+        super().__init__()
+        h = cfg.hidden_dim
+        self.inp = nn.Linear(in_dim, h)
+        self.blocks = nn.ModuleList(
+            nn.Sequential(
+                nn.Dropout(cfg.dropout),
+                nn.LayerNorm(h) if cfg.use_layer_norm else nn.Identity(),
+                nn.Linear(h, 4 * h),
+                nn.SiLU(),
+                nn.Linear(4 * h, h),
+            )
+            for _ in range(cfg.num_blocks)
+        )
+        self.out = nn.Linear(h, out_dim)
+        nn.init.xavier_uniform_(self.inp.weight)
+        nn.init.xavier_uniform_(self.out.weight)
+        nn.init.zeros_(self.inp.bias)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.inp(x)
+        for block in self.blocks:
+            x = x + block(x)
+        return self.out(F.silu(x))
+
+
+class GoalConditionedPolicy(nn.Module):
+    """Base: encoders + state alignment + normaliser. Subclasses add the action head.
+
+    ``forward(obs, goal, actions)`` returns the training loss ``(J, info)`` so DDP's hooks run;
+    ``sample(obs, goal)`` returns un-normalised action chunks (B, horizon, action_dim).
+    Images are float (B, 3, S, S) in [0, 1] at ``config.image_size`` (see :func:`preprocess_images`).
+    """
+
+    def __init__(self, config: PolicyModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = ResNetEncoder(config.encoder)  # f_ψ, current state
+        self.goal_encoder = None if config.shared_encoder else ResNetEncoder(config.encoder)  # f_ψ'
+        d = config.encoder.out_dim
+        self.alignment = StateAlignment(d, config.alignment) if config.sa_lambda > 0 else None
+        self.normalizer = ActionNormalizer(config)
+
+    @property
+    def feature_dim(self) -> int:
+        return self.config.encoder.out_dim
+
+    def encode(self, obs: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """z = f_ψ(x)/‖f_ψ(x)‖, ẑ = f_ψ'(x_goal)/‖f_ψ'(x_goal)‖ (GEVRM paper, Eq. 1), each (B, D)."""
+        z = F.normalize(self.encoder(obs), dim=1)
+        genc = self.goal_encoder if self.goal_encoder is not None else self.encoder
+        return z, F.normalize(genc(goal), dim=1)
+
+    def encode_goal(self, goal: torch.Tensor) -> torch.Tensor:
+        genc = self.goal_encoder if self.goal_encoder is not None else self.encoder
+        return F.normalize(genc(goal), dim=1)
+
+    def alignment_loss(
+        self, z: torch.Tensor, z_hat: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        if self.alignment is None:
+            return z.new_zeros(()), {}
+        return self.alignment(z, z_hat)
+
+    def postprocess(self, actions: torch.Tensor) -> torch.Tensor:
+        """Execution-time action rule: binarise the gripper to ±1 (CALVIN; calvin_agent's sign rule)."""
+        gi = self.config.gripper_index
+        if gi is None or not self.config.gripper_binarize:
+            return actions
+        out = actions.clone()
+        out[..., gi] = torch.where(actions[..., gi] < 0, -1.0, 1.0).to(actions.dtype)
+        return out
+
+    def _check(self, obs: torch.Tensor, goal: torch.Tensor, actions: torch.Tensor | None = None) -> None:
+        s = self.config.image_size
+        for name, x in (("obs", obs), ("goal", goal)):
+            if x.ndim != 4 or tuple(x.shape[1:]) != (3, s, s):
+                raise ValueError(f"{name}: expected (B, 3, {s}, {s}), got {tuple(x.shape)}")
+        if actions is not None:
+            want = (obs.shape[0], self.config.horizon, self.config.action_dim)
+            if tuple(actions.shape) != want:
+                raise ValueError(f"actions: expected {want}, got {tuple(actions.shape)}")
+
+
+def build_policy_model(config: PolicyModelConfig) -> GoalConditionedPolicy:
+    """The model class for ``config.kind`` (plain mapping, no registry)."""
+    from gevrm_cli.models.diffusion_policy import DiffusionPolicy
+    from gevrm_cli.models.mlp_policy import MLPPolicy
+
+    return {"diffusion": DiffusionPolicy, "mlp": MLPPolicy}[config.kind](config)
+
+
+__all__ = [
+    "ActionNormalizer",
+    "GoalConditionedPolicy",
+    "MLPResNet",
+    "PolicyModelConfig",
+    "ScoreNetConfig",
+    "build_policy_model",
+    "preprocess_images",
+]

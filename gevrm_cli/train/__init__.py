@@ -1,0 +1,1 @@
+"""Training stages: one common loop (trainer.py) used by the VAE, planner and policy stages."""

@@ -1,0 +1,119 @@
+"""Endless, exactly resumable batches for the trainer (epoch order from a seeded DistributedSampler)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from typing import TYPE_CHECKING, Any
+
+import torch
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
+
+from gevrm_cli.errors import GevrmError
+from gevrm_cli.train.distributed import DistInfo
+
+if TYPE_CHECKING:
+    from gevrm_cli.train.trainer import TrainConfig
+
+
+class Batches:
+    """Endless batches over epochs; ``position`` = (epoch, batches consumed in it), for exact resume.
+
+    Each epoch's order comes from a DistributedSampler seeded by (seed, epoch), so a run resumed at
+    (epoch, k) sees exactly the batches the uninterrupted run would have seen.
+    """
+
+    def __init__(
+        self, data: Dataset | DataLoader, cfg: TrainConfig, info: DistInfo, collate_fn: Any = None
+    ) -> None:
+        self.cfg, self.info = cfg, info
+        self.loader = data if isinstance(data, DataLoader) else None
+        self.dataset = data.dataset if isinstance(data, DataLoader) else data
+        self.collate_fn = collate_fn
+        self.epoch, self.offset = 0, 0
+        n = len(self.dataset)  # type: ignore[arg-type]
+        if n == 0:
+            why = getattr(self.dataset, "selection_report", None)
+            raise GevrmError(
+                "training data has no samples"
+                + (
+                    f": {why() if callable(why) else why}"
+                    if why
+                    else " (check the data filters in the recipe)"
+                )
+            )
+        per_rank = math.ceil(n / info.world_size)
+        self.drop_last = per_rank >= cfg.batch_size
+        self.batches_per_epoch = per_rank // cfg.batch_size if self.drop_last else 1
+        if self.loader is not None:
+            self.batches_per_epoch = len(self.loader)
+
+    def _epoch_batches(self, epoch: int) -> list[list[int]]:
+        sampler = DistributedSampler(
+            self.dataset,  # type: ignore[arg-type]
+            num_replicas=self.info.world_size,
+            rank=self.info.rank,
+            shuffle=self.cfg.shuffle,
+            seed=self.cfg.seed,
+        )
+        sampler.set_epoch(epoch)
+        idx = list(sampler)
+        bs = self.cfg.batch_size
+        batches = [idx[i : i + bs] for i in range(0, len(idx), bs)]
+        if self.drop_last and batches and len(batches[-1]) < bs:
+            batches.pop()
+        return batches
+
+    def __iter__(self) -> Iterator[Any]:
+        while True:
+            if self.loader is not None:
+                it: Any = self._user_loader_epoch()
+            else:
+                batches = self._epoch_batches(self.epoch)[self.offset :]
+                gen = torch.Generator().manual_seed(self.cfg.seed * 100003 + self.epoch)
+                it = DataLoader(
+                    self.dataset,  # type: ignore[arg-type]
+                    batch_sampler=batches,  # type: ignore[arg-type]
+                    num_workers=self.cfg.num_workers,
+                    collate_fn=self.collate_fn,
+                    generator=gen,  # keeps DataLoader's seed draw off the global RNG (exact resume)
+                    pin_memory=self.info.device.type == "cuda",
+                )
+            for batch in it:
+                self.offset += 1
+                yield batch
+            self.epoch, self.offset = self.epoch + 1, 0
+
+    def _user_loader_epoch(self) -> Iterator[Any]:
+        assert self.loader is not None
+        sampler = getattr(self.loader, "sampler", None)
+        if hasattr(sampler, "set_epoch"):
+            sampler.set_epoch(self.epoch)  # type: ignore[union-attr]
+        it = iter(self.loader)
+        for _ in range(self.offset):  # a user-built loader can only be fast-forwarded by reading
+            next(it, None)
+        yield from it
+
+
+def to_device(batch: Any, device: torch.device) -> Any:
+    if isinstance(batch, torch.Tensor):
+        return batch.to(device, non_blocking=True)
+    if isinstance(batch, dict):
+        return {k: to_device(v, device) for k, v in batch.items()}
+    if isinstance(batch, list):
+        return [to_device(v, device) for v in batch]
+    if isinstance(batch, tuple):
+        return tuple(to_device(v, device) for v in batch)
+    return batch
+
+
+def batch_len(batch: Any, default: int) -> int:
+    if isinstance(batch, torch.Tensor):
+        return int(batch.shape[0])
+    if isinstance(batch, dict):
+        for v in batch.values():
+            if isinstance(v, torch.Tensor):
+                return int(v.shape[0])
+    if isinstance(batch, (list, tuple)) and batch and isinstance(batch[0], torch.Tensor):
+        return int(batch[0].shape[0])
+    return default

@@ -1,0 +1,155 @@
+"""Fixed-length video clips (+ their instruction) from a gevrm HDF5 dataset, for VAE and planner training.
+
+``VideoClips`` indexes every clip start once at construction (no frames are read), opens the HDF5
+file lazily in each DataLoader worker, and returns float videos in [-1, 1] resized the way
+Open-Sora's ``resize_crop`` transform does (cover the target size, centre crop; opensora.md §5).
+
+    clips = VideoClips("mini.h5", frames=17, size=64, source="lang")
+    item = clips[0]   # {"video": (3, 17, 64, 64) float32, "text": "open the drawer", "episode": 0, "start": 12}
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import Dataset
+
+from gevrm_cli.data.reader import GevrmFile, open_dataset
+from gevrm_cli.errors import ConfigError
+
+
+@dataclasses.dataclass
+class ClipsConfig:
+    """Which clips to cut from the dataset."""
+
+    camera: str = "rgb_static"
+    """Camera whose frames make the video."""
+    frames: int = 17
+    """Pixel frames per clip (legal VAE counts: 1 + 4k within 17-frame chunks; GEVRM: 51)."""
+    frame_interval: int = 1
+    """Take every k-th frame (GEVRM test table: 1)."""
+    stride: int = 4
+    """Rows between consecutive clip starts."""
+    size: int = 64
+    """Square output size in pixels (GEVRM: 256)."""
+    source: Literal["lang", "episodes"] = "lang"
+    """Clips inside language windows (with their instruction) or anywhere in an episode (text '')."""
+    extend_past_window: bool = True
+    """A language window shorter than a clip may continue into the rest of its episode."""
+    max_clips: int | None = None
+    """Keep at most this many clips (evenly spaced; for quick runs)."""
+
+    def __post_init__(self) -> None:
+        for name in ("frames", "frame_interval", "stride", "size"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"data.{name}", getattr(self, name), "must be >= 1")
+
+
+def resize_crop(video: torch.Tensor, size: int) -> torch.Tensor:
+    """(T, H, W, 3) uint8 → (3, T, size, size) float in [-1, 1]: cover, centre crop (Open-Sora resize_crop)."""
+    x = video.permute(0, 3, 1, 2).float()  # (T, 3, H, W)
+    h, w = x.shape[-2:]
+    s = size / min(h, w)
+    nh, nw = max(size, round(h * s)), max(size, round(w * s))
+    if (nh, nw) != (h, w):
+        x = F.interpolate(x, size=(nh, nw), mode="bilinear", align_corners=False, antialias=nh < h)
+    top, left = (nh - size) // 2, (nw - size) // 2
+    x = x[:, :, top : top + size, left : left + size]
+    return (x / 127.5 - 1.0).clamp(-1, 1).permute(1, 0, 2, 3).contiguous()  # (3, T, size, size)
+
+
+class VideoClips(Dataset):
+    """Clips of ``cfg.frames`` frames; item = dict(video, text, task, episode, start)."""
+
+    def __init__(self, path: str | Path, cfg: ClipsConfig, episodes: list[int] | None = None) -> None:
+        self.path, self.cfg = str(path), cfg
+        self._file: GevrmFile | None = None
+        self._pid = -1
+        span = (cfg.frames - 1) * cfg.frame_interval + 1  # rows covered by one clip
+        with open_dataset(path) as ds:
+            if cfg.camera not in ds.cameras:
+                raise ConfigError(
+                    "data.camera", cfg.camera, f"not in {path} (cameras: {', '.join(ds.cameras)})"
+                )
+            ep_start, ep_len = ds.episode_starts, ds.episode_lengths
+            keep_ep = set(range(len(ep_start))) if episodes is None else set(episodes)
+            starts: list[int] = []
+            eps: list[int] = []
+            texts: list[str] = []
+            tasks: list[str] = []
+            report: dict[str, int] = {"episodes": len(ep_start), "after episode filter": len(keep_ep)}
+            if cfg.source == "lang":
+                lang = ds.lang
+                report["language windows"] = len(lang)
+                n_win = 0
+                for i in range(len(lang)):
+                    e = int(lang.episode[i])
+                    if e not in keep_ep:
+                        continue
+                    n_win += 1
+                    a, b = int(lang.start[i]), int(lang.end[i])
+                    limit = int(ep_start[e] + ep_len[e]) if cfg.extend_past_window else b
+                    last = min(b - 1, limit - span)  # clip must start inside the window and fit
+                    for s in range(a, last + 1, cfg.stride):
+                        starts.append(s)
+                        eps.append(e)
+                        texts.append(lang.ann[i])
+                        tasks.append(lang.task[i])
+                report["windows in selected episodes"] = n_win
+            else:
+                for e in sorted(keep_ep):
+                    a, n = int(ep_start[e]), int(ep_len[e])
+                    for s in range(a, a + n - span + 1, cfg.stride):
+                        starts.append(s)
+                        eps.append(e)
+                        texts.append("")
+                        tasks.append("")
+            report[f"clips of {span} rows that fit"] = len(starts)
+        if cfg.max_clips is not None and len(starts) > cfg.max_clips:
+            pick = np.linspace(0, len(starts) - 1, cfg.max_clips).round().astype(int)
+            starts, eps = [starts[i] for i in pick], [eps[i] for i in pick]
+            texts, tasks = [texts[i] for i in pick], [tasks[i] for i in pick]
+        self.starts = np.asarray(starts, dtype=np.int64)
+        self.episodes = np.asarray(eps, dtype=np.int64)
+        self.texts, self.tasks = texts, tasks
+        self._report = report
+
+    def selection_report(self) -> str:
+        """How each filter narrowed the data (shown when nothing is left)."""
+        return f"{self.path}: " + ", ".join(f"{k}: {v}" for k, v in self._report.items())
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def _ds(self) -> GevrmFile:
+        if self._file is None or self._pid != os.getpid():  # one handle per worker process
+            self._file, self._pid = open_dataset(self.path), os.getpid()
+        return self._file
+
+    def read_video(self, start: int) -> np.ndarray:
+        """uint8 (T, H, W, 3) of the clip starting at row ``start``."""
+        c = self.cfg
+        stop = start + (c.frames - 1) * c.frame_interval + 1
+        return self._ds().read_frames(c.camera, start, stop, c.frame_interval)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        start = int(self.starts[i])
+        video = resize_crop(torch.from_numpy(np.ascontiguousarray(self.read_video(start))), self.cfg.size)
+        return {
+            "video": video,  # (3, T, H, W) in [-1, 1]
+            "text": self.texts[i],
+            "task": self.tasks[i],
+            "episode": int(self.episodes[i]),
+            "start": start,
+        }
+
+    def __getstate__(self) -> dict[str, Any]:  # h5py handles do not cross process boundaries
+        d = dict(self.__dict__)
+        d["_file"], d["_pid"] = None, -1
+        return d

@@ -1,0 +1,181 @@
+"""torchrun support for the common trainer: process group, per-rank device and seed, DDP/FSDP wrapping.
+
+Runs the same on one CPU process, under ``torchrun --nproc_per_node N`` on CPU (gloo) and on GPUs
+(nccl). Only rank 0 logs and writes files (DiT's ``create_logger`` convention, style.md §6.13).
+
+    info = setup_distributed("auto")
+    model = wrap_model(model, info, sharding="ddp")
+    ...
+    state = unwrap_model(model).state_dict()
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+from typing import Literal
+
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from gevrm_cli.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+Sharding = Literal["ddp", "fsdp"]
+
+
+@dataclasses.dataclass(frozen=True)
+class DistInfo:
+    """Where this process sits in the job."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    device: torch.device = dataclasses.field(default_factory=lambda: torch.device("cpu"))
+    backend: str | None = None
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+
+def resolve_device(device: str, local_rank: int = 0) -> torch.device:
+    """``auto`` → the local GPU when CUDA is available, else CPU. ``cuda`` under torchrun → ``cuda:LOCAL_RANK``."""
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError(
+                "train.device", device, "CUDA is not available on this machine (use cpu or auto)"
+            )
+        if device == "cuda":
+            device = f"cuda:{local_rank}"
+    try:
+        return torch.device(device)
+    except RuntimeError:
+        raise ConfigError("train.device", device, "not a torch device (cpu, cuda, cuda:1, auto)") from None
+
+
+def setup_distributed(device: str = "auto") -> DistInfo:
+    """Join the torchrun process group if ``WORLD_SIZE`` > 1 (gloo on CPU, nccl on CUDA)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    dev = resolve_device(device, local_rank)
+    if world <= 1:
+        return DistInfo(device=dev)
+    backend = "nccl" if dev.type == "cuda" else "gloo"
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
+    if not dist.is_initialized():
+        dist.init_process_group(backend=backend, rank=rank, world_size=world)
+    else:
+        backend = dist.get_backend()
+    return DistInfo(rank=rank, world_size=world, local_rank=local_rank, device=dev, backend=backend)
+
+
+def is_main_process() -> bool:
+    """True unless this is a torchrun worker with RANK > 0 (for CLI output: only rank 0 prints)."""
+    return int(os.environ.get("RANK", "0")) == 0
+
+
+def rank_seed(seed: int, info: DistInfo) -> int:
+    """Per-rank seed ``seed * world_size + rank`` (DiT's train.py), so ranks draw different noise."""
+    return seed * info.world_size + info.rank
+
+
+def wrap_model(model: nn.Module, info: DistInfo, sharding: Sharding = "ddp") -> nn.Module:
+    """DDP (default) or FSDP for multi-process runs; the bare module for one process."""
+    if sharding == "fsdp":
+        if info.device.type != "cuda":
+            raise ConfigError(
+                "train.sharding", "fsdp", "FSDP needs CUDA GPUs; on CPU use train.sharding=ddp (gloo DDP)"
+            )
+        from torch.distributed.fsdp import FullyShardedDataParallel, MixedPrecision, ShardingStrategy
+
+        if not dist.is_initialized():
+            # A one-GPU FSDP run still needs a process group.
+            os.environ.setdefault("MASTER_ADDR", "127.0.0.1")
+            os.environ.setdefault("MASTER_PORT", "29517")
+            dist.init_process_group("nccl", rank=0, world_size=1)
+        return FullyShardedDataParallel(
+            model,
+            device_id=info.device,
+            # ZeRO-2 as in Open-Sora v1.2 (opensora.md §7): shard gradients + optimizer state.
+            sharding_strategy=ShardingStrategy.SHARD_GRAD_OP,
+            mixed_precision=MixedPrecision(param_dtype=torch.float32),
+            use_orig_params=True,
+        )
+    if not info.distributed:
+        return model
+    if any(p.requires_grad for p in model.parameters()):
+        dev_ids = [info.device.index] if info.device.type == "cuda" else None
+        return nn.parallel.DistributedDataParallel(model, device_ids=dev_ids)
+    return model
+
+
+def is_fsdp(model: nn.Module) -> bool:
+    from torch.distributed.fsdp import FullyShardedDataParallel
+
+    return isinstance(model, FullyShardedDataParallel)
+
+
+def unwrap_model(model: nn.Module) -> nn.Module:
+    """Strip DDP (``.module``) and ``torch.compile`` (``._orig_mod``) wrappers, so state-dict keys
+    never carry their prefixes (style.md §6.6). FSDP models are returned as they are."""
+    while True:
+        if isinstance(model, nn.parallel.DistributedDataParallel):
+            model = model.module
+        elif hasattr(model, "_orig_mod") and isinstance(model._orig_mod, nn.Module):
+            model = model._orig_mod
+        else:
+            return model
+
+
+def strip_prefixes(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Remove ``module.`` / ``_orig_mod.`` key prefixes from a state dict saved by someone else."""
+    out = {}
+    for k, v in state.items():
+        changed = True
+        while changed:
+            changed = False
+            for p in ("module.", "_orig_mod.", "_fsdp_wrapped_module."):
+                if k.startswith(p):
+                    k, changed = k[len(p) :], True
+        out[k.replace("._fsdp_wrapped_module", "").replace("._orig_mod", "")] = v
+    return out
+
+
+def all_reduce_mean(value: float, info: DistInfo) -> float:
+    """Mean of a scalar over ranks (for logged losses); identity on one process."""
+    if not info.distributed:
+        return value
+    t = torch.tensor([value], dtype=torch.float64, device=info.device if info.backend == "nccl" else "cpu")
+    dist.all_reduce(t)
+    return float(t.item()) / info.world_size
+
+
+def barrier(info: DistInfo) -> None:
+    if info.distributed and dist.is_initialized():
+        dist.barrier()
+
+
+def broadcast_flag(flag: bool, info: DistInfo) -> bool:
+    """Rank 0's decision for everyone (e.g. "stop now")."""
+    if not info.distributed:
+        return flag
+    t = torch.tensor([int(flag)], device=info.device if info.backend == "nccl" else "cpu")
+    dist.broadcast(t, 0)
+    return bool(t.item())
+
+
+def cleanup_distributed() -> None:
+    if dist.is_initialized():
+        dist.destroy_process_group()

@@ -1,0 +1,148 @@
+"""`gevrm train planner`: train the behavior planner's DiT with the masked rectified-flow loss.
+
+One step (GEVRM paper §4.1; opensora.md §9): VAE-encode the clip without gradients, look the
+instruction up in a per-instruction text-feature cache (the frozen encoder runs once per distinct
+instruction), draw one training mask per clip (GEVRM ratios: quarter_head 0.75, …), and regress the
+velocity on the generated frames only. Only the STDiT3 trains; the VAE comes from `gevrm train vae`
+(``--vae``) and is frozen. Checkpoints hold the whole planner (VAE + DiT) plus its PlannerConfig, so
+``load_planner(ckpt)`` (train/generate.py) rebuilds it alone.
+
+    cfg = load_config(PlannerTrainConfig, "recipes/minicalvin/planner.yaml", data="mini.h5", vae="runs/vae")
+    result = train_planner(cfg)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from typing import Any
+
+import torch
+
+from gevrm_cli.config import from_dict, to_dict
+from gevrm_cli.data.reader import open_dataset
+from gevrm_cli.errors import ConfigError
+from gevrm_cli.models.planner import Planner, PlannerConfig, build_text_encoder
+from gevrm_cli.models.text import CachedTextEncoder, TextEmbeddingCache
+from gevrm_cli.models.vae3d import VideoVAEConfig, check_frame_count
+from gevrm_cli.progress import Progress
+from gevrm_cli.train import checkpoint as ckpt
+from gevrm_cli.train.clips import ClipsConfig, VideoClips
+from gevrm_cli.train.trainer import TrainConfig, TrainResult, train
+from gevrm_cli.train.vae import collate_clips
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class PlannerTrainConfig:
+    """`gevrm train planner` recipe."""
+
+    data: str = ""
+    """gevrm HDF5 dataset (language windows give the instructions)."""
+    vae: str | None = None
+    """VAE checkpoint from `gevrm train vae` (architecture + weights; frozen here)."""
+    init: str | None = None
+    """Start from a planner checkpoint (its architecture wins over `planner`)."""
+    planner: PlannerConfig = dataclasses.field(default_factory=PlannerConfig.tiny)
+    """Planner architecture (VAE, STDiT3, flow, masks, text encoder)."""
+    clips: ClipsConfig = dataclasses.field(default_factory=ClipsConfig)
+    """Which clips to train on (source=lang: each clip carries its instruction)."""
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+    """Optimizer, schedule, checkpoints (GEVRM: lr 1e-4, EMA 0.99, eps 1e-15, warm-up 1000, batch 6)."""
+
+    def __post_init__(self) -> None:
+        check_frame_count(self.clips.frames, "clips.frames", self.planner.vae.micro_frame_size)
+        if self.clips.frames < 2:
+            raise ConfigError("clips.frames", self.clips.frames, "the planner needs clips of >= 2 frames")
+
+
+class TrainablePlanner(Planner):
+    """The planner with ``forward`` = the training loss, so DDP's gradient hooks see a forward call.
+    Same state-dict keys as :class:`Planner`."""
+
+    def forward(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:  # type: ignore[override]
+        if "latents" in batch:  # pre-encoded by `gevrm encode`
+            x0 = batch["latents"].float()
+        else:
+            with torch.no_grad():  # (B, 3, T, H, W) in [-1, 1] -> (B, 4, T_lat, h, w), stochastic as upstream
+                x0 = self.vae.encode(batch["video"].float())
+        return self.training_loss(None, batch["text"], latents=x0, fps=float(batch["fps"]))
+
+
+def _planner_config(
+    cfg: PlannerTrainConfig, fps: float
+) -> tuple[PlannerConfig, dict[str, torch.Tensor] | None]:
+    """Architecture from init / vae checkpoints over the recipe; returns (config, init weights)."""
+    pcfg = cfg.planner
+    state = None
+    if cfg.init:
+        state, stored = ckpt.load_weights(cfg.init, ema=True)
+        if stored.get("kind") != "planner":
+            raise ConfigError("--init", cfg.init, f"is a {stored.get('kind')} checkpoint, not a planner")
+        pcfg = from_dict(PlannerConfig, stored["planner"], prefix="planner.")
+    elif cfg.vae:
+        _, stored = ckpt.load_weights(cfg.vae, ema=False)
+        if stored.get("kind") != "vae":
+            raise ConfigError("--vae", cfg.vae, f"is a {stored.get('kind')} checkpoint, not a VAE")
+        pcfg = dataclasses.replace(pcfg, vae=from_dict(VideoVAEConfig, stored["model"], prefix="vae.model."))
+    return dataclasses.replace(pcfg, fps=fps), state
+
+
+def build_planner(cfg: PlannerTrainConfig, fps: float) -> TrainablePlanner:
+    pcfg, state = _planner_config(cfg, fps)
+    text = CachedTextEncoder(
+        TextEmbeddingCache(), fallback=build_text_encoder(pcfg.text)
+    )  # per-instruction cache
+    planner = TrainablePlanner(pcfg, text_encoder=text)
+    if state is not None:
+        planner.load_state_dict(state)
+    elif cfg.vae:
+        vae_state, _ = ckpt.load_weights(cfg.vae, ema=True)
+        planner.vae.load_state_dict(vae_state)
+    else:
+        log.warning("training the planner on a randomly initialised VAE (pass --vae from `gevrm train vae`)")
+    planner.vae.requires_grad_(False).eval()
+    return planner
+
+
+def _loss(model: torch.nn.Module, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+    loss, info = model(batch)
+    return loss, {k: v for k, v in info.items() if k != "loss"}
+
+
+def train_planner(cfg: PlannerTrainConfig, progress: Progress | None = None) -> TrainResult:
+    """Train the planner DiT on ``cfg.data``; checkpoints (whole planner) under ``cfg.train.out``."""
+    from gevrm_cli.train.encode import LatentClips, collate_latents, is_latents_file
+
+    data: torch.utils.data.Dataset
+    if is_latents_file(cfg.data):
+        data = LatentClips(cfg.data)
+        fps = float(data.attrs["fps"])
+        if cfg.vae and ckpt.model_sha256(cfg.vae) != data.attrs["vae_sha256"]:
+            raise ConfigError(
+                "--vae", cfg.vae, f"differs from the VAE that encoded {cfg.data} ({data.attrs['vae']})"
+            )
+        # The clip settings (and, without --vae, the VAE) are those the latents were made with.
+        cfg = dataclasses.replace(cfg, vae=cfg.vae or data.attrs["vae"], clips=data.clips)
+        base_collate = collate_latents
+    else:
+        with open_dataset(cfg.data) as ds:
+            fps = float(ds.fps) / cfg.clips.frame_interval
+        data = VideoClips(cfg.data, cfg.clips)
+        base_collate = collate_clips
+    torch.manual_seed(cfg.train.seed)  # model init is part of the run's seed
+    planner = build_planner(cfg, fps)
+
+    def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
+        return {**base_collate(items), "fps": torch.tensor(fps)}
+
+    stage = {
+        "kind": "planner",
+        "planner": to_dict(planner.cfg),
+        "clips": to_dict(cfg.clips),
+        "data": cfg.data,
+        "vae": cfg.vae,
+        "init": cfg.init,
+    }
+    return train(planner, _loss, data, cfg.train, config=stage, collate_fn=collate, progress=progress)

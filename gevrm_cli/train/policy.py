@@ -1,0 +1,382 @@
+"""`gevrm train policy`: train the goal-guided policy (state alignment + diffusion or MLP head).
+
+Each sample is (current static frame x_t, goal frame x_goal, action chunk a_{t:t+H}) with the goal
+relabelled from the same episode (bridge_policy.md A.4: a future frame uniformly in
+[min_offset, max_offset] rows ahead, or a fixed offset; clipped to the episode end). Training applies
+the bridge augmentations (random resized crop, brightness, contrast, saturation, hue) with the
+*same* parameters on x_t and x_goal. Objective J = J_φ + λ J_ψ (GEVRM paper, Eq. 5); Adam lr 3e-4,
+2000 warm-up steps, cosine decay, EMA 0.998 for sampling (jaxrl_m gc_ddpm_bc), all through the
+common trainer (checkpoints, resume, torchrun DDP).
+
+    cfg = load_config(PolicyTrainConfig, "recipes/minicalvin/policy.yaml", data="mini.h5")
+    result = train_policy(cfg)
+    model = load_policy_model(result.checkpoint)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from gevrm_cli.config import from_dict, load_config, to_dict
+from gevrm_cli.data.loader import GoalSpec, WindowDataset
+from gevrm_cli.data.reader import GevrmFile
+from gevrm_cli.errors import ConfigError, DatasetFormatError
+from gevrm_cli.models.gevrm_policy import GevrmPolicy, GevrmPolicyConfig
+from gevrm_cli.models.policy_base import GoalConditionedPolicy, PolicyModelConfig, build_policy_model
+from gevrm_cli.models.resnet import load_torchvision_file
+from gevrm_cli.progress import Progress
+from gevrm_cli.train import checkpoint as ckpt
+from gevrm_cli.train.distributed import resolve_device
+from gevrm_cli.train.trainer import TrainConfig, TrainResult, train
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class GoalRelabelConfig:
+    """Which future frame of the same episode is the goal (offsets counted from the current frame)."""
+
+    mode: Literal["uniform", "fixed"] = "uniform"
+    """uniform: offset ~ U{min_offset..max_offset} (bridge/SuSIE); fixed: always `offset`."""
+    min_offset: int = 1
+    """Smallest goal offset (SuSIE CALVIN delta_goals [0, 24): 0)."""
+    max_offset: int = 24
+    """Largest goal offset."""
+    offset: int = 20
+    """Offset for mode=fixed."""
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.min_offset <= self.max_offset or self.offset < 0:
+            raise ValueError(
+                f"min_offset={self.min_offset}, max_offset={self.max_offset}, offset={self.offset}"
+            )
+
+
+@dataclasses.dataclass
+class AugmentConfig:
+    """Bridge training augmentations, identical for obs and goal (bridge_policy.md B.1)."""
+
+    enabled: bool = True
+    """Apply augmentations during training."""
+    crop_scale: tuple[float, float] = (0.8, 1.0)
+    """Area fraction of the random resized crop."""
+    crop_ratio: tuple[float, float] = (0.9, 1.1)
+    """Aspect ratio range of the crop (log-uniform)."""
+    brightness: float = 0.2
+    """Additive brightness delta in [-b, b]."""
+    contrast: tuple[float, float] = (0.8, 1.2)
+    """Contrast factor range."""
+    saturation: tuple[float, float] = (0.8, 1.2)
+    """Saturation factor range."""
+    hue: float = 0.1
+    """Hue shift in [-h, h] (fraction of a full turn)."""
+
+
+@dataclasses.dataclass
+class PolicyDataConfig:
+    """Which samples to train on."""
+
+    camera: str = "rgb_static"
+    """Camera the policy sees (GEVRM: the static camera only)."""
+    action_key: str = "rel_actions"
+    """Per-frame action array (CALVIN: rel_actions; Bridge/teleop: actions)."""
+    goal: GoalRelabelConfig = dataclasses.field(default_factory=GoalRelabelConfig)
+    """Goal relabelling."""
+    lang_only: bool = False
+    """Only frames inside language windows (goals then stay inside the window)."""
+    scenes: list[str] | None = None
+    """Keep only these scenes (CALVIN ABC→D: [A, B, C])."""
+    augment: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
+    """Training augmentations."""
+
+
+@dataclasses.dataclass
+class PolicyTrainConfig:
+    """`gevrm train policy` recipe."""
+
+    data: str = ""
+    """gevrm HDF5 dataset."""
+    init: str | None = None
+    """Start from this policy checkpoint (its architecture wins over `model`)."""
+    encoder_weights: str | None = None
+    """Optional local torchvision resnet34 ImageNet weights for both encoders (resnet34-b627a593.pth)."""
+    model: PolicyModelConfig = dataclasses.field(default_factory=PolicyModelConfig)
+    """Policy architecture and action handling."""
+    dataset: PolicyDataConfig = dataclasses.field(default_factory=PolicyDataConfig)
+    """Samples, goal relabelling, augmentation."""
+    train: TrainConfig = dataclasses.field(
+        default_factory=lambda: TrainConfig(
+            lr=3e-4, warmup_steps=2000, schedule="cosine", grad_clip=None, ema_decay=0.998, batch_size=256
+        )
+    )
+    """Optimizer and schedule (jaxrl_m gc_ddpm_bc: Adam 3e-4, warm-up 2000, cosine, no clipping, EMA 0.998)."""
+
+
+# --------------------------------------------------------------------------------------------------
+# Data
+
+
+class PolicyDataset(torch.utils.data.Dataset):
+    """(obs, goal, action chunk) samples; chunks past the episode end repeat the last action (jaxrl_m)."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        cfg: PolicyDataConfig,
+        horizon: int,
+        image_size: int,
+        seed: int = 0,
+        resample_goals: bool = True,
+    ) -> None:
+        g = cfg.goal
+        spec = GoalSpec(mode=g.mode, min_offset=g.min_offset, max_offset=g.max_offset, offset=g.offset)
+        self.windows = WindowDataset(
+            path,
+            window=1,
+            cameras=(cfg.camera,),
+            keys=(),
+            goal=spec,
+            resize=(image_size, image_size),
+            lang_only=cfg.lang_only,
+            scenes=tuple(cfg.scenes) if cfg.scenes else None,
+            seed=seed,
+        )
+        with GevrmFile(path) as f:
+            if cfg.action_key not in f.keys:
+                raise DatasetFormatError(path, f"no action key {cfg.action_key!r} (has: {', '.join(f.keys)})")
+            self.stats = f.stats.get(cfg.action_key, {})
+        self.path, self.cfg, self.horizon, self.resample_goals = Path(path), cfg, horizon, resample_goals
+        self._actions: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def __getstate__(self) -> dict[str, Any]:
+        d = self.__dict__.copy()
+        d["_actions"] = None  # re-read per worker
+        return d
+
+    def _all_actions(self) -> np.ndarray:
+        if self._actions is None:
+            with GevrmFile(self.path) as f:
+                self._actions = np.asarray(f.read(self.cfg.action_key), dtype=np.float32)
+        return self._actions
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        if self.resample_goals:
+            # A fresh goal offset on every visit (jaxrl_m relabels each time a trajectory is read). The
+            # draw comes from torch's generator, which the trainer seeds and restores, so resume is exact.
+            self.windows.set_epoch(int(torch.randint(0, 2**31 - 1, (1,))))
+        w = self.windows[i]
+        row, ep = int(w["row"]), int(w["episode"])
+        end = int(self.windows.ep_start[ep] + self.windows.ep_len[ep])  # exclusive
+        idx = np.minimum(np.arange(row, row + self.horizon), end - 1)
+        cam = self.cfg.camera
+        return {
+            "obs": w[cam][0],  # uint8 (3, S, S)
+            "goal": w[f"goal.{cam}"],  # uint8 (3, S, S)
+            "actions": torch.from_numpy(self._all_actions()[idx]),  # (H, A)
+            "episode": ep,
+            "row": row,
+            "goal_offset": int(w["goal_offset"]),
+        }
+
+
+# --------------------------------------------------------------------------------------------------
+# Augmentation (torch, batched; one parameter draw per sample shared by its obs and goal)
+
+
+def _gray(x: torch.Tensor) -> torch.Tensor:
+    return (0.299 * x[:, 0:1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:3]).expand_as(x)
+
+
+def _rotate_hue(x: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """Rotate chroma in YIQ space by 2π·delta (a cheap hue shift; TF's random_hue goes through HSV)."""
+    m = x.new_tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]])
+    yiq = torch.einsum("ij,bjhw->bihw", m, x)
+    a = 2 * math.pi * delta.view(-1, 1, 1)
+    cos, sin = torch.cos(a), torch.sin(a)
+    i, q = yiq[:, 1], yiq[:, 2]
+    yiq = torch.stack([yiq[:, 0], cos * i - sin * q, sin * i + cos * q], dim=1)
+    return torch.einsum("ij,bjhw->bihw", torch.linalg.inv(m), yiq)
+
+
+def augment_pair(
+    obs: torch.Tensor, goal: torch.Tensor, cfg: AugmentConfig, generator: torch.Generator | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bridge augmentations on float (B, 3, H, W) in [0, 1]; obs[b] and goal[b] get the same parameters.
+
+    Order as bridge's augment_order: crop → brightness → contrast → saturation → hue, each followed by
+    a clip to [0, 1]. Draws come from ``generator`` (default: torch's global generator, which the
+    trainer seeds per rank and restores on resume).
+    """
+    b = obs.shape[0]
+    dev = obs.device
+
+    def u(lo: float, hi: float) -> torch.Tensor:
+        gdev = generator.device if generator is not None else dev
+        return (torch.rand(b, generator=generator, device=gdev) * (hi - lo) + lo).to(dev)
+
+    x = torch.cat([obs, goal], dim=0)  # (2B, 3, H, W): row b and B + b share parameters
+    s = u(*cfg.crop_scale)
+    r = torch.exp(u(math.log(cfg.crop_ratio[0]), math.log(cfg.crop_ratio[1])))
+    h, w = torch.sqrt(s / r).clamp(max=1.0), torch.sqrt(s * r).clamp(max=1.0)
+    y0, x0 = u(0, 1) * (1 - h), u(0, 1) * (1 - w)
+    theta = torch.zeros(b, 2, 3, device=dev, dtype=x.dtype)
+    theta[:, 0, 0], theta[:, 0, 2] = w, 2 * x0 + w - 1
+    theta[:, 1, 1], theta[:, 1, 2] = h, 2 * y0 + h - 1
+    theta = theta.repeat(2, 1, 1)
+    grid = F.affine_grid(theta, list(x.shape), align_corners=False)
+    x = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False).clamp(0, 1)
+
+    def rep(v: torch.Tensor) -> torch.Tensor:
+        return v.repeat(2).view(-1, 1, 1, 1)
+
+    x = (x + rep(u(-cfg.brightness, cfg.brightness))).clamp(0, 1)
+    mean = x.mean(dim=(2, 3), keepdim=True)
+    x = ((x - mean) * rep(u(*cfg.contrast)) + mean).clamp(0, 1)
+    gray = _gray(x)
+    x = (gray + (x - gray) * rep(u(*cfg.saturation))).clamp(0, 1)
+    x = _rotate_hue(x, u(-cfg.hue, cfg.hue).repeat(2)).clamp(0, 1)
+    return x[:b], x[b:]
+
+
+def make_loss(aug: AugmentConfig):
+    def loss_fn(model: torch.nn.Module, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        obs = batch["obs"].float() / 255.0  # (B, 3, S, S)
+        goal = batch["goal"].float() / 255.0
+        if aug.enabled:
+            obs, goal = augment_pair(obs, goal, aug)
+        loss, info = model(obs, goal, batch["actions"].float())  # forward = J (DDP hooks run)
+        return loss, {k: float(v) for k, v in info.items()}
+
+    return loss_fn
+
+
+# --------------------------------------------------------------------------------------------------
+# Build, train, load
+
+
+def _with_action_stats(model: PolicyModelConfig, stats: dict[str, Any], key: str) -> PolicyModelConfig:
+    """action_norm=normal without explicit stats: take mean/std from the dataset (stored at ingest)."""
+    if model.action_norm != "normal" or model.action_mean is not None:
+        return model
+    if "mean" not in stats or "std" not in stats:
+        raise ConfigError(
+            "model.action_norm", "normal", f"the dataset has no stats for {key!r}; set model.action_mean/std"
+        )
+    std = [s if s > 1e-6 else 1.0 for s in stats["std"]]  # constant dimensions stay unscaled
+    return dataclasses.replace(model, action_mean=list(stats["mean"]), action_std=std)
+
+
+def build_policy(cfg: PolicyTrainConfig, stats: dict[str, Any]) -> GoalConditionedPolicy:
+    """Fresh (or `init`) model; ImageNet encoder weights when `encoder_weights` is set."""
+    model_cfg = _with_action_stats(cfg.model, stats, cfg.dataset.action_key)
+    state = None
+    if cfg.init:
+        state, stored = ckpt.load_weights(cfg.init, ema=True)
+        if "model" in stored:
+            model_cfg = from_dict(PolicyModelConfig, stored["model"], prefix="model.")
+    model = build_policy_model(model_cfg)
+    if state is not None:
+        missing, unexpected = model.load_state_dict(state, strict=False)
+        if missing or unexpected:
+            raise ConfigError(
+                "--init", cfg.init, f"weights do not fit: missing {missing[:3]}, unexpected {unexpected[:3]}"
+            )
+    elif cfg.encoder_weights:
+        for enc in (model.encoder, model.goal_encoder):
+            if enc is not None:
+                report = load_torchvision_file(enc, cfg.encoder_weights)
+        log.info(
+            "ImageNet weights: %d loaded, %d adapted, %d BatchNorm statistics dropped (GroupNorm), %d unused",
+            len(report.loaded),
+            len(report.adapted),
+            len(report.skipped_groupnorm),
+            len(report.skipped_other),
+        )
+    return model
+
+
+def train_policy(cfg: PolicyTrainConfig, progress: Progress | None = None) -> TrainResult:
+    """Train the goal-guided policy on ``cfg.data``; checkpoints under ``cfg.train.out``."""
+    if not cfg.data:
+        raise ConfigError("--data", cfg.data, "a gevrm HDF5 dataset is required")
+    torch.manual_seed(cfg.train.seed)  # model init is part of the run's seed
+    data = PolicyDataset(cfg.data, cfg.dataset, cfg.model.horizon, cfg.model.image_size, seed=cfg.train.seed)
+    model = build_policy(cfg, data.stats)
+    stage = {**to_dict(dataclasses.replace(cfg, model=model.config)), "kind": "policy"}
+    return train(model, make_loss(cfg.dataset.augment), data, cfg.train, config=stage, progress=progress)
+
+
+def load_policy_model(
+    path: str | Path, device: str | torch.device = "cpu", ema: bool = True
+) -> GoalConditionedPolicy:
+    """A trained policy (eval mode; EMA weights when present) from a checkpoint or run folder."""
+    device = resolve_device(device) if isinstance(device, str) else device
+    state, stored = ckpt.load_weights(path, ema=ema)
+    if stored.get("kind") not in (None, "policy") or "model" not in stored:
+        raise ConfigError("--checkpoint", str(path), f"is a {stored.get('kind')} checkpoint, not a policy")
+    model = build_policy_model(from_dict(PolicyModelConfig, stored["model"], prefix="model."))
+    model.load_state_dict(state)
+    return model.to(device).eval()
+
+
+def load_gevrm_policy(checkpoint: str | None, device: str = "cpu") -> GevrmPolicy:
+    """The closed-loop GEVRM policy for `gevrm eval --policy gevrm --checkpoint X`.
+
+    ``X`` is a YAML file of :class:`GevrmPolicyConfig` fields (``checkpoint:``, ``planner:``,
+    ``goals:``, ``replan_every:``, ``action_chunk:``…), or a policy checkpoint folder, which then
+    runs with oracle goals unless the YAML names a planner.
+    """
+    if not checkpoint:
+        raise ConfigError(
+            "--checkpoint", checkpoint, "the gevrm policy needs a policy checkpoint or a gevrm YAML"
+        )
+    path = Path(checkpoint)
+    device = str(resolve_device(device))
+    if path.suffix in (".yaml", ".yml"):
+        cfg = load_config(GevrmPolicyConfig, path, device=device)
+
+        def near_yaml(p: str | None) -> str | None:  # relative paths may be relative to the YAML file
+            return str(path.parent / p) if p and not Path(p).is_absolute() and not Path(p).exists() else p
+
+        cfg = dataclasses.replace(
+            cfg, checkpoint=near_yaml(cfg.checkpoint) or "", planner=near_yaml(cfg.planner)
+        )
+    else:
+        cfg = GevrmPolicyConfig(checkpoint=str(path), goals="oracle", device=device)
+    model = load_policy_model(cfg.checkpoint, device=device)
+    planner = None
+    if cfg.goals == "planner":
+        if not cfg.planner:
+            raise ConfigError(
+                "planner", None, f"{checkpoint}: goals=planner needs `planner:` (a planner checkpoint)"
+            )
+        from gevrm_cli.train.generate import load_planner
+
+        planner = load_planner(cfg.planner, device=device)
+    return GevrmPolicy(model, cfg, planner=planner)
+
+
+__all__ = [
+    "AugmentConfig",
+    "GoalRelabelConfig",
+    "PolicyDataConfig",
+    "PolicyDataset",
+    "PolicyTrainConfig",
+    "augment_pair",
+    "build_policy",
+    "load_gevrm_policy",
+    "load_policy_model",
+    "make_loss",
+    "train_policy",
+]

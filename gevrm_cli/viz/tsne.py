@@ -1,0 +1,194 @@
+"""Exact t-SNE in numpy (van der Maaten & Hinton 2008), for up to a few thousand points.
+
+    xy = tsne(x, TSNEConfig(perplexity=30, seed=0))   # (N, D) → (N, 2)
+
+Used for the GEVRM paper's Fig. "Comparison of state representations" (t-SNE of z and ẑ with and
+without state alignment). Exact O(N²) gradients, no Barnes-Hut: memory is a few N×N float64
+matrices (3000 points ≈ 0.3 GB). Follows the reference implementation: per-point precision by binary
+search on the perplexity, symmetrised P, PCA initialisation scaled to std 1e-4 (as scikit-learn),
+early exaggeration, momentum 0.5 → 0.8 and delta-bar-delta gains.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from gevrm_cli.errors import ConfigError
+from gevrm_cli.progress import Progress, ensure
+
+log = logging.getLogger(__name__)
+
+MAX_POINTS = 6000
+
+
+@dataclass
+class TSNEConfig:
+    """t-SNE settings (defaults as in van der Maaten's reference code and scikit-learn)."""
+
+    perplexity: float = 30.0
+    """Effective number of neighbours; clamped to (N - 1) / 3 for small N."""
+    n_iter: int = 1000
+    """Gradient steps in total."""
+    early_exaggeration: float = 12.0
+    """P is multiplied by this for the first ``exaggeration_iters`` steps."""
+    exaggeration_iters: int = 250
+    """Length of the early-exaggeration phase."""
+    learning_rate: float = 0.0
+    """Step size; 0 means scikit-learn's 'auto': max(N / early_exaggeration / 4, 50)."""
+    seed: int = 0
+    """Seed of the tiny jitter added to the PCA initialisation."""
+
+    def __post_init__(self) -> None:
+        if self.perplexity <= 0:
+            raise ConfigError("tsne.perplexity", self.perplexity, "must be > 0")
+        if self.n_iter < 1:
+            raise ConfigError("tsne.n_iter", self.n_iter, "must be >= 1")
+        if self.early_exaggeration < 1:
+            raise ConfigError("tsne.early_exaggeration", self.early_exaggeration, "must be >= 1")
+        if self.learning_rate < 0:
+            raise ConfigError("tsne.learning_rate", self.learning_rate, "must be >= 0 (0 = auto)")
+
+
+def _sq_dists(x: np.ndarray) -> np.ndarray:
+    s = (x * x).sum(1)
+    d = s[:, None] + s[None, :] - 2.0 * (x @ x.T)
+    np.maximum(d, 0.0, out=d)
+    np.fill_diagonal(d, 0.0)
+    return d
+
+
+def _row_search(d: np.ndarray, perplexity: float, tol: float, max_steps: int) -> np.ndarray:
+    """Binary search of each row's precision β_i so that the row's entropy is log(perplexity)."""
+    n = d.shape[0]
+    target = np.log(perplexity)
+    d = d - d.min(1, keepdims=True)  # shift per row for numerical stability (cancels on normalising)
+    beta = np.ones(n)
+    lo = np.full(n, -np.inf)
+    hi = np.full(n, np.inf)
+    p = np.exp(-d)
+    for _ in range(max_steps):  # vectorised over rows: each step halves every row's bracket
+        p = np.exp(-d * beta[:, None])
+        sp = np.maximum(p.sum(1), 1e-300)
+        h = np.log(sp) + beta * (d * p).sum(1) / sp  # Shannon entropy (nats) of row i
+        diff = h - target
+        if np.all(np.abs(diff) < tol):
+            break
+        up = diff > 0  # entropy too high → sharpen (larger β)
+        lo = np.where(up, beta, lo)
+        hi = np.where(up, hi, beta)
+        beta = np.where(
+            up,
+            np.where(np.isinf(hi), beta * 2.0, (beta + hi) / 2.0),
+            np.where(np.isinf(lo), beta / 2.0, (beta + lo) / 2.0),
+        )
+    return p / np.maximum(p.sum(1, keepdims=True), 1e-300)
+
+
+def conditional_probabilities(
+    d2: np.ndarray, perplexity: float, tol: float = 1e-5, max_steps: int = 100
+) -> np.ndarray:
+    """Dense (N, N) rows p_{j|i} with entropy log(perplexity) (zero diagonal).
+
+    Only the k = 3·perplexity nearest neighbours of each point get mass, as in scikit-learn's and
+    openTSNE's affinities: beyond them exp(-β d²) is negligible, and the search costs O(N·k).
+    """
+    n = d2.shape[0]
+    k = min(n - 1, int(3 * perplexity) + 1)
+    d = d2.astype(np.float64, copy=True)
+    np.fill_diagonal(d, np.inf)
+    nbr = np.argpartition(d, k - 1, axis=1)[:, :k] if k < n - 1 else np.argsort(d, axis=1)[:, :k]
+    rows = np.arange(n)[:, None]
+    pk = _row_search(d[rows, nbr], perplexity, tol, max_steps)
+    p = np.zeros((n, n))
+    p[rows, nbr] = pk
+    return p
+
+
+def pca_init(x: np.ndarray, dims: int = 2) -> np.ndarray:
+    """First ``dims`` principal components, scaled so component 0 has std 1e-4 (scikit-learn's init)."""
+    xc = x - x.mean(0)
+    _, _, vt = np.linalg.svd(xc, full_matrices=False)
+    y = xc @ vt[:dims].T
+    if y.shape[1] < dims:
+        y = np.concatenate([y, np.zeros((len(y), dims - y.shape[1]))], axis=1)
+    std = y[:, 0].std()
+    return y / std * 1e-4 if std > 0 else y
+
+
+def tsne(x: np.ndarray, cfg: TSNEConfig | None = None, progress: Progress | None = None) -> np.ndarray:
+    """Embed (N, D) points into (N, 2) float32 with exact t-SNE."""
+    cfg = cfg or TSNEConfig()
+    x = np.asarray(x, np.float64)
+    if x.ndim != 2:
+        raise ValueError(f"t-SNE expects (N, D) points, got shape {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError("t-SNE input contains NaN or inf")
+    n = len(x)
+    if n > MAX_POINTS:
+        raise ConfigError(
+            "t-SNE points", n, f"exact t-SNE is limited to {MAX_POINTS}; subsample (e.g. --max-points)"
+        )
+    if n < 4:  # nothing to optimise: the PCA layout is as good as any
+        return pca_init(x).astype(np.float32) * 1e4 if n > 1 else np.zeros((n, 2), np.float32)
+    perplexity = min(cfg.perplexity, (n - 1) / 3.0)
+    if perplexity < cfg.perplexity:
+        log.info("t-SNE: perplexity %.1f lowered to %.1f for %d points", cfg.perplexity, perplexity, n)
+    p = conditional_probabilities(_sq_dists(x), perplexity)
+    p = (p + p.T) / (2.0 * n)  # symmetric joint P (t-SNE paper, §3)
+    np.maximum(p, 1e-12, out=p)
+
+    p32 = p.astype(np.float32)
+    rng = np.random.default_rng(cfg.seed)
+    y = (pca_init(x) + rng.normal(scale=1e-6, size=(n, 2))).astype(np.float32)
+    lr = cfg.learning_rate or max(n / cfg.early_exaggeration / 4.0, 50.0)
+    update = np.zeros_like(y)
+    gains = np.ones_like(y)
+    num = np.empty((n, n), np.float32)
+    w = np.empty((n, n), np.float32)
+    bar = ensure(progress)
+    bar.start(cfg.n_iter, f"t-SNE of {n} points")
+    for it in range(cfg.n_iter):
+        exag = cfg.early_exaggeration if it < cfg.exaggeration_iters else 1.0
+        momentum = 0.5 if it < cfg.exaggeration_iters else 0.8
+        # Student-t kernel num_ij = (1 + |y_i − y_j|²)⁻¹, in place to keep to two N×N buffers.
+        sq = (y * y).sum(1)
+        np.matmul(y, y.T, out=num)
+        num *= -2.0
+        num += sq[:, None]
+        num += sq[None, :]
+        np.maximum(num, 0.0, out=num)
+        num += 1.0
+        np.reciprocal(num, out=num)
+        np.fill_diagonal(num, 0.0)
+        # w = (exag·p − q) ⊙ num with q = num / Σ num
+        np.multiply(num, -1.0 / num.sum(), out=w)
+        w += p32 if exag == 1.0 else exag * p32
+        w *= num
+        grad = 4.0 * (w.sum(1)[:, None] * y - w @ y)  # dC/dy_i = 4 Σ_j (p_ij − q_ij) num_ij (y_i − y_j)
+        same = np.sign(grad) == np.sign(update)
+        gains = np.where(same, gains * 0.8, gains + 0.2).astype(np.float32)
+        np.maximum(gains, 0.01, out=gains)
+        update = (momentum * update - lr * gains * grad).astype(np.float32)
+        y = y + update
+        y -= y.mean(0)
+        if (it + 1) % 50 == 0 or it + 1 == cfg.n_iter:
+            bar.advance(50 if (it + 1) % 50 == 0 else (it + 1) % 50)
+    return y.astype(np.float32)
+
+
+def kl_divergence(x: np.ndarray, y: np.ndarray, perplexity: float = 30.0) -> float:
+    """KL(P‖Q) of a layout ``y`` for points ``x`` (lower is a more faithful embedding)."""
+    n = len(x)
+    p = conditional_probabilities(_sq_dists(np.asarray(x, np.float64)), min(perplexity, (n - 1) / 3.0))
+    p = np.maximum((p + p.T) / (2.0 * n), 1e-12)
+    num = 1.0 / (1.0 + _sq_dists(np.asarray(y, np.float64)))
+    np.fill_diagonal(num, 0.0)
+    q = np.maximum(num / num.sum(), 1e-12)
+    off = ~np.eye(n, dtype=bool)
+    return float((p[off] * np.log(p[off] / q[off])).sum())
+
+
+__all__ = ["MAX_POINTS", "TSNEConfig", "conditional_probabilities", "kl_divergence", "pca_init", "tsne"]

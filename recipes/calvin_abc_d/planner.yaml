@@ -1,0 +1,51 @@
+# The paper's behavior-planner recipe (GEVRM appendix, "Behavior planner training" table; Open-Sora v1.2
+# stage-3 settings, opensora.md §7): STDiT3-XL/2 on OpenSoraVAE_V1_2 latents, frozen T5-XXL text,
+# 51 frames at 256x256, bf16, AdamW lr 1e-4 eps 1e-15, warm-up 1000, grad clip 1.0, EMA 0.99, batch 6.
+#   torchrun --nproc_per_node 8 -m gevrm_cli train planner --recipe recipes/calvin_abc_d/planner.yaml \
+#       --data calvin_abc.h5 --vae runs/calvin/vae --set planner.text.t5_path=/weights/t5-v1_1-xxl \
+#       --set train.sharding=fsdp --out runs/calvin/planner
+# (the paper trains the real-robot DiT for 12,000 iterations; set train.steps for your budget)
+planner:
+  vae:  # replaced by the --vae checkpoint's architecture
+    temporal: {causal_norm: false}
+  stdit: {hidden_size: 1152, depth: 28, num_heads: 16, patch_size: [1, 2, 2], qk_norm: true, freeze_y_embedder: true}
+  text:
+    kind: t5
+    t5_path: null  # a local DeepFloyd/t5-v1_1-xxl folder (required)
+  flow: {sample_method: logit-normal, use_timestep_transform: true, num_sampling_steps: 50, cfg_scale: 7.0}
+  masks:  # GEVRM appendix "Random Mask settings"
+    random: 0.025
+    intepolate: 0.025
+    quarter_random: 0.025
+    quarter_head: 0.75
+    quarter_tail: 0.025
+    quarter_head_tail: 0.05
+    image_random: 0.0
+    image_head: 0.025
+    image_tail: 0.025
+    image_head_tail: 0.05
+  fps: 30.0
+clips:
+  camera: rgb_static
+  frames: 51
+  frame_interval: 1
+  size: 256
+  source: lang
+  stride: 4
+train:
+  steps: 12000
+  batch_size: 6
+  lr: 1.0e-4
+  eps: 1.0e-15
+  weight_decay: 0.0
+  warmup_steps: 1000
+  schedule: constant
+  grad_clip: 1.0
+  ema_decay: 0.99
+  precision: bf16
+  num_workers: 8
+  log_every: 10
+  ckpt_every: 200
+  keep_last: 3
+  seed: 42
+  device: auto

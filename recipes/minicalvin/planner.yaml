@@ -1,0 +1,36 @@
+# Tiny CPU recipe: a small STDiT3 planner that visibly learns the embedded mini-CALVIN clips in minutes.
+# Encode the clips once (about 5x faster steps on CPU), then train on the latents:
+#   gevrm encode --vae runs/mini/vae --data mini.h5 --out runs/mini/latents.h5 \
+#       --set clips.frames=17 --set clips.size=64 --set clips.stride=2
+#   gevrm train planner --recipe recipes/minicalvin/planner.yaml --data runs/mini/latents.h5 --out runs/mini/planner
+# or straight from frames: --data mini.h5 --vae runs/mini/vae
+# With --vae the VAE architecture and weights come from that checkpoint (the `vae:` block below is
+# used only without it). Sections not listed take the full-size defaults, so keep them complete.
+planner:
+  vae:
+    spatial: {block_out_channels: [8, 8, 16, 16], layers_per_block: 1, norm_num_groups: 4, micro_batch_size: null}
+    temporal: {filters: 8, num_res_blocks: 1, num_groups: 4}
+    shift: [0.0, 0.0, 0.0, 0.0]
+    scale: [1.0, 1.0, 1.0, 1.0]
+  stdit: {hidden_size: 64, depth: 2, num_heads: 4, caption_channels: 32, model_max_length: 16, freeze_y_embedder: false}
+  text:
+    kind: hash
+    hash: {dim: 32, max_length: 16}
+  flow: {num_sampling_steps: 20, cfg_scale: 2.0}
+  # masks: GEVRM ratios (the dataclass defaults: quarter_head 0.75, ...)
+clips:
+  camera: rgb_static
+  frames: 17
+  size: 64
+  source: lang
+  stride: 2
+train:
+  steps: 1000
+  batch_size: 4
+  lr: 1.0e-3
+  warmup_steps: 100
+  grad_clip: 1.0
+  ema_decay: 0.99
+  eps: 1.0e-15
+  log_every: 25
+  ckpt_every: 500

@@ -1,0 +1,146 @@
+"""The out-of-process calvin_env protocol, against a fake server that speaks it (no calvin_env needed)."""
+
+from __future__ import annotations
+
+import io
+import os
+import stat
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gevrm_cli.errors import ConfigError, GevrmError, MissingPackageError
+from gevrm_cli.evaluation import calvin_env_adapter as ad
+from gevrm_cli.evaluation.runner import EvalConfig, run_eval
+from gevrm_cli.evaluation.sequences import calvin_scene_state, get_sequences
+
+FAKE_SERVER = """
+import os, sys
+import numpy as np
+from gevrm_cli.evaluation.calvin_env_adapter import serve_stdio
+
+class FakeCore:
+    def __init__(self):
+        if os.environ.get("FAKE_FAIL"):
+            raise ImportError("No module named 'calvin_env'")
+        self.t, self.progress = 0, 0.0
+    def _obs(self):
+        return {"rgb_obs": {"rgb_static": np.full((8, 8, 3), self.t, np.uint8),
+                            "rgb_gripper": np.zeros((4, 4, 3), np.uint8)},
+                "depth_obs": {"depth_static": np.zeros((8, 8))},
+                "robot_obs": self.robot + self.t, "scene_obs": self.scene}
+    def reset(self, robot_obs, scene_obs):
+        print("chatter from python")            # must not corrupt the protocol stream
+        os.write(1, b"chatter from C\\n")
+        self.t, self.robot, self.scene = 0, robot_obs, scene_obs
+        return self._obs()
+    def step(self, action):
+        if action[0] > 5:
+            raise ValueError("action out of range")
+        self.t += 1
+        self.progress += float(action[0])
+        return self._obs()
+    def start_subtask(self):
+        self.progress = 0.0
+    def solved(self, task):
+        return self.progress >= 1.5
+    def describe(self):
+        return {"env": "calvin", "renderer": "tiny", "fake": True}
+    def close(self):
+        pass
+
+serve_stdio(FakeCore)
+"""
+
+
+@pytest.fixture()
+def fake_server(tmp_path: Path) -> Path:
+    path = tmp_path / "fake_server.py"
+    path.write_text(FAKE_SERVER)
+    return path
+
+
+def test_wire_format_roundtrip_without_pickle() -> None:
+    buf = io.BytesIO()
+    arrays = {
+        "img": np.arange(24, dtype=np.uint8).reshape(2, 4, 3),
+        "x": np.linspace(0, 1, 5),
+        "b": np.array([True]),
+    }
+    ad.send_message(buf, {"cmd": "step", "k": 3}, arrays)
+    buf.seek(0)
+    header, got = ad.recv_message(buf)
+    assert header == {"cmd": "step", "k": 3}
+    for k, v in arrays.items():
+        np.testing.assert_array_equal(got[k], v)
+        assert got[k].dtype == v.dtype and got[k].flags.writeable
+    with pytest.raises(TypeError, match="dtype"):
+        ad.send_message(io.BytesIO(), {}, {"o": np.array([object()], dtype=object)})
+    evil = io.BytesIO()
+    raw = b'{"arrays": [{"name": "o", "dtype": "object", "shape": [1]}]}'
+    evil.write(len(raw).to_bytes(4, "big") + raw + b"\0" * 8)
+    evil.seek(0)
+    with pytest.raises(ValueError, match="not allowed"):
+        ad.recv_message(evil)
+    with pytest.raises(EOFError):
+        ad.recv_message(io.BytesIO(b"\0\0"))
+
+
+def test_subprocess_env_speaks_to_a_fake_server(fake_server: Path) -> None:
+    env = ad.CalvinSubprocessEnv([sys.executable, str(fake_server)])
+    try:
+        cond = get_sequences(1000)[0][0]
+        obs = env.reset_to(cond)
+        robot, scene = calvin_scene_state(cond)
+        np.testing.assert_array_equal(obs["robot_obs"], robot)
+        np.testing.assert_array_equal(obs["scene_obs"], scene)
+        assert obs["rgb_obs"]["rgb_static"].shape == (8, 8, 3) and "depth_obs" not in obs
+        env.start_subtask()
+        obs = env.step(np.array([1.0, 0, 0, 0, 0, 0, 1]))
+        assert obs["rgb_obs"]["rgb_static"][0, 0, 0] == 1 and not env.solved("open_drawer")
+        env.step(np.array([1.0, 0, 0, 0, 0, 0, 1]))
+        assert env.solved("open_drawer")
+        with pytest.raises(RuntimeError, match="action out of range"):
+            env.step(np.array([9.0, 0, 0, 0, 0, 0, 1]))
+        env.step(np.zeros(7))  # the server survives a failed request
+        assert env.describe() == {"env": "calvin", "renderer": "tiny", "fake": True, "mode": "out-of-process"}
+    finally:
+        env.close()
+    assert env.proc.returncode == 0
+
+
+def test_server_start_failure_is_one_clear_error(fake_server: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("FAKE_FAIL", "1")
+    with pytest.raises(GevrmError, match="failed to start: ImportError"):
+        ad.CalvinSubprocessEnv([sys.executable, str(fake_server)])
+    with pytest.raises(GevrmError, match="cannot start"):
+        ad.CalvinSubprocessEnv([str(fake_server.parent / "no_such_python")])
+
+
+def test_run_eval_with_env_calvin_out_of_process(fake_server: Path, tmp_path: Path) -> None:
+    # A stand-in "calvin python": ignores the adapter's serve arguments and runs the fake server.
+    python = tmp_path / "calvin_python"
+    python.write_text(f'#!/bin/sh\nexec "{sys.executable}" "{fake_server}"\n')
+    python.chmod(python.stat().st_mode | stat.S_IEXEC)
+    cfg = EvalConfig(policy="random", env="calvin", calvin_root=tmp_path, calvin_python=python, chains=3,
+                     ep_len=8, out=tmp_path / "eval")  # fmt: skip
+    result = run_eval(cfg)
+    arm = result.report["arms"]["clean"]
+    assert arm["n"] == 3 and arm["errors"] == 0
+    assert result.report["meta"]["env"]["mode"] == "out-of-process"
+    assert not any("builtin" in r for r in result.report["not_comparable_because"])
+
+
+def test_make_calvin_env_errors(tmp_path: Path) -> None:
+    import importlib.util
+
+    with pytest.raises(ConfigError, match="scene D only"):
+        ad.make_calvin_env(EvalConfig(env="calvin", calvin_root=tmp_path, scene="A", out=tmp_path))
+    with pytest.raises(ConfigError, match="calvin-root"):
+        EvalConfig(env="calvin", out=tmp_path)
+    if importlib.util.find_spec("calvin_env") is None:
+        with pytest.raises(MissingPackageError, match="calvin-python"):
+            ad.make_calvin_env(EvalConfig(env="calvin", calvin_root=tmp_path, out=tmp_path))
+    assert ad.server_command("py", tmp_path)[2] == os.path.abspath(ad.__file__)

@@ -1,0 +1,199 @@
+"""GEVRM closed loop (Algorithm 1): re-planning, goal indexing, open-loop chunks, chains on real/fake envs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from evaluation.evalfakes import FakeEnv
+from gevrm_cli.config import to_dict
+from gevrm_cli.evaluation.rollout import run_chain
+from gevrm_cli.models.alignment import AlignmentConfig
+from gevrm_cli.models.diffusion_policy import DiffusionPolicy
+from gevrm_cli.models.gevrm_policy import GevrmPolicy, GevrmPolicyConfig
+from gevrm_cli.models.policy_base import PolicyModelConfig, ScoreNetConfig
+from gevrm_cli.models.resnet import ResNetConfig
+
+CONDITION = {
+    "led": 0,
+    "lightbulb": 0,
+    "slider": "right",
+    "drawer": "closed",
+    "red_block": "table",
+    "blue_block": "table",
+    "pink_block": "slider_left",
+    "grasped": 0,
+}
+TASKS = ("push_blue_block_right", "open_drawer", "turn_on_led", "lift_blue_block_table", "place_in_drawer")
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def tiny_model_config(**kw) -> PolicyModelConfig:
+    base = dict(
+        encoder=ResNetConfig(depths=(1,), base_width=8),
+        alignment=AlignmentConfig(num_prototypes=8),
+        image_size=16,
+        horizon=4,
+        score=ScoreNetConfig(hidden_dim=16, num_blocks=1),
+    )
+    base.update(kw)
+    return PolicyModelConfig(**base)
+
+
+class ScriptedModel(DiffusionPolicy):
+    """Query q returns the chunk x = [10q, 10q+1, ...], gripper alternating; records the goal it saw."""
+
+    def __init__(self, config: PolicyModelConfig) -> None:
+        super().__init__(config)
+        self.goal_means: list[float] = []
+
+    def sample(self, obs, goal, steps=None, temperature=1.0, generator=None):
+        q = len(self.goal_means)
+        self.goal_means.append(float(goal.mean()))
+        out = torch.zeros(1, self.config.horizon, 7)
+        out[0, :, 0] = 10 * q + torch.arange(self.config.horizon, dtype=torch.float32)
+        out[0, :, 6] = 0.3 if q % 2 == 0 else -0.3
+        return out
+
+
+class FakePlanner:
+    """Frame j of every generated clip is filled with 10·j, so the goal index can be read off the pixels."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[np.ndarray, list[str], int]] = []
+
+    def generate(self, cond_frames, instructions, num_frames, steps=None, cfg_scale=None, generator=None):
+        cond = np.asarray(cond_frames)
+        self.calls.append((cond.copy(), list(instructions), num_frames))
+        b, _, h, w, _ = cond.shape
+        clip = np.zeros((b, num_frames, h, w, 3), np.uint8)
+        for j in range(num_frames):
+            clip[:, j] = 10 * j
+        return torch.from_numpy(clip)
+
+
+def _obs(value: int, size: int = 16) -> dict:
+    return {"rgb_obs": {"rgb_static": np.full((size, size, 3), value, np.uint8)}}
+
+
+def _goal_index(mean: float, condition_frames: int) -> int:
+    return round(mean * 255 / 10) - condition_frames
+
+
+def test_chunks_are_executed_open_loop_in_order_and_goals_follow_algorithm_1():
+    model, planner = ScriptedModel(tiny_model_config()), FakePlanner()
+    cfg = GevrmPolicyConfig(replan_every=6, action_chunk=3, condition_frames=5, goal_frames=17)
+    pol = GevrmPolicy(model, cfg, planner=planner)
+    actions = [pol.step(_obs(t), "open the drawer") for t in range(9)]
+    assert [a[0] for a in actions] == [0, 1, 2, 10, 11, 12, 20, 21, 22]  # first 3 of each chunk, in order
+    assert [a[6] for a in actions] == [1, 1, 1, -1, -1, -1, 1, 1, 1]  # gripper binarised to ±1
+    assert pol.n_queries == 3 and pol.n_plans == 2  # re-plan once L_test = 6 steps have passed
+    # Local step l tracks generated frame l: queries at l = 0, 3, then 0 of the new plan.
+    assert [_goal_index(m, 5) for m in model.goal_means] == [0, 3, 0]
+    first, second = planner.calls[0][0], planner.calls[1][0]
+    assert first.shape == (1, 5, 16, 16, 3) and (first == 0).all()  # history padded with the first frame
+    assert [int(second[0, i, 0, 0, 0]) for i in range(5)] == [2, 3, 4, 5, 6]  # the last 5 observations
+    assert planner.calls[0][1] == ["open the drawer"] and planner.calls[0][2] == 17
+
+
+def test_reset_drops_queued_actions_and_goals():
+    model, planner = ScriptedModel(tiny_model_config()), FakePlanner()
+    pol = GevrmPolicy(model, GevrmPolicyConfig(action_chunk=4), planner=planner)
+    pol.step(_obs(0), "a")
+    pol.reset()
+    assert pol.step(_obs(0), "b")[0] == 10  # a fresh query, not the queued action 1
+    assert len(planner.calls) == 2 and planner.calls[1][1] == ["b"]
+
+
+def test_goal_offset_and_goal_clipping_to_the_last_generated_frame():
+    model, planner = ScriptedModel(tiny_model_config(horizon=1)), FakePlanner()
+    cfg = GevrmPolicyConfig(replan_every=100, goal_offset=10, condition_frames=1, goal_frames=9)
+    pol = GevrmPolicy(model, cfg, planner=planner)
+    for t in range(3):
+        pol.step(_obs(t), "a")
+    assert [_goal_index(m, 1) for m in model.goal_means] == [7, 7, 7]  # 8 generated frames: index ≤ 7
+
+
+def test_invalid_settings_are_refused():
+    model = ScriptedModel(tiny_model_config(horizon=2))
+    with pytest.raises(ValueError, match="action_chunk"):
+        GevrmPolicy(model, GevrmPolicyConfig(action_chunk=3), planner=FakePlanner())
+    with pytest.raises(ValueError, match="planner"):
+        GevrmPolicy(model, GevrmPolicyConfig())
+    with pytest.raises(ValueError, match="goal_frames"):
+        GevrmPolicyConfig(condition_frames=5, goal_frames=5)
+    with pytest.raises(ValueError, match="rgb_static"):
+        GevrmPolicy(model, GevrmPolicyConfig(), planner=FakePlanner()).step({"rgb_obs": {}}, "a")
+
+
+def test_a_chain_on_the_fake_env_runs_all_five_subtasks():
+    model, planner = ScriptedModel(tiny_model_config()), FakePlanner()
+    pol = GevrmPolicy(model, GevrmPolicyConfig(replan_every=4, action_chunk=2), planner=planner)
+    res = run_chain(FakeEnv(), pol, chain=0, condition=CONDITION, tasks=TASKS, ep_len=20)
+    assert res.error is None and res.completed == 5
+    assert len({c[1][0] for c in planner.calls}) == 5  # one instruction per subtask reached the planner
+
+
+def _save_tiny_checkpoint(tmp_path):
+    from gevrm_cli.train.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    model = DiffusionPolicy(tiny_model_config(image_size=32))
+    cfg = {"kind": "policy", "model": to_dict(model.config)}
+    return save_checkpoint(tmp_path / "checkpoints", 1, model.state_dict(), cfg), model
+
+
+def test_closed_loop_on_the_embedded_benchmark_with_tiny_planner_and_oracle(tmp_path):
+    from gevrm_cli.evaluation.policies import load_policy
+    from gevrm_cli.evaluation.rollout import BuiltinEvalEnv
+    from gevrm_cli.models.planner import Planner, PlannerConfig
+    from gevrm_cli.train.policy import load_policy_model
+
+    folder, model = _save_tiny_checkpoint(tmp_path)
+    loaded = load_policy_model(folder)
+    x = torch.rand(1, 3, 32, 32)
+    g = torch.Generator().manual_seed(0)
+    a = model.eval().sample(x, x, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(loaded.sample(x, x, generator=g), a)  # save → load → same actions
+
+    from gevrm_cli.train.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    planner_cfg = {"kind": "planner", "planner": to_dict(PlannerConfig.tiny()), "clips": {"size": 32}}
+    planner_dir = save_checkpoint(
+        tmp_path / "planner", 1, Planner(PlannerConfig.tiny()).state_dict(), planner_cfg
+    )
+    plan_yaml = tmp_path / "gevrm_planner.yaml"
+    plan_yaml.write_text(
+        f"checkpoint: {folder}\nplanner: {planner_dir}\nreplan_every: 4\naction_chunk: 2\n"
+        "goal_frames: 17\nplanner_steps: 2\nsampling_steps: 5\n"
+    )
+    pol = load_policy("gevrm", checkpoint=str(plan_yaml))
+    env = BuiltinEvalEnv(static_size=32, gripper_size=0)
+    res = run_chain(env, pol, chain=0, condition=CONDITION, tasks=TASKS, ep_len=6)
+    assert res.error is None and res.steps[0] == 6, res  # the untrained policy fails subtask 1 in 6 steps
+    assert pol.n_plans == 2 and pol.n_queries == 3
+
+    yaml_path = tmp_path / "gevrm.yaml"
+    yaml_path.write_text(
+        f"checkpoint: {folder}\ngoals: oracle\noracle_max_steps: 6\nreplan_every: 3\naction_chunk: 1\n"
+    )
+    oracle = load_policy("gevrm", checkpoint=str(yaml_path))
+    assert isinstance(oracle, GevrmPolicy) and oracle.describe()["privileged"]
+    env.reset_to(CONDITION)
+    before = env.raw.get_obs()
+    oracle.reset()
+    oracle.bind(env.raw, TASKS[0])
+    after = env.raw.get_obs()
+    np.testing.assert_allclose(after["robot_obs"], before["robot_obs"], atol=1e-4)  # env restored
+    assert len(oracle._oracle) == 7
+    res = run_chain(env, oracle, chain=0, condition=CONDITION, tasks=TASKS, ep_len=4)
+    assert res.error is None, res.error

@@ -1,0 +1,166 @@
+"""Goal-guided diffusion policy: β schedule, loss, sampler, overfitting, save → load."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from gevrm_cli.config import from_dict, to_dict
+from gevrm_cli.models.alignment import AlignmentConfig
+from gevrm_cli.models.diffusion_policy import DiffusionPolicy, cosine_beta_schedule
+from gevrm_cli.models.policy_base import (
+    PolicyModelConfig,
+    ScoreNetConfig,
+    build_policy_model,
+    preprocess_images,
+)
+from gevrm_cli.models.resnet import ResNetConfig
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # 2 shared cores: intra-op threads only oversubscribe them for these tiny models.
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def tiny_config(**kw) -> PolicyModelConfig:
+    base = dict(
+        encoder=ResNetConfig(depths=(1,), base_width=8),
+        alignment=AlignmentConfig(num_prototypes=8, freeze_prototypes_steps=0),
+        image_size=16,
+        horizon=2,
+        score=ScoreNetConfig(hidden_dim=128, num_blocks=2, dropout=0.0),
+        sa_lambda=0.1,
+        gripper_index=None,
+    )
+    base.update(kw)
+    return PolicyModelConfig(**base)
+
+
+def tiny_data(n: int = 8, s: int = 16, h: int = 2):
+    g = torch.Generator().manual_seed(0)
+    return (
+        torch.rand(n, 3, s, s, generator=g),
+        torch.rand(n, 3, s, s, generator=g),
+        torch.rand(n, h, 7, generator=g) * 2 - 1,
+    )
+
+
+def test_cosine_schedule_matches_the_formula():
+    betas = cosine_beta_schedule(20)
+    s = 0.008
+
+    def f(t: float) -> float:
+        return math.cos((t + s) / (1 + s) * math.pi / 2) ** 2
+
+    for k in range(20):
+        expected = min(max(1 - f((k + 1) / 20) / f(k / 20), 0.0), 0.999)
+        assert abs(float(betas[k]) - expected) < 1e-12
+    # Values quoted in bridge_policy.md B.2.
+    assert abs(float(betas[0]) - 0.00799) < 1e-5 and float(betas[-1]) == pytest.approx(0.999)
+    abar = torch.cumprod(1 - betas, 0)
+    assert abs(float(abar[0]) - 0.99201) < 1e-5 and abs(float(abar[-1]) - 5.6e-6) < 1e-6
+
+
+def test_default_score_network_input_is_z_zhat_time_and_chunk():
+    m = DiffusionPolicy(
+        PolicyModelConfig(encoder=ResNetConfig(depths=(1, 1, 1, 1), base_width=16), image_size=32)
+    )
+    # time features 32 + z 128 + ẑ 128 + chunk 4·7 = 316 inputs, hidden 256, 3 blocks.
+    assert m.score.net.inp.in_features == 32 + 2 * 128 + 28 and m.score.net.inp.out_features == 256
+    assert len(m.score.net.blocks) == 3 and m.alignment.prototypes.weight.shape == (3000, 128)
+    assert m.goal_encoder is not None  # separate f_ψ and f_ψ'
+
+
+def test_loss_combines_bc_and_state_alignment():
+    torch.manual_seed(0)
+    o, g, a = tiny_data()
+    m = DiffusionPolicy(tiny_config(sa_lambda=0.5))
+    torch.manual_seed(1)
+    loss, info = m(o, g, a)
+    assert loss.item() == pytest.approx(info["bc_loss"].item() + 0.5 * info["sa_loss"].item(), rel=1e-5)
+    no_sa = DiffusionPolicy(tiny_config(sa_lambda=0.0))
+    assert no_sa.alignment is None
+    loss0, info0 = no_sa(o, g, a)
+    assert "sa_loss" not in info0 and loss0.item() == pytest.approx(info0["bc_loss"].item())
+    with pytest.raises(ValueError, match="actions"):
+        m(o, g, a[:, :1])
+
+
+def test_sampler_clips_and_respaces():
+    torch.manual_seed(0)
+    m = DiffusionPolicy(tiny_config()).eval()
+    o, g, _ = tiny_data()
+    x = m.sample(o, g, generator=torch.Generator().manual_seed(0))
+    assert x.shape == (8, 2, 7) and float(x.abs().max()) <= 2.0
+    ts, betas, abars = m._schedule(5)
+    assert ts.tolist() == [0, 5, 10, 14, 19]
+    torch.testing.assert_close(
+        torch.cumprod(1 - betas, 0)[:-1], abars[:-1], rtol=1e-4, atol=1e-6
+    )  # last β clipped
+    a = m.sample(o, g, steps=5, generator=torch.Generator().manual_seed(3))
+    b = m.sample(o, g, steps=5, generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(a, b)  # explicit generator → reproducible
+
+
+def test_sampler_recovers_the_data_point_under_the_ideal_denoiser():
+    """With one training action c, the optimal ε̂ is (x − √ᾱ c)/√(1 − ᾱ); Eq. 6 must then return c."""
+    m = DiffusionPolicy(tiny_config()).eval()
+    c = torch.tensor([0.5, -0.3, 0.9, 0.0, 0.1, -0.8, 1.0]).expand(2, 7)
+
+    class Ideal(torch.nn.Module):
+        def forward(self, cond, x, k):
+            abar = m.alpha_bars[k].view(-1, 1, 1)
+            return (x - abar.sqrt() * c) / (1 - abar).sqrt()
+
+    m.score = Ideal()
+    o = torch.rand(3, 3, 16, 16)
+    for steps in (None, 5):
+        for temperature in (0.0, 1.0):
+            x = m.sample(
+                o, o, steps=steps, temperature=temperature, generator=torch.Generator().manual_seed(0)
+            )
+            torch.testing.assert_close(x, c.expand(3, 2, 7), atol=1e-5, rtol=0)
+
+
+def test_overfits_a_tiny_dataset_then_save_load_gives_same_actions(tmp_path):
+    torch.manual_seed(0)
+    o, g, a = tiny_data()
+    o, g, a = o.repeat(4, 1, 1, 1), g.repeat(4, 1, 1, 1), a.repeat(4, 1, 1)  # more noise draws per step
+    m = DiffusionPolicy(tiny_config())
+    opt = torch.optim.Adam(m.parameters(), lr=2e-3)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1 - i / 300)
+    for _ in range(300):
+        loss, _ = m(o, g, a)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    m.eval()
+    pred = m.sample(o[:8], g[:8], temperature=0.0, generator=torch.Generator().manual_seed(0))
+    # Expert actions span [-1, 1]; measured error ≈ 0.006 mean, 0.02 max.
+    assert (pred - a[:8]).abs().mean() < 0.05 and (pred - a[:8]).abs().max() < 0.2
+    noisy = m.sample(o[:8], g[:8], temperature=1.0, generator=torch.Generator().manual_seed(0))
+    assert (noisy - a[:8]).abs().mean() < 0.1
+
+    save_file(m.state_dict(), str(tmp_path / "model.safetensors"))
+    cfg = from_dict(PolicyModelConfig, to_dict(m.config))
+    m2 = build_policy_model(cfg)
+    m2.load_state_dict(load_file(str(tmp_path / "model.safetensors")))
+    m2.eval()
+    again = m2.sample(o[:8], g[:8], temperature=1.0, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(again, noisy)
+
+
+def test_preprocess_images_from_uint8():
+    x = torch.randint(0, 256, (2, 24, 24, 3), dtype=torch.uint8)
+    y = preprocess_images(x, 16)
+    assert y.shape == (2, 3, 16, 16) and float(y.min()) >= 0.0 and float(y.max()) <= 1.0
+    with pytest.raises(ValueError, match="uint8"):
+        preprocess_images(x[0], 16)

@@ -1,0 +1,78 @@
+"""Planner: the generate() API the closed-loop eval calls, its frame-count errors, and the training loss."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from gevrm_cli.config import from_dict, to_dict
+from gevrm_cli.errors import ConfigError
+from gevrm_cli.models.planner import Planner, PlannerConfig, frames_to_pixels, pixels_to_frames
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def planner() -> Planner:
+    torch.manual_seed(0)
+    return Planner(PlannerConfig.tiny())
+
+
+def test_generate_shapes_dtype_and_seed(planner: Planner) -> None:
+    obs = np.random.default_rng(0).integers(0, 256, (2, 1, 32, 32, 3), dtype=np.uint8)
+    kw = dict(num_frames=5, steps=2, cfg_scale=3.0)
+    a = planner.generate(
+        obs, ["open the drawer", "lift the red block"], generator=torch.Generator().manual_seed(0), **kw
+    )
+    b = planner.generate(
+        obs, ["open the drawer", "lift the red block"], generator=torch.Generator().manual_seed(0), **kw
+    )
+    assert a.shape == (2, 5, 32, 32, 3) and a.dtype == torch.uint8
+    assert torch.equal(a, b)
+    floats = planner.generate(
+        obs[:1].astype(np.float32) / 255.0, ["open the drawer"], num_frames=5, steps=1, cfg_scale=1.0
+    )
+    assert floats.shape == (1, 5, 32, 32, 3)
+
+
+def test_generate_rejects_illegal_counts(planner: Planner) -> None:
+    obs = np.zeros((1, 2, 16, 16, 3), np.uint8)
+    with pytest.raises(ConfigError, match="condition_frames=2.*nearest legal count is 1"):
+        planner.generate(obs, ["x"], num_frames=17)
+    with pytest.raises(ConfigError, match="num_frames=16.*nearest legal count is 17"):
+        planner.generate(obs[:, :1], ["x"], num_frames=16)
+    with pytest.raises(ConfigError, match="must exceed"):
+        planner.generate(np.zeros((1, 5, 16, 16, 3), np.uint8), ["x"], num_frames=5)
+    with pytest.raises(ValueError, match="instructions"):
+        planner.generate(obs[:, :1], ["a", "b"], num_frames=5)
+
+
+def test_training_loss_backprops_into_stdit_only(planner: Planner) -> None:
+    planner.train()
+    frames = torch.randint(0, 256, (2, 9, 16, 16, 3), dtype=torch.uint8)
+    loss, info = planner.training_loss(
+        frames, ["open the drawer", "push the block"], torch.Generator().manual_seed(0)
+    )
+    loss.backward()
+    assert torch.isfinite(loss) and info["loss"] == pytest.approx(loss.item())
+    assert planner.stdit.t_block[1].weight.grad is not None
+    assert all(p.grad is None for p in planner.vae.parameters())
+    assert not any(k.startswith("text_encoder") for k in planner.state_dict())
+    planner.zero_grad(set_to_none=True)
+    planner.eval()
+
+
+def test_pixel_conversions_roundtrip() -> None:
+    u8 = torch.randint(0, 256, (1, 2, 4, 4, 3), dtype=torch.uint8)
+    assert torch.equal(pixels_to_frames(frames_to_pixels(u8)), u8)
+    with pytest.raises(ValueError, match="expected frames"):
+        frames_to_pixels(torch.zeros(2, 4, 4, 3))
+
+
+def test_config_roundtrips_through_the_loader() -> None:
+    cfg = PlannerConfig.tiny()
+    again = from_dict(PlannerConfig, to_dict(cfg))
+    assert again == cfg
+    with pytest.raises(ValueError, match="caption_channels"):
+        PlannerConfig.tiny(stdit=cfg.stdit.__class__(**{**to_dict(cfg.stdit), "caption_channels": 48}))

@@ -1,0 +1,101 @@
+"""`gevrm collect`: writes CALVIN's on-disk layout, resumes, and round-trips through `ingest calvin`."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from gevrm_cli.errors import ConfigError, DatasetFormatError
+from gevrm_cli.sim.collect import CollectConfig, collect_play, rollout_episode, to_relative_action
+from gevrm_cli.sim.tasks import TASK_NAMES
+
+TINY = {"static_size": 32, "gripper_size": 16, "tasks_per_episode": 2}
+
+
+@pytest.fixture(scope="module")
+def play(tmp_path_factory):
+    out = tmp_path_factory.mktemp("play")
+    cfg = CollectConfig(out=out, scenes=("D", "A"), episodes=1, seed=3, **TINY)
+    return cfg, collect_play(cfg)
+
+
+def test_calvin_layout(play):
+    cfg, res = play
+    root = cfg.out / "training"
+    seg = np.load(root / "ep_start_end_ids.npy")
+    lens = np.load(root / "ep_lens.npy")
+    assert seg.shape == (2, 2) and seg[0, 0] == 0 and seg[1, 0] == seg[0, 1] + 1
+    np.testing.assert_array_equal(lens, seg[:, 1] - seg[:, 0] + 1)
+    files = sorted(p.name for p in root.glob("episode_*.npz"))
+    assert files == [f"episode_{i:07d}.npz" for i in range(res.frames)]
+    info = np.load(root / "scene_info.npy", allow_pickle=True).item()
+    assert info == {"calvin_scene_D": [0, int(seg[0, 1])], "calvin_scene_A": [int(seg[1, 0]), int(seg[1, 1])]}
+    z = np.load(root / "episode_0000005.npz")
+    assert set(z.files) == {"rgb_static", "rgb_gripper", "actions", "rel_actions", "robot_obs", "scene_obs"}
+    assert z["rgb_static"].shape == (32, 32, 3) and z["rgb_static"].dtype == np.uint8
+    assert z["rgb_gripper"].shape == (16, 16, 3)
+    for k, n in (("actions", 7), ("rel_actions", 7), ("robot_obs", 15), ("scene_obs", 24)):
+        assert z[k].shape == (n,) and z[k].dtype == np.float64
+    # CALVIN semantics: actions[t][:6] is the TCP pose at t+1; rel_actions from to_relative_action
+    nxt = np.load(root / "episode_0000006.npz")
+    np.testing.assert_allclose(z["actions"][:6], nxt["robot_obs"][:6], atol=1e-9)
+    np.testing.assert_allclose(z["rel_actions"], to_relative_action(z["actions"], z["robot_obs"]))
+    assert z["actions"][6] in (-1.0, 1.0) and np.all(np.abs(z["rel_actions"]) <= 1 + 1e-9)
+    lang = np.load(root / "lang_annotations" / "auto_lang_ann.npy", allow_pickle=True).item()
+    n = len(lang["language"]["ann"])
+    assert n == res.windows >= 2 and len(lang["language"]["task"]) == len(lang["info"]["indx"]) == n
+    assert lang["info"]["episodes"] == [] and set(lang["language"]["task"]) <= set(TASK_NAMES)
+    for a, b in lang["info"]["indx"]:
+        assert 0 <= a < b <= res.frames and any(s <= a and b - 1 <= e for s, e in seg)
+    stats = yaml.safe_load((root / "statistics.yaml").read_text())
+    assert len(stats["robot_obs"][0]["mean"]) == 15 and len(stats["scene_obs"][0]["std"]) == 24
+    assert len(stats["act_min_bound"]) == len(stats["act_max_bound"]) == 7
+    assert json.loads((root / "collect.json").read_text())["result"]["frames"] == res.frames
+    assert not (cfg.out / ".staging").exists()
+
+
+def test_ingest_round_trip(play, tmp_path):
+    from gevrm_cli.data.ingest.calvin import CalvinOptions, ingest_calvin
+    from gevrm_cli.data.reader import open_dataset
+
+    cfg, res = play
+    summary = ingest_calvin(cfg.out / "training", CalvinOptions(out=tmp_path / "play.h5"))
+    assert summary.frames == res.frames and summary.episodes == 2 and summary.windows == res.windows
+    ds = open_dataset(tmp_path / "play.h5")
+    assert ds.n_frames == res.frames
+    frames = ds.read_frames("rgb_static", 5, 6)
+    np.testing.assert_array_equal(
+        frames[0], np.load(cfg.out / "training" / "episode_0000005.npz")["rgb_static"]
+    )
+
+
+def test_resume_keeps_finished_episodes_and_refuses_overwrite(play, tmp_path):
+    cfg, _ = play
+    with pytest.raises(DatasetFormatError, match="exists"):
+        collect_play(cfg)
+    part = CollectConfig(out=tmp_path, scenes=("D",), episodes=2, seed=3, resume=True, **TINY)
+    staged = rollout_episode(part, "D", 0)  # as if a run was interrupted after its first episode
+    res = collect_play(part)
+    assert res.resumed_episodes == 1 and res.episodes == 2
+    assert (
+        res.frames
+        == staged["frames"] + np.diff(np.load(tmp_path / "training" / "ep_start_end_ids.npy")[1])[0] + 1
+    )
+    with pytest.raises(ConfigError):
+        CollectConfig(out=tmp_path, scenes=("D", "D"))
+    with pytest.raises(ConfigError):
+        CollectConfig(out=tmp_path, scenes=("E",))
+
+
+def test_cli_collect_json(tmp_path, capfd):
+    from gevrm_cli.cli.app import run
+
+    argv = ["collect", "--scenes", "B", "--episodes", "1", "--tasks-per-episode", "1", "--out", str(tmp_path)]
+    assert run([*argv, "--static-size", "16", "--gripper-size", "8", "--hdf5", "--json"]) == 0
+    d = json.loads(capfd.readouterr().out)  # fd-level: pybullet must not print on stdout
+    assert d["episodes"] == 1 and d["frames"] > 0 and "calvin_scene_B" in d["scene_info"]
+    assert (tmp_path / "training.h5").is_file() and d["hdf5"] == str(tmp_path / "training.h5")
+    assert run([*argv, "--static-size", "16", "--gripper-size", "8"]) == 2  # exists, no --overwrite

@@ -1,0 +1,77 @@
+"""`gevrm generate` writes a generated-goals file that satisfies the cross-area contract."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from gevrm_cli.cli.app import run
+from gevrm_cli.data import schema as S
+from gevrm_cli.train.generate import load_planner
+
+
+def test_generate_writes_contract_file(tiny_h5: Path, tiny_planner, tmp_path: Path) -> None:
+    ckpt_dir, _ = tiny_planner
+    out = tmp_path / "gen.h5"
+    argv = ["generate", "--planner", str(ckpt_dir), "--data", str(tiny_h5), "--out", str(out)]
+    argv += [
+        "--condition-frames",
+        "5",
+        "--steps",
+        "3",
+        "--cfg",
+        "2",
+        "--episodes",
+        "0-1",
+        "--device",
+        "cpu",
+        "--json",
+    ]
+    assert run(argv) == 0
+    with h5py.File(out, "r") as f:
+        assert (
+            f.attrs["format"] == S.GENERATED_FORMAT and int(f.attrs["format_version"]) == S.GENERATED_VERSION
+        )
+        assert (
+            int(f.attrs["condition_frames"]) == 5
+            and int(f.attrs["steps"]) == 3
+            and float(f.attrs["cfg_scale"]) == 2.0
+        )
+        assert (
+            float(f.attrs["fps"]) == 30.0
+            and "sha256:" in f.attrs["planner"]
+            and f.attrs["source"].endswith("tiny.h5")
+        )
+        assert "created_by" in f.attrs
+        gen, ref = f[S.GEN_GENERATED], f[S.GEN_REFERENCE]
+        assert gen.shape == ref.shape == (2, 9, 32, 32, 3) and gen.dtype == ref.dtype == np.uint8
+        assert [s.decode() for s in f[S.GEN_INSTRUCTION][...]] == ["open the drawer", "turn on the light"]
+        assert [s.decode() for s in f[S.GEN_TASK][...]] == ["open_drawer", "turn_on_lightbulb"]
+        assert f[S.GEN_EPISODE][...].tolist() == [0, 1] and f[S.GEN_START][...].tolist() == [0, 30]
+        assert f[S.GEN_EPISODE].dtype == np.int64
+        # the condition frames decode close to the given context; the rest is a real sample
+        ctx_err = np.abs(gen[:, :5].astype(float) - ref[:, :5].astype(float)).mean()
+        assert ctx_err < 60, ctx_err
+    summary = json.loads(out.with_suffix(".json").read_text())
+    assert summary["samples"] == 2 and summary["frames"] == 9
+    assert run(argv) == 2  # refuses to overwrite
+    assert run([*argv, "--overwrite", "--frames", "8"]) == 2  # illegal frame count: one-line error
+
+
+def test_load_planner_api(tiny_planner) -> None:
+    ckpt_dir, _ = tiny_planner
+    planner = load_planner(ckpt_dir)
+    assert planner.train_clips.frames == 9 and planner.train_clips.size == 32
+    obs = np.zeros((1, 1, 32, 32, 3), np.uint8)
+    clip = planner.generate(obs, ["open the drawer"], num_frames=9, steps=2, cfg_scale=1.0)
+    assert tuple(clip.shape) == (1, 9, 32, 32, 3)
+    with pytest.raises(Exception, match="not a planner"):
+        load_planner(ckpt_dir.parent / "missing") if False else load_planner(_vae_dir(ckpt_dir))
+
+
+def _vae_dir(planner_dir: Path) -> Path:
+    return Path(json.loads((planner_dir / "checkpoints/last/config.json").read_text())["vae"])

@@ -1,0 +1,192 @@
+"""`gevrm train policy`: samples, goal relabelling, paired augmentation, CLI smoke + resume, embeddings."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from gevrm_cli.cli.app import run
+from gevrm_cli.config import load_config
+from gevrm_cli.data.reader import GevrmFile
+from gevrm_cli.train.policy import (
+    AugmentConfig,
+    GoalRelabelConfig,
+    PolicyDataConfig,
+    PolicyDataset,
+    PolicyTrainConfig,
+    augment_pair,
+    build_policy,
+    load_policy_model,
+)
+
+RECIPE = Path(__file__).resolve().parents[2] / "recipes" / "minicalvin" / "policy.yaml"
+TINY = [
+    "model.encoder.depths=[1]",
+    "model.encoder.base_width=8",
+    "model.image_size=32",
+    "model.alignment.num_prototypes=16",
+    "model.score.hidden_dim=32",
+    "model.score.num_blocks=1",
+    "train.batch_size=4",
+    "train.warmup_steps=1",
+    "train.log_every=1",
+    "train.ckpt_every=2",
+    "train.schedule=constant",  # a cosine schedule depends on train.steps, which the resume below extends
+]
+
+
+def _sets(items: list[str]) -> list[str]:
+    return [x for item in items for x in ("--set", item)]
+
+
+def test_samples_relabel_goals_inside_the_episode_and_pad_chunks(tiny_h5):
+    cfg = PolicyDataConfig(goal=GoalRelabelConfig(mode="uniform", min_offset=2, max_offset=5))
+    ds = PolicyDataset(tiny_h5, cfg, horizon=4, image_size=16)
+    with GevrmFile(tiny_h5) as f:
+        acts = f.read("rel_actions")
+        starts, lengths = f.episode_starts, f.episode_lengths
+    assert len(ds) == 90  # every frame of the 3 x 30-frame episodes is a sample
+    offsets = []
+    for i in range(len(ds)):
+        s = ds[i]
+        ep, row = s["episode"], s["row"]
+        end = starts[ep] + lengths[ep] - 1
+        goal = row + s["goal_offset"]
+        assert row <= goal <= end
+        if row + 5 <= end:
+            offsets.append(s["goal_offset"])
+            assert 2 <= s["goal_offset"] <= 5
+        want = acts[np.minimum(np.arange(row, row + 4), end)]
+        np.testing.assert_allclose(s["actions"].numpy(), want)  # padded by repeating the last action
+        assert (
+            s["obs"].shape == (3, 16, 16) and s["obs"].dtype == torch.uint8 and s["goal"].shape == (3, 16, 16)
+        )
+    assert set(offsets) == {2, 3, 4, 5}
+    fixed = PolicyDataset(tiny_h5, PolicyDataConfig(goal=GoalRelabelConfig(mode="fixed", offset=3)), 1, 16)
+    assert fixed[0]["goal_offset"] == 3 and fixed[29]["goal_offset"] == 0  # clipped at the episode end
+
+
+def test_augmentation_uses_the_same_parameters_for_obs_and_goal():
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(4, 3, 24, 24, generator=g)
+    other = torch.rand(4, 3, 24, 24, generator=g)
+    a, b = augment_pair(x, x.clone(), AugmentConfig(), generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a, b)  # identical inputs → identical outputs: one draw per pair
+    assert not torch.allclose(a, x, atol=1e-3) and float(a.min()) >= 0.0 and float(a.max()) <= 1.0
+    a2, b2 = augment_pair(x, other, AugmentConfig(), generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a2, a)  # the obs result does not depend on the goal image
+    assert not torch.allclose(a2, b2)
+    ident = AugmentConfig(
+        crop_scale=(1, 1), crop_ratio=(1, 1), brightness=0, contrast=(1, 1), saturation=(1, 1), hue=0
+    )
+    c, _ = augment_pair(x, other, ident, generator=torch.Generator().manual_seed(2))
+    torch.testing.assert_close(c, x, atol=1e-4, rtol=0)
+
+
+def test_normalised_actions_take_the_dataset_stats(tiny_h5):
+    cfg = load_config(
+        PolicyTrainConfig, RECIPE, [*TINY, "model.action_norm=normal", "model.gripper_binarize=false"]
+    )
+    with GevrmFile(tiny_h5) as f:
+        stats = f.stats["rel_actions"]
+    model = build_policy(cfg, stats)
+    assert model.config.action_mean == pytest.approx(stats["mean"])
+    assert model.config.action_std == pytest.approx(stats["std"])
+
+
+def test_cli_trains_resumes_and_embeds(tiny_h5, tmp_path):
+    out = tmp_path / "run"
+    args = [
+        "train",
+        "policy",
+        "--recipe",
+        str(RECIPE),
+        "--data",
+        str(tiny_h5),
+        "--out",
+        str(out),
+        *_sets(TINY),
+    ]
+    assert run([*args, "--steps", "2", "--json"]) == 0
+    last = out / "checkpoints" / "last"
+    stored = json.loads((last / "config.json").read_text())
+    assert stored["kind"] == "policy" and stored["model"]["image_size"] == 32 and stored["step"] == 2
+    assert (last / "ema.safetensors").is_file()
+    assert run([*args, "--steps", "4", "--resume", "--json"]) == 0
+    assert json.loads((last / "config.json").read_text())["step"] == 4
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4] and all("sa_loss" in r and "bc_loss" in r for r in rows)
+    straight = tmp_path / "straight"
+    args2 = [*args[:4], "--data", str(tiny_h5), "--out", str(straight), *_sets(TINY)]
+    assert run([*args2, "--steps", "4", "--json"]) == 0
+    from safetensors.torch import load_file
+
+    a, b = (
+        load_file(str(last / "model.safetensors")),
+        load_file(str(straight / "checkpoints/last/model.safetensors")),
+    )
+    assert all(torch.equal(a[k], b[k]) for k in a)  # 2 + resume 2 == 4 straight, bit for bit
+    model = load_policy_model(last)
+    x = torch.rand(2, 3, 32, 32)
+    assert model.sample(x, x, steps=3).shape == (2, 4, 7)
+    assert run([*args, "--steps", "2"]) == 2  # refuses to mix runs without --resume/--overwrite
+
+    emb = tmp_path / "emb.h5"
+    assert (
+        run(["embed", str(last), "--data", str(tiny_h5), "--out", str(emb), "--max-samples", "20", "--json"])
+        == 0
+    )
+    import h5py
+
+    with h5py.File(emb) as f:
+        assert f["z"].shape == (20, 8) and f["z_hat"].shape == (20, 8)
+        np.testing.assert_allclose(np.linalg.norm(f["z"][:], axis=1), 1.0, rtol=1e-5)
+        assert f["cluster_z"].shape == (20,) and f.attrs["format"] == "gevrm-embeddings"
+        tasks = [t.decode() if isinstance(t, bytes) else t for t in f["task"][:]]
+        assert set(tasks) <= {"open_drawer", "turn_on_lightbulb", "push_red_block_left"}
+        assert (f["goal_frame"][:] >= f["frame"][:]).all()
+        clean_z, clean_frames = f["z"][:], f["frame"][:]
+    noisy = tmp_path / "noisy.npz"
+    assert (
+        run(
+            [
+                "embed",
+                str(last),
+                "--data",
+                str(tiny_h5),
+                "--out",
+                str(noisy),
+                "--max-samples",
+                "20",
+                "--perturb",
+                "noise",
+                "--json",
+            ]
+        )
+        == 0
+    )
+    d = np.load(noisy)
+    np.testing.assert_array_equal(d["frame"], clean_frames)  # the same frames as the clean export
+    assert not np.allclose(d["z"], clean_z, atol=1e-4)  # perturbed pixels move the encodings
+
+
+def test_cli_rejects_a_bad_recipe_value(tiny_h5, tmp_path):
+    code = run(
+        [
+            "train",
+            "policy",
+            "--recipe",
+            str(RECIPE),
+            "--data",
+            str(tiny_h5),
+            "--out",
+            str(tmp_path / "r"),
+            "--set",
+            "model.horizon=0",
+        ]
+    )
+    assert code == 2 and not (tmp_path / "r" / "checkpoints").exists()

@@ -1,0 +1,74 @@
+"""`gevrm train planner`: the tiny planner's flow loss drops on the tiny dataset; checkpoints rebuild it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from gevrm_cli.errors import ConfigError
+from gevrm_cli.train import checkpoint as ckpt
+from gevrm_cli.train.planner import train_planner
+
+from .conftest import one_thread, planner_cfg
+
+
+def test_planner_loss_drops(tiny_planner) -> None:
+    _, res = tiny_planner
+    losses = [r["loss"] for r in res.history]
+    assert len(losses) >= 6
+    first, last = sum(losses[1:3]) / 2, sum(losses[-2:]) / 2
+    assert last < 0.7 * first, losses
+
+
+def test_planner_checkpoint_is_self_contained(tiny_planner, tiny_vae: Path) -> None:
+    out, _ = tiny_planner
+    state, config = ckpt.load_weights(out)
+    assert config["kind"] == "planner" and config["planner"]["fps"] == 30.0
+    assert any(k.startswith("vae.") for k in state) and any(k.startswith("stdit.") for k in state)
+    vae_state, _ = ckpt.load_weights(tiny_vae)
+    key = next(k for k in vae_state if k.endswith("weight"))
+    assert torch.equal(state["vae." + key], vae_state[key])  # the frozen VAE travelled unchanged
+
+
+def test_planner_refuses_a_planner_as_vae(tiny_h5: Path, tiny_planner, tmp_path: Path) -> None:
+    out, _ = tiny_planner
+    with pytest.raises(ConfigError, match="not a VAE"):
+        train_planner(planner_cfg(tiny_h5, tmp_path, out, steps=1))
+
+
+def test_pre_encoded_latents_train_the_planner(
+    tiny_h5: Path, tiny_vae: Path, tiny_planner, tmp_path: Path
+) -> None:
+    from gevrm_cli.cli.app import run
+    from gevrm_cli.train.encode import LatentClips
+
+    lat = tmp_path / "lat.h5"
+    argv = [
+        "encode",
+        "--vae",
+        str(tiny_vae),
+        "--data",
+        str(tiny_h5),
+        "--out",
+        str(lat),
+        "--device",
+        "cpu",
+        "--json",
+    ]
+    argv += ["--set", "clips.frames=9", "--set", "clips.size=32", "--set", "clips.stride=2"]
+    assert run(argv) == 0
+    clips = LatentClips(lat)
+    assert clips[0]["latents"].shape == (4, 3, 4, 4) and clips.clips.frames == 9
+    assert clips.texts[0] == "open the drawer"
+    with one_thread():
+        res = train_planner(planner_cfg(lat, tmp_path / "p", steps=3))  # no --vae: taken from the file
+    assert res.steps == 3
+    stored = ckpt.read_checkpoint_config(tmp_path / "p")
+    assert stored["clips"]["frames"] == 9 and stored["vae"] == str(
+        tiny_vae.resolve() / "checkpoints" / "00000010"
+    )
+    planner_dir, _ = tiny_planner
+    with pytest.raises(ConfigError, match="differs from the VAE"):
+        train_planner(planner_cfg(lat, tmp_path / "q", vae=planner_dir, steps=1))

@@ -1,0 +1,184 @@
+"""The common trainer: learning, exact resume, checkpoints, atomic saves, DDP equivalence."""
+
+from __future__ import annotations
+
+import json
+import socket
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from gevrm_cli.errors import ConfigError, GevrmError
+from gevrm_cli.train import checkpoint as ckpt
+from gevrm_cli.train.trainer import TrainConfig, lr_lambda, train
+
+from ._ddp_worker import mse, toy_data
+
+
+class Noisy(torch.nn.Module):
+    """A model whose loss draws global random numbers, so resume must restore the RNG too."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.net = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x + 0.1 * torch.randn_like(x))
+
+
+def _cfg(tmp: Path, **kw) -> TrainConfig:
+    base = dict(
+        steps=8, batch_size=3, lr=0.02, warmup_steps=2, ema_decay=0.9, device="cpu", out=str(tmp), seed=3
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_loss_goes_down_on_toy_regression(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    model = torch.nn.Linear(3, 1)
+    res = train(
+        model,
+        mse,
+        toy_data(64),
+        TrainConfig(steps=150, batch_size=16, lr=0.05, device="cpu", out=str(tmp_path)),
+    )
+    assert res.final_loss < res.first_loss / 20
+    rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["step"] == 150 and "samples_per_s" in rows[-1] and "lr" in rows[-1]
+    assert (tmp_path / "metrics.csv").read_text().splitlines()[0].startswith("step,loss")
+    assert (tmp_path / "run.json").is_file()
+
+
+def test_resume_is_bit_for_bit(tmp_path: Path) -> None:
+    data = toy_data(10)  # 3 batches per epoch: the interruption lands mid-epoch, the run spans epochs
+    torch.manual_seed(0)
+    full = Noisy()
+    train(full, mse, data, _cfg(tmp_path / "full", ckpt_every=100, schedule="cosine"))
+
+    torch.manual_seed(0)
+    part = Noisy()
+    train(part, mse, data, _cfg(tmp_path / "part", stop_after=4, ckpt_every=100, schedule="cosine"))
+    torch.manual_seed(123)  # a fresh process: different global RNG, fresh weights
+    resumed = Noisy()
+    res = train(resumed, mse, data, _cfg(tmp_path / "part", resume=True, ckpt_every=100, schedule="cosine"))
+    assert res.start_step == 4 and res.steps == 8
+    for (k, a), b in zip(full.state_dict().items(), resumed.state_dict().values()):
+        assert torch.equal(a, b), k
+    ema_full = load_file(str(tmp_path / "full/checkpoints/last/ema.safetensors"))
+    ema_res = load_file(str(tmp_path / "part/checkpoints/last/ema.safetensors"))
+    assert all(torch.equal(ema_full[k], ema_res[k]) for k in ema_full)
+    steps = [json.loads(x)["step"] for x in (tmp_path / "part/metrics.jsonl").read_text().splitlines()]
+    assert steps == sorted(set(steps)) and steps[-1] == 8
+
+
+def test_checkpoint_layout_and_round_trip(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    model = torch.nn.Linear(3, 1)
+    train(
+        model, mse, toy_data(), _cfg(tmp_path, steps=6, ckpt_every=2, keep_last=2), config={"model": {"w": 3}}
+    )
+    root = tmp_path / "checkpoints"
+    assert ckpt.list_checkpoints(root) == [4, 6]
+    last = root / "last"
+    assert last.resolve().name == "00000006"
+    assert {p.name for p in last.iterdir()} == {
+        "model.safetensors",
+        "ema.safetensors",
+        "config.json",
+        "train_state.pt",
+    }
+    state, config = ckpt.load_weights(tmp_path, ema=False)
+    assert config["model"] == {"w": 3} and config["step"] == 6 and config["train"]["steps"] == 6
+    for k, v in model.state_dict().items():
+        assert torch.equal(state[k], v)
+    ema_state, _ = ckpt.load_weights(tmp_path)
+    assert not torch.equal(ema_state["weight"], state["weight"])
+    ts = ckpt.load_train_state(last)
+    assert ts["step"] == 6 and "optimizer" in ts and len(ts["rng"]) == 1
+
+
+def test_ddp_prefix_is_stripped(tmp_path: Path) -> None:
+    model = torch.nn.Linear(2, 2)
+    sd = {"module._orig_mod." + k: v for k, v in model.state_dict().items()}
+    ckpt.save_checkpoint(tmp_path, 1, sd, {"a": 1})
+    state, _ = ckpt.load_weights(tmp_path / "last")
+    assert set(state) == {"weight", "bias"}
+
+
+def test_crash_mid_save_keeps_previous_last(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    model = torch.nn.Linear(2, 2)
+    ckpt.save_checkpoint(tmp_path, 1, model.state_dict(), {"a": 1}, {"step": 1})
+    before = load_file(str(tmp_path / "last" / "model.safetensors"))
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(ckpt.torch, "save", boom)  # fails after the weights were written
+    with torch.no_grad():
+        model.weight.add_(1.0)
+    with pytest.raises(OSError):
+        ckpt.save_checkpoint(tmp_path, 2, model.state_dict(), {"a": 1}, {"step": 2})
+    assert ckpt.list_checkpoints(tmp_path) == [1]
+    assert not list(tmp_path.glob(".tmp-*"))
+    after = load_file(str(tmp_path / "last" / "model.safetensors"))
+    assert torch.equal(before["weight"], after["weight"])
+    assert ckpt.read_checkpoint_config(tmp_path / "last")["step"] == 1
+
+
+def test_refuses_empty_data_and_existing_output(tmp_path: Path) -> None:
+    empty = torch.utils.data.TensorDataset(torch.zeros(0, 3), torch.zeros(0, 1))
+    with pytest.raises(GevrmError, match="no samples"):
+        train(torch.nn.Linear(3, 1), mse, empty, _cfg(tmp_path))
+    train(torch.nn.Linear(3, 1), mse, toy_data(), _cfg(tmp_path, steps=1))
+    with pytest.raises(ConfigError, match="--resume"):
+        train(torch.nn.Linear(3, 1), mse, toy_data(), _cfg(tmp_path, steps=1))
+    with pytest.raises(ConfigError, match="fsdp"):
+        train(torch.nn.Linear(3, 1), mse, toy_data(), _cfg(tmp_path / "f", sharding="fsdp"))
+    with pytest.raises(ConfigError, match="ema_decay"):
+        TrainConfig(ema_decay=1.5)
+
+
+def test_schedule_warmup_then_cosine() -> None:
+    f = lr_lambda(TrainConfig(steps=10, lr=1.0, warmup_steps=4, schedule="cosine", min_lr=0.1))
+    assert f(0) == pytest.approx(0.2) and f(3) == pytest.approx(0.8)
+    assert f(4) == pytest.approx(1.0) and f(10) == pytest.approx(0.1)
+    assert lr_lambda(TrainConfig(steps=10, warmup_steps=0))(7) == 1.0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_process_ddp_matches_doubled_batch(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import multiprocessing as mp
+
+    from . import _ddp_worker
+
+    port = _free_port()
+    # rank 1 in a spawned process, rank 0 here (one interpreter start less)
+    child = mp.get_context("spawn").Process(
+        target=_ddp_worker.run, args=(1, 2, port, str(tmp_path / "ddp"), 4)
+    )
+    child.start()
+    with monkeypatch.context() as m:
+        for k, v in _ddp_worker.torchrun_env(0, 2, port).items():
+            m.setenv(k, v)
+        _ddp_worker.run(0, 2, port, str(tmp_path / "ddp"), 4, set_env=False)
+    child.join(timeout=120)
+    assert child.exitcode == 0
+    with monkeypatch.context() as m:
+        for k, v in _ddp_worker.torchrun_env(0, 1, _free_port()).items():
+            m.setenv(k, v)
+        _ddp_worker.run(0, 1, 0, str(tmp_path / "one"), 8, set_env=False)
+    a, _ = ckpt.load_weights(tmp_path / "ddp", ema=False)
+    b, _ = ckpt.load_weights(tmp_path / "one", ema=False)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6)
+    torch.manual_seed(0)  # the update really moved the weights
+    start = torch.nn.Linear(3, 1)
+    assert not torch.allclose(start.weight, a["weight"])

@@ -1,0 +1,108 @@
+"""Exact t-SNE (numpy) and `gevrm viz tsne`: clusters separate, perplexity is calibrated, views per checkpoint."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from viz_helpers import rrd_entities, two_clusters, write_embeddings
+
+from gevrm_cli.cli.app import run
+from gevrm_cli.errors import ConfigError, DatasetFormatError
+from gevrm_cli.viz.embeddings import knn_accuracy, load_embeddings, time_in_trajectory
+from gevrm_cli.viz.tsne import TSNEConfig, _sq_dists, conditional_probabilities, kl_divergence, tsne
+
+
+def _nearest_centroid_acc(xy: np.ndarray, lab: np.ndarray) -> float:
+    cents = np.stack([xy[lab == c].mean(0) for c in (0, 1)])
+    pred = np.argmin(((xy[:, None] - cents[None]) ** 2).sum(-1), axis=1)
+    return float((pred == lab).mean())
+
+
+def test_two_gaussian_clusters_separate() -> None:
+    x, lab = two_clusters(160, 20, gap=6.0, seed=0)
+    xy = tsne(x, TSNEConfig(perplexity=20, n_iter=400, seed=0))
+    assert xy.shape == (160, 2) and xy.dtype == np.float32
+    assert _nearest_centroid_acc(xy, lab) >= 0.95
+    # and it optimised something: the layout is far more faithful than a random one
+    rng = np.random.default_rng(1)
+    assert kl_divergence(x, xy, 20) < 0.6 * kl_divergence(x, rng.normal(size=xy.shape), 20)
+
+
+def test_perplexity_binary_search_hits_target() -> None:
+    x = np.random.default_rng(0).normal(size=(120, 5))
+    for perp in (5.0, 15.0):
+        p = conditional_probabilities(_sq_dists(x), perp)
+        np.testing.assert_allclose(p.sum(1), 1.0, atol=1e-9)
+        assert np.all(np.diag(p) == 0)
+        h = -(p * np.log(np.where(p > 0, p, 1.0))).sum(1)
+        np.testing.assert_allclose(np.exp(h), perp, rtol=1e-3)
+
+
+def test_deterministic_and_edge_sizes() -> None:
+    x = np.random.default_rng(0).normal(size=(30, 4))
+    cfg = TSNEConfig(n_iter=50, seed=3)
+    np.testing.assert_array_equal(tsne(x, cfg), tsne(x, cfg))
+    assert tsne(x[:1]).shape == (1, 2)
+    assert tsne(x[:3]).shape == (3, 2)
+    assert tsne(x[:6], TSNEConfig(n_iter=20)).shape == (6, 2)  # perplexity clamped to (N-1)/3
+    with pytest.raises(ValueError):
+        tsne(np.full((5, 2), np.nan))
+    with pytest.raises(ConfigError):
+        TSNEConfig(perplexity=0)
+
+
+def test_knn_and_time_helpers() -> None:
+    xy = np.array([[0, 0], [0, 0.1], [5, 5], [5, 5.1]], float)
+    assert knn_accuracy(xy, ["a", "a", "b", "b"], k=1) == 1.0
+    t = time_in_trajectory(np.array([0, 0, 0, 1]), ["a", "a", "a", "a"], np.array([10, 20, 30, 7]))
+    np.testing.assert_allclose(t, [0.0, 0.5, 1.0, 0.0])
+
+
+def test_cli_two_views_side_by_side(tmp_path: Path) -> None:
+    sa = write_embeddings(tmp_path / "sa.npz", gap=8.0)
+    nosa = write_embeddings(tmp_path / "nosa.h5", gap=0.0, goal_key="z_goal")  # h5 and the z_goal alias
+    rrd = tmp_path / "tsne.rrd"
+    args = [
+        "viz",
+        "tsne",
+        "--embeddings",
+        str(sa),
+        "--embeddings",
+        str(nosa),
+        "--label",
+        "SA",
+        "--label",
+        "no-SA",
+    ]
+    assert (
+        run([*args, "--iters", "300", "--perplexity", "10", "--save", str(rrd), "--png", str(tmp_path)]) == 0
+    )
+    ents = rrd_entities(rrd)
+    assert "AnnotationContext:context" in ents["/tsne"]["cols"]
+    for name in ("SA", "no-SA"):
+        for view in ("by_task", "by_time"):
+            for part in ("current", "goal"):
+                e = ents[f"/tsne/{name}/{view}/{part}"]
+                assert e["static_rows"] == 1 and "Points2D:labels" in e["cols"]
+        assert "Points2D:class_ids" in ents[f"/tsne/{name}/by_task/current"]["cols"]
+        assert "Points2D:colors" in ents[f"/tsne/{name}/by_time/current"]["cols"]
+    summary = json.loads(rrd.with_suffix(".json").read_text())
+    assert summary["SA/current_points"] == 60 and summary["tasks"] == 2
+    assert summary["SA/current_knn_task_acc"] >= 0.95 > summary["no-SA/current_knn_task_acc"]
+    assert Path(summary["png"]).stat().st_size > 1000
+
+
+def test_cli_and_loader_errors(tmp_path: Path) -> None:
+    assert run(["viz", "tsne", "--save", str(tmp_path / "x.rrd")]) == 2
+    assert (
+        run(["viz", "tsne", "--policy", str(tmp_path), "--save", str(tmp_path / "x.rrd")]) == 2
+    )  # no --data
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, z=np.zeros((3, 2)))
+    with pytest.raises(DatasetFormatError, match="missing arrays"):
+        load_embeddings(bad)
+    emb = load_embeddings(write_embeddings(tmp_path / "e.npz", gap=1.0, n=10))
+    assert len(emb) == 10 and emb.z_goal is not None and emb.goal_frame[0] == 5

@@ -34,6 +34,8 @@ class Stage:
     outputs: list[str]
     """Paths (relative to the run folder) that must exist for the stage to count as done."""
     description: str = ""
+    resume_dir: str | None = None
+    """A training output folder: resumed when it has checkpoints/last, else started afresh."""
 
 
 @dataclass
@@ -98,11 +100,16 @@ def run_stages(
         if on_stage:
             on_stage(st, "start", 0.0)
         t0 = time.perf_counter()
+        argv = list(st.argv)
+        if st.resume_dir is not None:  # continue a killed training run, or start one
+            argv.append(
+                "--resume" if (run_dir / st.resume_dir / "checkpoints" / "last").exists() else "--overwrite"
+            )
         with open(log_path, "w") as logf:
-            logf.write(f"$ {cmd}\n")
+            logf.write(f"$ gevrm {shlex.join(argv)}\n")
             logf.flush()
             proc = subprocess.run(
-                [sys.executable, "-m", "gevrm_cli", *st.argv],
+                [sys.executable, "-m", "gevrm_cli", *argv],
                 cwd=run_dir,
                 stdout=logf,
                 stderr=None,  # progress bars stay on the terminal
@@ -122,3 +129,535 @@ def run_stages(
             on_stage(st, "done", dt)
     result.seconds = time.perf_counter() - t_all
     return result
+
+
+# --------------------------------------------------------------------------- the demo's plan
+
+
+@dataclass
+class DemoConfig:
+    """What `gevrm demo` runs. Defaults: the 30-minute run on 2 CPU cores; ``quick`` is a smoke run."""
+
+    out: Path = Path("runs/demo")
+    quick: bool = False
+    """Smoke run (< 5 min): every stage on a tiny budget; numbers are not meaningful."""
+    workers: int = 2
+    """Processes for collection."""
+    recipes: Path | None = None
+    """Folder with vae.yaml, planner.yaml, policy.yaml (default: the repo's recipes/minicalvin)."""
+    episodes_per_scene: int = 4
+    """Play episodes collected per training scene (A, B, C)."""
+    heldout_episodes: int = 2
+    """Scene-D play episodes for goal generation and metrics."""
+    image_size: int = 64
+    """Static camera side (px) for collection, training and evaluation."""
+    vae_steps: int = 400
+    planner_steps: int = 600
+    policy_steps: int = 1500
+    chains: int = 5
+    """Evaluation chains per arm (clean + 5 perturbations)."""
+    ep_len: int = 180
+    """Steps per subtask in evaluation (CALVIN: 360; shorter to fit the budget, labelled in the report)."""
+    generate_samples: int = 8
+    tables: bool = False
+    """Also run the ablations and sweeps of the paper's tables (recipes/minicalvin/README.md):
+    oracle goals, no state alignment (λ = 0), the MLP policy, each under the five perturbations,
+    planner sampling steps 50/40/30/20/10 (Table 6) and open-loop action steps 1–4 (Table 7)."""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.quick:
+            self.episodes_per_scene, self.heldout_episodes = 1, 1
+            self.vae_steps, self.planner_steps, self.policy_steps = 20, 20, 30
+            self.chains, self.ep_len, self.generate_samples = 1, 40, 2
+
+
+def default_recipes() -> Path:
+    here = Path(__file__).resolve().parents[1] / "recipes" / "minicalvin"
+    if not (here / "policy.yaml").exists():
+        raise GevrmError(f"{here}: recipes not found; run from a gevrm source checkout or pass --recipes DIR")
+    return here
+
+
+def plan(cfg: DemoConfig) -> list[Stage]:
+    """The commands of the demo, in order (paths relative to the run folder)."""
+    r = (cfg.recipes or default_recipes()).resolve()
+    px = str(cfg.image_size)
+    cam = ["--static-size", px, "--gripper-size", "32"]
+    seed = ["--seed", str(cfg.seed)]
+    arms = "none" if cfg.quick else "all"
+    return [
+        Stage(
+            "collect",
+            [
+                "collect",
+                "--scenes",
+                "A,B,C",
+                "--episodes",
+                str(cfg.episodes_per_scene),
+                "--out",
+                "data/abc",
+                "--workers",
+                str(cfg.workers),
+                *cam,
+                *seed,
+                "--resume",
+            ],
+            ["data/abc/training/ep_start_end_ids.npy"],
+            "expert play on scenes A, B, C",
+        ),
+        Stage(
+            "collect-heldout",
+            [
+                "collect",
+                "--scenes",
+                "D",
+                "--episodes",
+                str(cfg.heldout_episodes),
+                "--split",
+                "validation",
+                "--out",
+                "data/d",
+                "--workers",
+                str(cfg.workers),
+                *cam,
+                "--seed",
+                str(cfg.seed + 1000),
+                "--resume",
+            ],
+            ["data/d/validation/ep_start_end_ids.npy"],
+            "held-out expert play on scene D",
+        ),
+        Stage(
+            "ingest",
+            ["ingest", "calvin", "data/abc/training", "--out", "data/abc.h5", "--overwrite"],
+            ["data/abc.h5"],
+        ),
+        Stage(
+            "ingest-heldout",
+            ["ingest", "calvin", "data/d/validation", "--out", "data/d.h5", "--overwrite"],
+            ["data/d.h5"],
+        ),
+        Stage(
+            "train-vae",
+            [
+                "train",
+                "vae",
+                "--recipe",
+                str(r / "vae.yaml"),
+                "--data",
+                "data/abc.h5",
+                "--out",
+                "vae",
+                "--steps",
+                str(cfg.vae_steps),
+                *seed,
+            ],
+            ["vae/checkpoints/last"],
+            resume_dir="vae",
+        ),
+        Stage(
+            "train-planner",
+            [
+                "train",
+                "planner",
+                "--recipe",
+                str(r / "planner.yaml"),
+                "--data",
+                "data/abc.h5",
+                "--vae",
+                "vae",
+                "--out",
+                "planner",
+                "--steps",
+                str(cfg.planner_steps),
+                *seed,
+            ],
+            ["planner/checkpoints/last"],
+            resume_dir="planner",
+        ),
+        Stage(
+            "train-policy",
+            [
+                "train",
+                "policy",
+                "--recipe",
+                str(r / "policy.yaml"),
+                "--data",
+                "data/abc.h5",
+                "--out",
+                "policy",
+                "--steps",
+                str(cfg.policy_steps),
+                *seed,
+            ],
+            ["policy/checkpoints/last"],
+            resume_dir="policy",
+        ),
+        Stage(
+            "generate",
+            [
+                "generate",
+                "--planner",
+                "planner",
+                "--data",
+                "data/d.h5",
+                "--out",
+                "goals.h5",
+                "--max-samples",
+                str(cfg.generate_samples),
+                *seed,
+                "--overwrite",
+            ],
+            ["goals.h5"],
+            "goal videos for held-out scene-D episodes",
+        ),
+        Stage(
+            "metrics",
+            ["metrics", "goals.h5", "--metrics", "ssim,psnr", "--out", "metrics.json", "--force"],
+            ["metrics.json"],
+        ),
+        Stage(
+            "eval-expert",
+            [
+                "eval",
+                "--policy",
+                "expert",
+                "--chains",
+                str(cfg.chains),
+                "--scene",
+                "D",
+                *cam,
+                "--ep-len",
+                str(cfg.ep_len),
+                "--out",
+                "eval/expert",
+                *seed,
+                "--resume",
+            ],
+            ["eval/expert/results.json"],
+            "the scripted expert (upper bound)",
+        ),
+        Stage(
+            "eval-gevrm",
+            [
+                "eval",
+                "--policy",
+                "gevrm",
+                "--checkpoint",
+                "gevrm.yaml",
+                "--chains",
+                str(cfg.chains),
+                "--scene",
+                "D",
+                *cam,
+                "--ep-len",
+                str(cfg.ep_len),
+                "--perturb",
+                arms,
+                "--out",
+                "eval/gevrm",
+                "--video",
+                "videos",
+                "--video-count",
+                "1",
+                *seed,
+                "--resume",
+            ],
+            ["eval/gevrm/results.json"],
+            "GEVRM closed loop, clean and under each perturbation",
+        ),
+        Stage(
+            "viz",
+            ["viz", "goals", "goals.h5", "--save", "goals.rrd"],
+            ["goals.rrd"],
+            "generated vs real goals in rerun",
+        ),
+    ]
+
+
+def write_gevrm_yaml(run_dir: Path, name: str = "gevrm", policy: str = "policy", **settings: Any) -> Path:
+    """The closed-loop settings `gevrm eval --policy gevrm` reads (Algorithm 1, paper test hyperparameters)."""
+    import yaml
+
+    p = run_dir / f"{name}.yaml"
+    body = {
+        "checkpoint": str(run_dir / policy / "checkpoints" / "last"),
+        "planner": str(run_dir / "planner" / "checkpoints" / "last"),
+        "goals": "planner",
+        "replan_every": 20,
+        "action_chunk": 1,
+        **settings,
+    }
+    p.write_text(yaml.safe_dump(body, sort_keys=False))
+    return p
+
+
+# Policies of the paper's Table 2/3 on the embedded benchmark: (eval name, yaml settings, policy run).
+TABLE_POLICIES = {
+    "gevrm": ({}, "policy"),
+    "oracle-goals": ({"goals": "oracle"}, "policy"),
+    "no-sa": ({}, "policy_nosa"),
+    "mlp": ({}, "policy_mlp"),
+}
+TABLE6_STEPS = (50, 40, 30, 20, 10)
+TABLE7_CHUNKS = (1, 2, 3, 4)
+
+
+def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
+    """Extra stages for the paper's tables: ablation policies, their evals, and the two sweeps."""
+    seed = ["--seed", str(cfg.seed)]
+    cam = ["--static-size", str(cfg.image_size), "--gripper-size", "32"]
+    arms = "none" if cfg.quick else "all"
+    stages = []
+    for run_name, sets in (
+        ("policy_nosa", ["--set", "model.sa_lambda=0"]),
+        ("policy_mlp", ["--set", "model.kind=mlp"]),
+    ):
+        stages.append(
+            Stage(
+                f"train-{run_name.replace('_', '-')}",
+                ["train", "policy", "--recipe", str(r / "policy.yaml"), "--data", "data/abc.h5", "--out", run_name,
+                 "--steps", str(cfg.policy_steps), *sets, *seed],
+                [f"{run_name}/checkpoints/last"],
+                resume_dir=run_name,
+            )
+        )  # fmt: skip
+
+    def ev(name: str, yaml_name: str, perturb: str) -> Stage:
+        return Stage(
+            f"eval-{name}",
+            ["eval", "--policy", "gevrm", "--checkpoint", f"{yaml_name}.yaml", "--chains", str(cfg.chains), "--scene",
+             "D", *cam, "--ep-len", str(cfg.ep_len), "--perturb", perturb, "--out", f"eval/{name}", *seed, "--resume"],
+            [f"eval/{name}/results.json"],
+        )  # fmt: skip
+
+    for name in ("oracle-goals", "no-sa", "mlp"):
+        stages.append(ev(name, name, arms))
+    for steps in TABLE6_STEPS:
+        stages.append(ev(f"steps-{steps}", f"steps-{steps}", "none"))
+    for k in TABLE7_CHUNKS:
+        stages.append(ev(f"chunk-{k}", f"chunk-{k}", "none"))
+    return stages
+
+
+def write_table_yamls(run_dir: Path) -> None:
+    for name, (settings, policy) in TABLE_POLICIES.items():
+        write_gevrm_yaml(run_dir, name, policy, **settings)
+    for steps in TABLE6_STEPS:
+        write_gevrm_yaml(run_dir, f"steps-{steps}", planner_steps=steps)
+    for k in TABLE7_CHUNKS:
+        write_gevrm_yaml(run_dir, f"chunk-{k}", action_chunk=k)
+
+
+# --------------------------------------------------------------------------- the report
+
+
+def _load(p: Path) -> dict[str, Any] | None:
+    return json.loads(p.read_text()) if p.exists() else None
+
+
+def _fmt_ci(ci: list[float] | None) -> str:
+    return f"{ci[0]:.2f}–{ci[1]:.2f}" if ci else ""
+
+
+def eval_rows(name: str, res: dict[str, Any]) -> list[list[str]]:  # terminal summary
+    """Rows in the paper's Table 2/3 layout: success for 1..5 chained instructions and avg. length."""
+    rows = []
+    for arm, a in res.get("arms", {}).items():
+        sr = a.get("chain_sr", {})
+        rows.append(
+            [f"{name} ({arm})", str(a.get("n", ""))]
+            + [f"{100 * sr.get(str(k), 0.0):.0f}%" for k in range(1, 6)]
+            + [f"{a.get('avg_len', 0.0):.2f}", _fmt_ci(a.get("avg_len_ci95"))]
+        )
+    return rows
+
+
+def _step_time(eval_dir: Path) -> float | None:
+    """Wall seconds per control step over the clean arm's chains (policy + planner + sim)."""
+    p = eval_dir / "chains.jsonl"
+    if not p.exists():
+        return None
+    secs = steps = 0.0
+    for line in p.read_text().splitlines():
+        r = json.loads(line)
+        if r.get("arm") == "clean":
+            secs += float(r.get("elapsed_s", 0.0))
+            steps += float(sum(r.get("steps", [])))
+    return secs / steps if steps else None
+
+
+def build_report(cfg: DemoConfig, result: DemoResult) -> dict[str, Any]:
+    run = result.run_dir
+    metrics = _load(run / "metrics.json")
+    evals: dict[str, Any] = {}
+    for d in sorted((run / "eval").glob("*")) if (run / "eval").exists() else []:
+        res = _load(d / "results.json")
+        if res:
+            evals[d.name] = {
+                "arms": res.get("arms", {}),
+                "delta_vs_clean": res.get("delta_vs_clean"),
+                "perturbed_average": res.get("perturbed_average"),
+                "not_comparable_because": res.get("not_comparable_because"),
+                "seconds_per_step": _step_time(d),
+            }
+    videos = (
+        sorted(str(p.relative_to(run)) for p in (run / "videos").glob("*.mp4"))
+        if (run / "videos").exists()
+        else []
+    )
+    return {
+        "quick": cfg.quick,
+        "meaningful": not cfg.quick,
+        "run_dir": str(run),
+        "seconds": result.seconds,
+        "stages": [s.__dict__ for s in result.stages],
+        "config": {k: str(v) if isinstance(v, Path) else v for k, v in cfg.__dict__.items()},
+        "goal_metrics": (metrics or {}).get("metrics", {}),
+        "eval": evals,
+        "artifacts": {"rrd": "goals.rrd", "videos": videos, "report_md": "report.md"},
+    }
+
+
+_TABLE2 = (("expert", "scripted expert (upper bound)"), ("gevrm", "GEVRM"), ("oracle-goals", "policy with oracle goals"),
+           ("no-sa", "GEVRM without state alignment (λ = 0)"), ("mlp", "MLP policy"))  # fmt: skip
+
+
+def _row(label: str, a: dict[str, Any]) -> str:
+    sr = a.get("chain_sr", {})
+    cells = [label, str(a.get("n", ""))] + [f"{100 * sr.get(str(k), 0.0):.0f}%" for k in range(1, 6)]
+    cells += [f"{a.get('avg_len', 0.0):.2f}", _fmt_ci(a.get("avg_len_ci95"))]
+    return "| " + " | ".join(cells) + " |"
+
+
+def report_markdown(rep: dict[str, Any]) -> str:
+    ev = rep["eval"]
+    lines = ["# gevrm demo report", ""]
+    if rep["quick"]:
+        lines += [
+            "> **Smoke run (`--quick`)**: every stage ran on a tiny budget; the numbers below are not meaningful.",
+            "",
+        ]
+    lines += [f"Run folder: `{rep['run_dir']}` — total {rep['seconds'] / 60:.1f} min.", ""]
+    lines += ["## Goal generation (paper Table 1 layout; held-out scene D)", ""]
+    gm = rep["goal_metrics"]
+    if gm:
+        lines += ["| metric | mean ± std | N |", "| --- | --- | --- |"]
+        for k, v in gm.items():
+            std = f" ± {v['std']:.3f}" if v.get("std") is not None else ""
+            lines.append(f"| {k.upper()} | {v['mean']:.3f}{std} | {v.get('n', '')} |")
+        lines += [
+            "",
+            "FID/FVD/LPIPS need pretrained weights (`gevrm doctor` lists them); SSIM/PSNR need none.",
+            "",
+        ]
+    head = [
+        "| policy | chains | 1 | 2 | 3 | 4 | 5 | avg. len | 95% CI |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    lines += [
+        "## Long-horizon success, clean (paper Table 2 layout; scene D after training on A, B, C)",
+        "",
+        *head,
+    ]
+    for key, label in _TABLE2:
+        if key in ev and "clean" in ev[key]["arms"]:
+            lines.append(_row(label, ev[key]["arms"]["clean"]))
+    perturbed = [(k, e) for k, e in ev.items() if len(e["arms"]) > 1]
+    if perturbed:
+        lines += [
+            "",
+            "## Under perturbations (paper Table 3/8 layout: avg. len, Δ vs the paired clean arm)",
+            "",
+        ]
+        arms = [a for a in next(iter(perturbed))[1]["arms"] if a != "clean"]
+        lines += ["| policy | clean | " + " | ".join(arms) + " | average |", "| --- " * (len(arms) + 3) + "|"]
+        for k, e in perturbed:
+            cells = [dict(_TABLE2).get(k, k), f"{e['arms']['clean']['avg_len']:.2f}"]
+            cells += [f"{e['arms'][a]['avg_len']:.2f}" for a in arms if a in e["arms"]]
+            avg = e.get("perturbed_average") or {}
+            cells.append(
+                f"{avg.get('avg_len', float('nan')):.2f}"
+                if isinstance(avg, dict) and "avg_len" in avg
+                else ""
+            )
+            lines.append("| " + " | ".join(cells) + " |")
+    sweeps = [("Planner sampling steps (paper Table 6 layout)", "steps-", "sampling steps"),
+              ("Open-loop action steps (paper Table 7 layout)", "chunk-", "action steps")]  # fmt: skip
+    for title, prefix, col in sweeps:
+        rows = sorted(
+            ((int(k[len(prefix) :]), e) for k, e in ev.items() if k.startswith(prefix)),
+            key=lambda x: -x[0] if prefix == "steps-" else x[0],
+        )
+        if not rows:
+            continue
+        lines += [
+            "",
+            f"## {title}",
+            "",
+            f"| {col} | chains | avg. len | 95% CI | s / control step |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        for n, e in rows:
+            a = e["arms"].get("clean", {})
+            t = e.get("seconds_per_step")
+            lines.append(
+                f"| {n} | {a.get('n', '')} | {a.get('avg_len', 0.0):.2f} | {_fmt_ci(a.get('avg_len_ci95'))} | {t:.3f} |"
+                if t
+                else f"| {n} | {a.get('n', '')} | {a.get('avg_len', 0.0):.2f} | | |"
+            )
+        if prefix == "chunk-" and "mlp" in ev:
+            t = ev["mlp"].get("seconds_per_step")
+            a = ev["mlp"]["arms"].get("clean", {})
+            lines.append(
+                f"| MLP | {a.get('n', '')} | {a.get('avg_len', 0.0):.2f} | {_fmt_ci(a.get('avg_len_ci95'))} | {t:.3f} |"
+                if t
+                else ""
+            )
+    why = next(
+        (e.get("not_comparable_because") for e in ev.values() if e.get("not_comparable_because")), None
+    )
+    if why:
+        lines += [
+            "",
+            "Not comparable to published CALVIN numbers: "
+            + "; ".join(why if isinstance(why, list) else [str(why)])
+            + ".",
+        ]
+    lines += [
+        "",
+        "## Stages and the commands that produced them",
+        "",
+        "| stage | status | time | command |",
+        "| --- | --- | --- | --- |",
+    ]
+    for s in rep["stages"]:
+        lines.append(f"| {s['name']} | {s['status']} | {s['seconds']:.0f} s | `{s['command']}` |")
+    lines += [
+        "",
+        "## Artefacts",
+        "",
+        f"- rerun recording: `{rep['artifacts']['rrd']}` (open with `rerun {rep['artifacts']['rrd']}`)",
+    ]
+    lines += [f"- rollout video: `{v}`" for v in rep["artifacts"]["videos"]]
+    lines += ["- logs of every stage: `logs/`", ""]
+    return "\n".join(lines)
+
+
+def run_demo(cfg: DemoConfig, on_stage: Callable[[Stage, str, float], None] | None = None) -> dict[str, Any]:
+    """Run (or resume) the demo; write report.md and report.json in the run folder; return the report."""
+    run = cfg.out.resolve()
+    run.mkdir(parents=True, exist_ok=True)
+    write_gevrm_yaml(run)
+    if cfg.tables:
+        write_table_yamls(run)
+    stages = plan(cfg)
+    result = run_stages(run, stages, on_stage=on_stage)
+    rep = build_report(cfg, result)
+    write_json(run / "report.json", rep)
+    from gevrm_cli.utils import atomic_path
+
+    with atomic_path(run / "report.md") as tmp:
+        tmp.write_text(report_markdown(rep))
+    return rep

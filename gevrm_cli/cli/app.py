@@ -48,52 +48,35 @@ def _root(
     _state["debug"] = debug or os.environ.get("GEVRM_DEBUG") == "1"
 
 
+# One readable list, in pipeline order: (name, module, attribute, kind, help). Command modules
+# import their heavy stages lazily, so `gevrm --help` stays fast.
+COMMANDS: list[tuple[str, str, str, str, str | None]] = [
+    ("demo", "demo", "demo", "command", "Run the whole pipeline on the embedded benchmark and write one report."),
+    ("collect", "collect", "collect", "command", "Collect scripted-expert play data in the CALVIN-like scenes (CALVIN format)."),
+    ("ingest", "ingest", "app", "group", "Convert CALVIN, Bridge, teleop or LeRobot data into one gevrm HDF5 file."),
+    ("info", "info", "info", "command", "Summarise (and with --validate, check) a gevrm HDF5 dataset."),
+    ("train", "train", "app", "group", "Train the planner VAE, the planner DiT or the goal-guided policy."),
+    ("encode", "encode", "encode", "command", "VAE-encode training clips once, for fast planner training."),
+    ("generate", "generate", "generate", "command", "Sample goal videos with a trained planner into a generated-goals HDF5."),
+    ("metrics", "metrics", "metrics", "command", "Score generated goals: FID, FVD, LPIPS, SSIM, PSNR (paper Table 1)."),
+    ("eval", "eval", "eval_cmd", "command", "Evaluate a policy closed-loop on the CALVIN protocol, clean and perturbed."),
+    ("embed", "embed", "embed", "command", "Export a policy's state encodings z, ẑ of a dataset (for the t-SNE view)."),
+    ("viz", "viz", "app", "group", "Visualise datasets, goals, t-SNE, perturbations and rollouts in rerun."),
+    ("doctor", "doctor", "doctor", "command", "Check rendering, packages, devices, metric weights and calvin_env."),
+]  # fmt: skip
+
+
 def _register() -> None:
-    # Command modules import their heavy stages lazily, so `gevrm --help` stays fast.
-    from gevrm_cli.cli import info, ingest
+    import importlib
 
-    app.add_typer(
-        ingest.app, name="ingest", help="Convert CALVIN, Bridge or teleop data into one gevrm HDF5 file."
-    )
-    app.command("info", help="Summarise (and with --validate, check) a gevrm HDF5 dataset.")(info.info)
-    from gevrm_cli.cli import doctor as doctor_cli
-    from gevrm_cli.cli import eval as eval_cli
-
-    app.command("eval")(eval_cli.eval_cmd)  # help and Examples come from the docstrings
-    app.command("doctor")(doctor_cli.doctor)
-    from gevrm_cli.cli import embed as embed_cli
-    from gevrm_cli.cli import generate as generate_cli
-    from gevrm_cli.cli import train as train_cli
-
-    app.add_typer(
-        train_cli.app, name="train", help="Train the planner VAE, the planner DiT or the goal-guided policy."
-    )
-    app.command("generate", help="Sample goal videos with a trained planner into a generated-goals HDF5.")(
-        generate_cli.generate
-    )
-    from gevrm_cli.cli import encode as encode_cli
-
-    app.command("encode", help="VAE-encode training clips once, for fast planner training.")(
-        encode_cli.encode
-    )
-    app.command("embed", help="Export a policy's state encodings z, ẑ of a dataset (for the t-SNE view).")(
-        embed_cli.embed
-    )
-    from gevrm_cli.cli import metrics as metrics_cli
-
-    app.command("metrics", help="Score generated goals: FID, FVD, LPIPS, SSIM, PSNR (paper Table 1).")(
-        metrics_cli.metrics
-    )
-    from gevrm_cli.cli import viz as viz_cli
-
-    app.add_typer(
-        viz_cli.app, name="viz", help="Visualise datasets, goals, t-SNE and perturbations in rerun."
-    )
-    from gevrm_cli.cli import collect as collect_cli
-
-    app.command(
-        "collect", help="Collect scripted-expert play data in the CALVIN-like scenes (CALVIN format)."
-    )(collect_cli.collect)
+    for name, module, attr, kind, help_text in COMMANDS:
+        obj = getattr(importlib.import_module(f"gevrm_cli.cli.{module}"), attr)
+        if kind == "group":
+            app.add_typer(obj, name=name, help=help_text)
+        else:
+            # The docstring (summary + Examples) is the command's help page; the short text is
+            # its first line, so the table above documents it for readers of this file only.
+            app.command(name)(obj)
 
 
 _register()

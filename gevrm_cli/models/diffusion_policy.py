@@ -85,12 +85,16 @@ class DiffusionPolicy(GoalConditionedPolicy):
         z, z_hat = self.encode(obs, goal)
         sa, info = self.alignment_loss(z, z_hat)
         a = self.normalizer.normalize(actions)
+        cond = torch.cat([z, z_hat], dim=1)
+        n = self.config.score.noise_samples
+        if n > 1:  # n (k, ε) draws per sample on the same features: the encoder runs once
+            a, cond = a.repeat(n, 1, 1), cond.repeat(n, 1)
         b = a.shape[0]
         k = torch.randint(0, self.config.score.diffusion_steps, (b,), device=a.device)
         eps = torch.randn_like(a)
         abar = self.alpha_bars[k].view(b, 1, 1)
         x_k = abar.sqrt() * a + (1 - abar).sqrt() * eps  # forward process q(a_k | a_0)
-        eps_hat = self.score(torch.cat([z, z_hat], dim=1), x_k, k)
+        eps_hat = self.score(cond, x_k, k)
         bc = ((eps_hat - eps) ** 2).sum(-1).mean()  # J_φ (Eq. 4): sum over action dims, mean over B, H
         loss = bc + self.config.sa_lambda * sa
         return loss, {"bc_loss": bc.detach(), **info}

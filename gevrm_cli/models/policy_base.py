@@ -44,12 +44,17 @@ class ScoreNetConfig:
     """LayerNorm inside each block."""
     clip_sample: float = 2.0
     """Clip the sample to ±this after every reverse step (jaxrl_m: ±2)."""
+    noise_samples: int = 1
+    """Noise draws (k, ε) per training sample, sharing one encoder pass (jaxrl_m: 1). More draws give
+    the score network more gradient signal per (costly) image encoding: short CPU runs need it."""
 
     def __post_init__(self) -> None:
         if self.diffusion_steps < 1:
             raise ValueError(f"diffusion_steps={self.diffusion_steps}: must be >= 1")
         if self.time_dim < 2 or self.time_dim % 2:
             raise ValueError(f"time_dim={self.time_dim}: must be even and >= 2")
+        if self.noise_samples < 1:
+            raise ValueError(f"noise_samples={self.noise_samples}: must be >= 1")
         if self.num_blocks < 0 or self.hidden_dim < 1 or not 0.0 <= self.dropout < 1.0:
             raise ValueError("num_blocks >= 0, hidden_dim >= 1 and 0 <= dropout < 1 required")
 

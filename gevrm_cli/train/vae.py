@@ -42,6 +42,11 @@ class VAELossConfig:
     """Folder with the LPIPS AlexNet weights (see `gevrm metrics`)."""
     latent_weight: float = 0.0
     """MSE between spatial latents and their temporal-VAE reconstruction (Open-Sora VAE stage 1)."""
+    spatial_weight: float = 0.0
+    """L1 of the per-frame reconstruction that skips the temporal VAE (decode the spatial latents
+    directly). Gives a from-scratch spatial VAE a direct gradient path: without it the randomly
+    initialised temporal VAE sits between encoder and decoder and the decoder learns to ignore its
+    latents (outputs the mean frame). Open-Sora instead starts from a pretrained 2D VAE."""
     sample_posterior: bool = True
     """Decode posterior samples (Open-Sora) or the posterior means (a deterministic autoencoder that
     learns faster from scratch; the KL term still shapes the variances)."""
@@ -75,7 +80,9 @@ class VAETrainConfig:
 class TrainableVAE(VideoAutoencoder):
     """The VAE plus a training forward that also returns the posteriors (same state-dict keys)."""
 
-    def forward(self, x: torch.Tensor, sample: bool = True) -> dict[str, Any]:  # type: ignore[override]
+    def forward(  # type: ignore[override]
+        self, x: torch.Tensor, sample: bool = True, spatial: bool = False
+    ) -> dict[str, Any]:
         b, c, t, h, w = x.shape
         frames = x.permute(0, 2, 1, 3, 4).reshape(b * t, c, h, w)  # (B·T, 3, H, W)
         post_s = self.spatial_vae.module.encode(frames)
@@ -94,7 +101,10 @@ class TrainableVAE(VideoAutoencoder):
         x_rec = self.spatial_vae.decode(zs_rec)  # (B, 3, T, H, W)
         kl = post_s.kl().sum() / b + sum(p.kl().sum() for p in posts_t) / b
         n_latent = post_s.mean[0].numel() * t + sum(p.mean[0].numel() for p in posts_t)
-        return {"recon": x_rec, "kl": kl / n_latent, "zs": zs, "zs_rec": zs_rec}
+        out = {"recon": x_rec, "kl": kl / n_latent, "zs": zs, "zs_rec": zs_rec}
+        if spatial:  # per-frame reconstruction without the temporal VAE
+            out["recon_spatial"] = self.spatial_vae.decode(zs)
+        return out
 
 
 def _lpips(weights: str) -> torch.nn.Module:
@@ -114,10 +124,14 @@ def make_loss(cfg: VAELossConfig, perceptual: torch.nn.Module | None = None):
 
     def loss_fn(model: torch.nn.Module, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         x = batch["video"]
-        out = model(x, sample=cfg.sample_posterior)
+        out = model(x, sample=cfg.sample_posterior, spatial=cfg.spatial_weight > 0)
         rec = F.l1_loss(out["recon"].float(), x.float())
         loss = rec + cfg.kl_weight * out["kl"]
         info = {"l1": float(rec.detach()), "kl": float(out["kl"].detach())}
+        if cfg.spatial_weight > 0:
+            rec2d = F.l1_loss(out["recon_spatial"].float(), x.float())
+            loss = loss + cfg.spatial_weight * rec2d
+            info["l1_spatial"] = float(rec2d.detach())
         if cfg.latent_weight > 0:
             lat = F.mse_loss(out["zs_rec"].float(), out["zs"].detach().float())
             loss = loss + cfg.latent_weight * lat

@@ -1,0 +1,78 @@
+"""`gevrm demo`: the whole pipeline on the embedded benchmark, ending in one report."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from gevrm_cli.cli.console import err, out
+from gevrm_cli.cli.options import JsonOpt
+
+
+def demo(
+    out_dir: Annotated[
+        Path, typer.Option("--out", "-o", help="Run folder (reused stages are not redone).")
+    ] = Path("runs/demo"),
+    quick: Annotated[
+        bool, typer.Option("--quick", help="Smoke run in under 5 minutes (numbers not meaningful).")
+    ] = False,
+    workers: Annotated[
+        int, typer.Option("--workers", "-j", min=0, help="Processes for data collection.")
+    ] = 2,
+    recipes: Annotated[
+        Path | None, typer.Option("--recipes", help="Folder with vae/planner/policy.yaml.")
+    ] = None,
+    tables: Annotated[
+        bool,
+        typer.Option("--tables", help="Also run the ablations and sweeps of the paper's Tables 2, 3, 6, 7."),
+    ] = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Collect → ingest → train VAE, planner, policy → generate + metrics → eval (clean + 5 perturbations) → viz.
+
+    Runs each stage as the `gevrm` command a user would type (listed in the report), shows its
+    progress and time, and skips stages that already finished (rerun the same command to resume
+    after an interruption). Ends with RUN/report.md, RUN/report.json, RUN/goals.rrd, RUN/videos/*.mp4.
+
+    Examples:
+        gevrm demo --quick --out runs/smoke
+        gevrm demo --out runs/demo
+        gevrm demo --tables --out runs/minicalvin     # the paper's tables on the embedded benchmark
+    """
+    from gevrm_cli.demo import DemoConfig, run_demo
+    from gevrm_cli.utils import to_json_text
+
+    cfg = DemoConfig(out=out_dir, quick=quick, workers=workers, recipes=recipes, tables=tables)
+
+    def on_stage(stage, status: str, seconds: float) -> None:
+        if status == "start":
+            err.print(f"[bold cyan]▶ {stage.name}[/]  gevrm {' '.join(stage.argv[:2])} …", highlight=False)
+        elif status == "reused":
+            err.print(
+                f"[dim]✓ {stage.name}: already done ({seconds:.0f} s earlier), reused[/]", highlight=False
+            )
+        else:
+            err.print(f"[green]✓ {stage.name}[/] in {seconds:.0f} s", highlight=False)
+
+    rep = run_demo(cfg, on_stage=None if as_json else on_stage)
+    if as_json:
+        print(to_json_text(rep))
+        return
+    t = Table(
+        title="gevrm demo" + (" (smoke run: numbers not meaningful)" if quick else ""), title_justify="left"
+    )
+    for col in ("policy (arm)", "chains", "1", "2", "3", "4", "5", "avg. len", "95% CI"):
+        t.add_column(col)
+    from gevrm_cli.demo import eval_rows
+
+    for name, ev in rep["eval"].items():
+        for row in eval_rows(name, ev):
+            t.add_row(*row)
+    out.print(t)
+    gm = rep["goal_metrics"]
+    if gm:
+        out.print("goal metrics: " + ", ".join(f"{k.upper()} {v['mean']:.3f}" for k, v in gm.items()))
+    out.print(f"report: {Path(rep['run_dir']) / 'report.md'}  ({rep['seconds'] / 60:.1f} min)")

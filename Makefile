@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test lint format demo bench clean
+.PHONY: install test lint format demo demo-quick bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -28,10 +28,10 @@ format: $(STAMP)
 	$(BIN)/ruff format .
 
 demo: $(STAMP)
-	rm -rf runs/sample
-	$(BIN)/python -m gevrm_cli.data.samples runs/sample/training
-	$(BIN)/gevrm ingest calvin runs/sample/training --out runs/sample/sample.h5 --workers 2 --overwrite
-	$(BIN)/gevrm info runs/sample/sample.h5 --validate
+	$(BIN)/gevrm demo --out runs/demo
+
+demo-quick: $(STAMP)
+	$(BIN)/gevrm demo --quick --out runs/demo-quick
 
 bench: $(STAMP)
 	for f in bench/bench_*.py; do echo "== $$f"; $(BIN)/python $$f || exit 1; done

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import os
+import sys
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -66,6 +68,20 @@ def progress(unit: str = "it", enabled: bool = True) -> Iterator[RichReporter]:
     )
     with bar:
         yield RichReporter(bar, unit)
+
+
+@contextlib.contextmanager
+def c_stdout_to_stderr() -> Iterator[None]:
+    """pybullet prints from C straight to fd 1; keep stdout clean for tables and --json."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 def kv_table(title: str, rows: dict[str, Any]) -> Table:

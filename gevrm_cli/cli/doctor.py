@@ -7,21 +7,18 @@ gevrm doctor --json
 
 from __future__ import annotations
 
-import contextlib
 import importlib
 import importlib.metadata
 import importlib.util
 import os
 import subprocess
-import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
 import typer
 
-from gevrm_cli.cli.console import err, out
+from gevrm_cli.cli.console import c_stdout_to_stderr, err, out
 from gevrm_cli.cli.options import JsonOpt
 
 # File names from metrics.md §5 (what each metric's reference implementation downloads).
@@ -197,20 +194,6 @@ def _fixes(report: dict[str, Any]) -> list[str]:
     return fixes
 
 
-@contextlib.contextmanager
-def _c_stdout_to_stderr() -> Iterator[None]:
-    """pybullet prints from C straight to fd 1; keep stdout clean for tables and --json."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    os.dup2(2, 1)
-    try:
-        yield
-    finally:
-        sys.stdout.flush()
-        os.dup2(saved, 1)
-        os.close(saved)
-
-
 def doctor(
     require: Annotated[
         Optional[str],
@@ -240,7 +223,7 @@ def doctor(
     unknown = [r for r in wanted if r not in REQUIREMENTS]
     if unknown:
         raise ConfigError("--require", unknown[0], f"unknown check (known: {', '.join(REQUIREMENTS)})")
-    with _c_stdout_to_stderr():
+    with c_stdout_to_stderr():
         report: dict[str, Any] = {
             "packages": check_packages(),
             "render": {r: check_render(r) for r in ("tiny", "egl")},

@@ -10,29 +10,13 @@ from __future__ import annotations
 
 import contextlib
 import os
-import sys
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-from gevrm_cli.cli.console import err, out, progress
+from gevrm_cli.cli.console import c_stdout_to_stderr, err, out, progress
 from gevrm_cli.cli.options import JsonOpt, OverwriteOpt, RecipeOpt, ResumeOpt, SeedOpt, SetOpt, WorkersOpt
-
-
-@contextlib.contextmanager
-def _c_stdout_to_stderr() -> Iterator[None]:
-    """pybullet prints from C straight to fd 1; keep stdout clean for tables and --json."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    os.dup2(2, 1)
-    try:
-        yield
-    finally:
-        sys.stdout.flush()
-        os.dup2(saved, 1)
-        os.close(saved)
 
 
 def eval_cmd(
@@ -161,7 +145,7 @@ def eval_cmd(
             observer = RolloutLogger(
                 stack.enter_context(open_recording("gevrm_eval", sinks, recording_name=f"eval {cfg.policy}"))
             )
-        stack.enter_context(_c_stdout_to_stderr())
+        stack.enter_context(c_stdout_to_stderr())
         bar = stack.enter_context(progress("chain", enabled=not as_json and rank0))
         result = run_eval(cfg, progress=bar, observer=observer)
     if not result.complete:

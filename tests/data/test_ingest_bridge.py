@@ -7,14 +7,9 @@ import json
 import os
 import pickle
 import shutil
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import cv2
-import h5py
 import numpy as np
 import pytest
 
@@ -23,6 +18,7 @@ from gevrm_cli.data.ingest.bridge import BridgeOptions, binarize_gripper, ingest
 from gevrm_cli.data.reader import open_dataset
 from gevrm_cli.data.samples_bridge import make_bridge_numpy, make_bridge_raw
 from gevrm_cli.errors import DatasetFormatError, UnsafePickleError
+from tests.data.ingest_helpers import assert_same_h5, kill_mid_run
 
 LENGTHS = (6, 9, 5)
 
@@ -297,62 +293,6 @@ def test_cli_bridge(raw_src: Path, tmp_path: Path, capsys: pytest.CaptureFixture
 
 
 # --------------------------------------------------------------------------- resume
-def h5_contents(path: Path) -> dict[str, object]:
-    out: dict[str, object] = {}
-    with h5py.File(path, "r") as f:
-
-        def visit(name: str, obj: object) -> None:
-            if isinstance(obj, h5py.Dataset):
-                out[name] = obj[...]
-
-        f.visititems(visit)
-        out["attrs"] = {k: v for k, v in f.attrs.items() if k not in ("created_at",)}
-    return out
-
-
-def assert_same_h5(a: Path, b: Path) -> None:
-    ca, cb = h5_contents(a), h5_contents(b)
-    assert ca.keys() == cb.keys()
-    for k in ca:
-        if k == "attrs":
-            assert ca[k].keys() == cb[k].keys()
-            for ak in ca[k]:
-                assert (
-                    np.array_equal(ca[k][ak], cb[k][ak])
-                    if isinstance(ca[k][ak], np.ndarray)
-                    else ca[k][ak] == cb[k][ak]
-                ), ak
-        else:
-            assert ca[k].shape == cb[k].shape and (ca[k] == cb[k]).all(), k
-
-
-def kill_mid_run(code: str, out: Path, min_episodes: int = 2, delay: float = 0.4) -> None:
-    """Run ``code`` (an ingest into ``out``) in a subprocess with a per-item delay and kill -9 it
-    once ``min_episodes`` episodes are committed."""
-    env = {**os.environ, "GEVRM_TEST_ITEM_DELAY": str(delay)}
-    proc = subprocess.Popen(
-        [sys.executable, "-c", code], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
-    )
-    side = out.with_name(out.name + ".partial.json")
-    t0 = time.time()
-    try:
-        while time.time() - t0 < 40:
-            if side.exists():
-                try:
-                    if json.loads(side.read_text())["episodes"] >= min_episodes:
-                        break
-                except (ValueError, KeyError):
-                    pass
-            assert proc.poll() is None, f"ingest ended before the kill: {proc.stderr.read().decode()}"
-            time.sleep(0.05)
-        else:
-            pytest.fail("ingest made no progress")
-    finally:
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait()
-    assert not out.exists() and out.with_name(out.name + ".partial").exists()
-
-
 def test_resume_after_kill_equals_uninterrupted(tmp_path: Path) -> None:
     src = make_bridge_raw(tmp_path / "src", lengths=(3, 4, 3, 5, 3, 4), cameras=1, size=(24, 32))
     ref, out = tmp_path / "ref.h5", tmp_path / "out.h5"

@@ -5,16 +5,10 @@ from __future__ import annotations
 
 import itertools
 import json
-import os
 import shutil
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import cv2
-import h5py
 import numpy as np
 import pytest
 
@@ -26,6 +20,7 @@ from gevrm_cli.data.ingest.lerobot import LeRobotOptions, ingest_lerobot  # noqa
 from gevrm_cli.data.reader import open_dataset  # noqa: E402
 from gevrm_cli.data.samples_bridge import make_lerobot, write_video  # noqa: E402
 from gevrm_cli.errors import DatasetFormatError  # noqa: E402
+from tests.data.ingest_helpers import assert_same_h5, kill_mid_run  # noqa: E402
 
 LENGTHS = (6, 8, 5)
 
@@ -115,32 +110,10 @@ def test_lerobot_resume_after_kill(tmp_path: Path) -> None:
     ref, out = tmp_path / "ref.h5", tmp_path / "out.h5"
     ingest_lerobot(root, LeRobotOptions(out=ref))
     code = f"from gevrm_cli.data.ingest.lerobot import LeRobotOptions, ingest_lerobot; ingest_lerobot({str(root)!r}, LeRobotOptions(out={str(out)!r}))"
-    proc = subprocess.Popen(
-        [sys.executable, "-c", code],
-        env={**os.environ, "GEVRM_TEST_ITEM_DELAY": "0.4"},
-        stderr=subprocess.PIPE,
-    )
-    side = out.with_name(out.name + ".partial.json")
-    t0 = time.time()
-    try:
-        while not (side.exists() and json.loads(side.read_text() or "{}").get("episodes", 0) >= 2):
-            assert proc.poll() is None and time.time() - t0 < 40, (
-                proc.stderr.read().decode() if proc.stderr else ""
-            )
-            time.sleep(0.05)
-    finally:
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait()
-    assert not out.exists()
+    kill_mid_run(code, out)
     s = ingest_lerobot(root, LeRobotOptions(out=out, resume=True))
     assert s.resumed_from_item >= 2 and s.episodes == 5
-    with h5py.File(ref, "r") as a, h5py.File(out, "r") as b:
-        names: list[str] = []
-        a.visititems(lambda n, o: names.append(n) if isinstance(o, h5py.Dataset) else None)
-        assert len(names) > 10
-        for n in names:
-            assert np.array_equal(a[n][...], b[n][...]), n
-        assert {k for k in a.attrs} == {k for k in b.attrs}
+    assert_same_h5(ref, out)
 
 
 def test_image_features_and_task_changes(tmp_path: Path) -> None:

@@ -3,17 +3,10 @@ wire decoder, the Bridge feature mapping, corrupt/truncated shards and resume af
 
 from __future__ import annotations
 
-import json
-import os
-import signal
 import struct
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import cv2
-import h5py
 import numpy as np
 import pytest
 
@@ -29,6 +22,7 @@ from gevrm_cli.data.samples_bridge import (
     write_tfrecord,
 )
 from gevrm_cli.errors import DatasetFormatError
+from tests.data.ingest_helpers import assert_same_h5, h5_contents, kill_mid_run
 
 
 def _bitwise_crc32c(data: bytes) -> int:
@@ -155,63 +149,6 @@ def test_corrupt_and_truncated_shards(tmp_path: Path) -> None:
     bad.write_bytes(struct.pack("<Q", 5) + b"\0\0\0\0" + b"hello" + b"\0\0\0\0")
     with pytest.raises(DatasetFormatError, match="corrupt TFRecord length header at byte offset 0"):
         scan_tfrecord(bad)
-
-
-# resume helpers (same as test_ingest_bridge.py; test modules do not import each other)
-def h5_contents(path: Path) -> dict[str, object]:
-    out: dict[str, object] = {}
-    with h5py.File(path, "r") as f:
-
-        def visit(name: str, obj: object) -> None:
-            if isinstance(obj, h5py.Dataset):
-                out[name] = obj[...]
-
-        f.visititems(visit)
-        out["attrs"] = {k: v for k, v in f.attrs.items() if k not in ("created_at",)}
-    return out
-
-
-def assert_same_h5(a: Path, b: Path) -> None:
-    ca, cb = h5_contents(a), h5_contents(b)
-    assert ca.keys() == cb.keys()
-    for k in ca:
-        if k == "attrs":
-            assert ca[k].keys() == cb[k].keys()
-            for ak in ca[k]:
-                assert (
-                    np.array_equal(ca[k][ak], cb[k][ak])
-                    if isinstance(ca[k][ak], np.ndarray)
-                    else ca[k][ak] == cb[k][ak]
-                ), ak
-        else:
-            assert ca[k].shape == cb[k].shape and (ca[k] == cb[k]).all(), k
-
-
-def kill_mid_run(code: str, out: Path, min_episodes: int = 2, delay: float = 0.4) -> None:
-    """Run ``code`` (an ingest into ``out``) in a subprocess with a per-item delay and kill -9 it
-    once ``min_episodes`` episodes are committed."""
-    env = {**os.environ, "GEVRM_TEST_ITEM_DELAY": str(delay)}
-    proc = subprocess.Popen(
-        [sys.executable, "-c", code], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
-    )
-    side = out.with_name(out.name + ".partial.json")
-    t0 = time.time()
-    try:
-        while time.time() - t0 < 40:
-            if side.exists():
-                try:
-                    if json.loads(side.read_text())["episodes"] >= min_episodes:
-                        break
-                except (ValueError, KeyError):
-                    pass
-            assert proc.poll() is None, f"ingest ended before the kill: {proc.stderr.read().decode()}"
-            time.sleep(0.05)
-        else:
-            pytest.fail("ingest made no progress")
-    finally:
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait()
-    assert not out.exists() and out.with_name(out.name + ".partial").exists()
 
 
 def test_rlds_resume_after_kill(tmp_path: Path) -> None:

@@ -4,16 +4,10 @@ against cv2-decoded sources, padding of a final frame, bad input, resume after a
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import cv2
-import h5py
 import numpy as np
 import pytest
 
@@ -22,6 +16,7 @@ from gevrm_cli.data.ingest.teleop import TeleopOptions, ingest_teleop, read_csv
 from gevrm_cli.data.reader import open_dataset
 from gevrm_cli.data.samples_bridge import make_teleop
 from gevrm_cli.errors import DatasetFormatError
+from tests.data.ingest_helpers import assert_same_h5, kill_mid_run
 
 LENGTHS = (6, 9, 5)
 
@@ -148,45 +143,12 @@ def test_teleop_cli(teleop_src: Path, tmp_path: Path, capsys: pytest.CaptureFixt
     assert "instruction.txt: missing or empty" in capsys.readouterr().err
 
 
-# resume helpers (same as test_ingest_bridge.py; test modules do not import each other)
-def h5_contents(path: Path) -> dict[str, object]:
-    out: dict[str, object] = {}
-    with h5py.File(path, "r") as f:
-        f.visititems(
-            lambda name, obj: out.__setitem__(name, obj[...]) if isinstance(obj, h5py.Dataset) else None
-        )
-        out["attrs"] = {k: v for k, v in f.attrs.items() if k != "created_at"}
-    return out
-
-
 def test_teleop_resume_after_kill(tmp_path: Path) -> None:
     src = make_teleop(tmp_path / "src", lengths=(4, 5, 4, 6, 3, 4), size=(16, 24))
     ref, out = tmp_path / "ref.h5", tmp_path / "out.h5"
     ingest_teleop(src, TeleopOptions(out=ref))
     code = f"from gevrm_cli.data.ingest.teleop import TeleopOptions, ingest_teleop; ingest_teleop({str(src)!r}, TeleopOptions(out={str(out)!r}))"
-    proc = subprocess.Popen(
-        [sys.executable, "-c", code],
-        env={**os.environ, "GEVRM_TEST_ITEM_DELAY": "0.4"},
-        stderr=subprocess.PIPE,
-    )
-    side = out.with_name(out.name + ".partial.json")
-    t0 = time.time()
-    try:
-        while not (side.exists() and json.loads(side.read_text() or "{}").get("episodes", 0) >= 2):
-            assert proc.poll() is None and time.time() - t0 < 40, (
-                proc.stderr.read().decode() if proc.stderr else ""
-            )
-            time.sleep(0.05)
-    finally:
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait()
-    assert not out.exists()
+    kill_mid_run(code, out)
     s = ingest_teleop(src, TeleopOptions(out=out, resume=True))
     assert s.resumed_from_item >= 2 and s.episodes == 6
-    a, b = h5_contents(ref), h5_contents(out)
-    assert a.keys() == b.keys()
-    for k in a:
-        if k == "attrs":
-            assert {x: str(y) for x, y in a[k].items()} == {x: str(y) for x, y in b[k].items()}
-        else:
-            assert np.array_equal(a[k], b[k]), k
+    assert_same_h5(ref, out)

@@ -20,6 +20,7 @@ from gevrm_cli.data.loader import WindowDataset
 from gevrm_cli.data.samples import make_calvin_split
 
 KEYS = ("rgb_static", "rgb_gripper", "rel_actions", "robot_obs")
+CODECS = ("lz4", "zstd", "gzip", "lzf", "none", "jpeg")
 
 
 def npz_windows(root: Path, starts: list[int], window: int) -> float:
@@ -50,6 +51,7 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=200)
     ap.add_argument("--windows", type=int, default=200)
     ap.add_argument("--window", type=int, default=16)
+    ap.add_argument("--rounds", type=int, default=3)
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
@@ -67,27 +69,37 @@ def main() -> None:
         ]
         starts = [segs[e][0] + o for e, o in picks]
         rows = [e * half + o for e, o in picks]
-        base = npz_windows(src, starts, args.window)
+        outs, ingest_rate = {}, {}
+        for codec in CODECS:
+            out = tmp / f"{codec}.h5"
+            t0 = time.perf_counter()
+            s = ingest_calvin(src, CalvinOptions(out=out, codec=codec))
+            ingest_rate[codec] = s.frames / (time.perf_counter() - t0)
+            outs[codec] = out
+        # Interleaved rounds, best of each: the machine may be shared, and the ratio should not
+        # depend on which reader happened to run while something else was busy.
+        best = {"npz": 0.0, **{c: 0.0 for c in CODECS}}
+        for _ in range(args.rounds):
+            best["npz"] = max(best["npz"], npz_windows(src, starts, args.window))
+            for codec in CODECS:
+                best[codec] = max(best[codec], h5_windows(outs[codec], rows, args.window))
+        base = best["npz"]
         print(
-            f"machine: {__import__('platform').processor() or 'cpu'}, {__import__('os').cpu_count()} cores; {args.frames} frames {args.size}px"
+            f"machine: {__import__('platform').processor() or 'cpu'}, {__import__('os').cpu_count()} cores; {args.frames} frames {args.size}px; best of {args.rounds} rounds"
         )
         print(f"{'reader':<22}{'windows/s':>12}{'vs npz':>10}{'ingest frames/s':>18}{'MiB':>9}")
         print(
             f"{'per-frame npz':<22}{base:>12.1f}{1.0:>10.1f}{'':>18}{sum(p.stat().st_size for p in src.glob('*.npz')) / 2**20:>9.1f}"
         )
-        for codec in ("zstd", "lz4", "gzip", "lzf", "none", "jpeg"):
-            out = tmp / f"{codec}.h5"
-            t0 = time.perf_counter()
-            s = ingest_calvin(src, CalvinOptions(out=out, codec=codec))
-            ing = s.frames / (time.perf_counter() - t0)
-            rate = h5_windows(out, rows, args.window)
+        for codec in CODECS:
+            rate = best[codec]
             print(
-                f"{'hdf5 ' + codec:<22}{rate:>12.1f}{rate / base:>10.1f}{ing:>18.0f}{out.stat().st_size / 2**20:>9.1f}"
+                f"{'hdf5 ' + codec:<22}{rate:>12.1f}{rate / base:>10.1f}{ingest_rate[codec]:>18.0f}{outs[codec].stat().st_size / 2**20:>9.1f}"
             )
-        out = tmp / "zstd_w2.h5"
+        out = tmp / "lz4_w2.h5"
         t0 = time.perf_counter()
-        s = ingest_calvin(src, CalvinOptions(out=out, codec="zstd", workers=2))
-        print(f"ingest zstd with 2 workers: {s.frames / (time.perf_counter() - t0):.0f} frames/s")
+        s = ingest_calvin(src, CalvinOptions(out=out, workers=2))
+        print(f"ingest lz4 with 2 worker processes: {s.frames / (time.perf_counter() - t0):.0f} frames/s")
 
 
 if __name__ == "__main__":

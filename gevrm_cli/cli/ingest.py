@@ -16,6 +16,7 @@ import typer
 
 from gevrm_cli.cli.console import err, human_bytes, kv_table, out, progress
 from gevrm_cli.cli.options import JsonOpt, OverwriteOpt, ResumeOpt, WorkersOpt
+from gevrm_cli.data.schema import DEFAULT_CHUNK_FRAMES, DEFAULT_CODEC
 from gevrm_cli.errors import ConfigError
 
 app = typer.Typer(no_args_is_help=True, help="Convert a dataset into the gevrm HDF5 format.")
@@ -131,9 +132,9 @@ def calvin(
     out_path: OutReq,
     cameras: CamerasOpt = None,
     resize: ResizeOpt = None,
-    codec: CodecOpt = "zstd",
+    codec: CodecOpt = DEFAULT_CODEC,
     jpeg_quality: QualityOpt = 95,
-    chunk_frames: ChunkOpt = 4,
+    chunk_frames: ChunkOpt = DEFAULT_CHUNK_FRAMES,
     depth: Annotated[bool, typer.Option("--depth", help="Also keep depth_static / depth_gripper.")] = False,
     frames: Annotated[
         Optional[str], typer.Option("--frames", help="Frame-id range FIRST:LAST (inclusive).")
@@ -196,9 +197,9 @@ def bridge(
     ] = None,
     cameras: CamerasOpt = None,
     resize: ResizeOpt = None,
-    codec: CodecOpt = "zstd",
+    codec: CodecOpt = DEFAULT_CODEC,
     jpeg_quality: QualityOpt = 95,
-    chunk_frames: ChunkOpt = 4,
+    chunk_frames: ChunkOpt = DEFAULT_CHUNK_FRAMES,
     instruction_from_path: InstrFromPathOpt = False,
     all_paraphrases: Annotated[
         bool,
@@ -248,9 +249,9 @@ def teleop(
     out_path: OutReq,
     cameras: CamerasOpt = None,
     resize: ResizeOpt = None,
-    codec: CodecOpt = "zstd",
+    codec: CodecOpt = DEFAULT_CODEC,
     jpeg_quality: QualityOpt = 95,
-    chunk_frames: ChunkOpt = 4,
+    chunk_frames: ChunkOpt = DEFAULT_CHUNK_FRAMES,
     require_instruction: Annotated[
         bool, typer.Option("--require-instruction", help="Stop on a trajectory without instruction.txt.")
     ] = False,
@@ -288,9 +289,9 @@ def lerobot(
     out_path: OutReq,
     cameras: CamerasOpt = None,
     resize: ResizeOpt = None,
-    codec: CodecOpt = "zstd",
+    codec: CodecOpt = DEFAULT_CODEC,
     jpeg_quality: QualityOpt = 95,
-    chunk_frames: ChunkOpt = 4,
+    chunk_frames: ChunkOpt = DEFAULT_CHUNK_FRAMES,
     workers: WorkersOpt = 0,
     skip_bad: SkipBadOpt = False,
     resume: ResumeOpt = False,

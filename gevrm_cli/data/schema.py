@@ -62,3 +62,9 @@ LOSSLESS_CODECS = ("none", "gzip", "lzf", "zstd", "lz4")
 CODECS = (*LOSSLESS_CODECS, "jpeg", "png")
 
 LANG_FIELDS = ("episode", "start", "end", "ann", "task")
+
+# Defaults chosen with bench/bench_loader.py: Blosc-LZ4 in chunks of 2 frames reads 16-frame
+# windows about as fast as uncompressed storage (>= 10x CALVIN's per-frame npz) at ~0.9x the size;
+# zstd is ~30 % smaller but decodes 3x slower.
+DEFAULT_CODEC = "lz4"
+DEFAULT_CHUNK_FRAMES = 2

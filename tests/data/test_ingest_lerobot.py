@@ -102,7 +102,7 @@ def test_lerobot_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
         run(["ingest", "lerobot", str(root), "--out", str(tmp_path / "c.h5"), "--json", "--resize", "16x24"])
         == 0
     )
-    assert json.loads(capsys.readouterr().out)["cameras"] == {"top": "16x24 zstd"}
+    assert json.loads(capsys.readouterr().out)["cameras"] == {"top": "16x24 lz4"}
 
 
 def test_lerobot_resume_after_kill(tmp_path: Path) -> None:

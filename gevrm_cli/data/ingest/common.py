@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from gevrm_cli.data import schema as S
 from gevrm_cli.data.codecs import check_codec, encode_frames, resize_frames
 from gevrm_cli.data.writer import DatasetWriter
 from gevrm_cli.errors import ConfigError, DatasetFormatError
@@ -36,10 +37,10 @@ class IngestOptions:
     """Cameras to keep (default: all the source has)."""
     resize: tuple[int, int] | None = None
     """(height, width) to resize every camera to; None keeps the source size."""
-    codec: str = "zstd"
+    codec: str = S.DEFAULT_CODEC
     """none|gzip|lzf|zstd|lz4 (lossless) or jpeg|png (per-frame bytes)."""
     jpeg_quality: int = 95
-    chunk_frames: int = 4
+    chunk_frames: int = S.DEFAULT_CHUNK_FRAMES
     """Frames per HDF5 chunk for lossless cameras: windows read few chunks, single frames stay cheap."""
     workers: int = 0
     """Reader processes (0: read in this process)."""

@@ -68,6 +68,11 @@ class VAETrainConfig:
     """Objective weights."""
     freeze_spatial: bool = False
     """Train only the temporal VAE (keep a pretrained per-frame VAE fixed)."""
+    logvar_init: float | None = None
+    """Fresh models only: start both posteriors' log-variance at this value (e.g. -6, std 0.05).
+    With the default init (logvar ~ 0, std 1) the posterior noise is ~5x the latent means, so a
+    from-scratch decoder sees mostly noise and learns to ignore its latents; the tiny KL weight
+    never pushes logvar down by itself. None keeps the diffusers init."""
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
     """Optimizer, schedule, checkpoints."""
 
@@ -162,9 +167,23 @@ def build_vae(cfg: VAETrainConfig) -> tuple[TrainableVAE, VideoVAEConfig]:
             raise ConfigError(
                 "--init", cfg.init, f"weights do not fit: missing {missing[:3]}, unexpected {unexpected[:3]}"
             )
+    elif cfg.logvar_init is not None:
+        init_logvar(vae, cfg.logvar_init)
     if cfg.freeze_spatial:
         vae.spatial_vae.requires_grad_(False)
     return vae, model_cfg
+
+
+@torch.no_grad()
+def init_logvar(vae: VideoAutoencoder, value: float) -> None:
+    """Set the log-variance half of both ``quant_conv`` biases to ``value`` (weights of that half to 0).
+
+    The posterior is ``quant_conv(encoder(x)).chunk(2)`` = (mean, logvar), so this makes the initial
+    posterior std ``exp(value / 2)`` everywhere while the means keep their random init."""
+    for conv in (vae.spatial_vae.module.quant_conv, vae.temporal_vae.quant_conv.conv):
+        half = conv.out_channels // 2
+        conv.weight[half:].zero_()
+        conv.bias[half:].fill_(value)
 
 
 def train_vae(cfg: VAETrainConfig, progress: Progress | None = None) -> TrainResult:

@@ -8,7 +8,8 @@
 # used only without it). Sections not listed take the full-size defaults, so keep them complete.
 planner:
   vae:
-    spatial: {block_out_channels: [8, 8, 16, 16], layers_per_block: 1, norm_num_groups: 4, micro_batch_size: null}
+    spatial: {block_out_channels: [8, 8, 16, 16], layers_per_block: 1, norm_num_groups: 4, micro_batch_size: null,
+              scaling_factor: 1.0}
     temporal: {filters: 8, num_res_blocks: 1, num_groups: 4}
     shift: [0.0, 0.0, 0.0, 0.0]
     scale: [1.0, 1.0, 1.0, 1.0]

@@ -46,3 +46,35 @@ def test_clip_selection_errors(tiny_h5: Path, tmp_path: Path) -> None:
     )
     with pytest.raises(GevrmError, match=r"no samples.*clips of 34 rows that fit: 0"):
         train_vae(cfg)
+
+
+def test_logvar_init_sets_the_posterior_noise() -> None:
+    from gevrm_cli.models.vae3d import VideoVAEConfig
+    from gevrm_cli.train.vae import TrainableVAE, init_logvar
+
+    torch.manual_seed(0)
+    vae = TrainableVAE(VideoVAEConfig.tiny())
+    x = torch.rand(1, 3, 5, 32, 32) * 2 - 1
+    frames = x.permute(0, 2, 1, 3, 4).reshape(5, 3, 32, 32)
+    assert vae.spatial_vae.module.encode(frames).std.mean() > 0.5  # diffusers init: std ~ 1
+    mean_before = vae.spatial_vae.module.encode(frames).mean
+    init_logvar(vae, -6.0)
+    post_s = vae.spatial_vae.module.encode(frames)
+    torch.testing.assert_close(post_s.std, torch.full_like(post_s.std, float(torch.exp(torch.tensor(-3.0)))))
+    torch.testing.assert_close(post_s.mean, mean_before)  # only the variance half changed
+    post_t = vae.temporal_vae.encode(post_s.mean[None].permute(0, 2, 1, 3, 4))
+    torch.testing.assert_close(post_t.logvar, torch.full_like(post_t.logvar, -6.0))
+
+
+def test_recipe_adds_the_per_frame_loss(tiny_h5: Path) -> None:
+    from gevrm_cli.train.vae import build_vae, make_loss
+
+    cfg = _cfg(tiny_h5, Path("unused"))
+    assert cfg.loss.spatial_weight > 0 and cfg.model.spatial.scaling_factor == 1.0
+    vae, _ = build_vae(cfg)
+    assert float(vae.temporal_vae.quant_conv.conv.bias[4:].detach().mean()) == cfg.logvar_init
+    video = VideoClips(tiny_h5, cfg.clips)[0]["video"][None]
+    loss, info = make_loss(cfg.loss)(vae, {"video": video})
+    expected = info["l1"] + cfg.loss.spatial_weight * info["l1_spatial"]
+    expected += cfg.loss.kl_weight * info["kl"] + cfg.loss.latent_weight * info["latent_mse"]
+    assert abs(float(loss) - expected) < 1e-5

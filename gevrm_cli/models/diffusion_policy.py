@@ -146,10 +146,18 @@ class DiffusionPolicy(GoalConditionedPolicy):
         ts, betas, abars = self._schedule(steps)
         x = noise()
         clip = cfg.score.clip_sample
+        x0_clip = cfg.score.clip_target == "x0"
         for i in range(len(ts) - 1, -1, -1):
             k = ts[i].expand(b)
             alpha, beta, abar = 1 - betas[i], betas[i], abars[i]
             eps_hat = self.score(cond, x, k)
+            if x0_clip:  # DDPM posterior q(x_{k-1} | x_k, x̂_0) with x̂_0 clipped (Ho et al. 2020, Eq. 7)
+                abar_prev = abars[i - 1] if i > 0 else abar.new_ones(())
+                x0 = ((x - (1 - abar).sqrt() * eps_hat) / abar.sqrt()).clamp(-clip, clip)
+                x = (abar_prev.sqrt() * beta * x0 + alpha.sqrt() * (1 - abar_prev) * x) / (1 - abar)
+                if i > 0 and temperature > 0:
+                    x = x + ((1 - abar_prev) / (1 - abar) * beta).sqrt() * temperature * noise()
+                continue
             x = (x - (1 - alpha) / (1 - abar).sqrt() * eps_hat) / alpha.sqrt()
             if i > 0 and temperature > 0:
                 x = x + beta.sqrt() * temperature * noise()

@@ -44,6 +44,10 @@ class ScoreNetConfig:
     """LayerNorm inside each block."""
     clip_sample: float = 2.0
     """Clip the sample to ±this after every reverse step (jaxrl_m: ±2)."""
+    clip_target: Literal["sample", "x0"] = "sample"
+    """What the sampler clips to ±clip_sample: sample (jaxrl_m: x_{k-1} after every step) or x0 (the
+    predicted clean chunk, then the posterior mean; DDPM/diffusers). With the cosine schedule's last
+    β = 0.999 the first reverse step divides ε̂'s error by √0.001; x0 clipping damps it by √ᾱ_{k-1}."""
     noise_samples: int = 1
     """Noise draws (k, ε) per training sample, sharing one encoder pass (jaxrl_m: 1). More draws give
     the score network more gradient signal per (costly) image encoding: short CPU runs need it."""
@@ -53,6 +57,8 @@ class ScoreNetConfig:
             raise ValueError(f"diffusion_steps={self.diffusion_steps}: must be >= 1")
         if self.time_dim < 2 or self.time_dim % 2:
             raise ValueError(f"time_dim={self.time_dim}: must be even and >= 2")
+        if self.clip_target not in ("sample", "x0"):
+            raise ValueError(f"clip_target={self.clip_target!r}: must be sample or x0")
         if self.noise_samples < 1:
             raise ValueError(f"noise_samples={self.noise_samples}: must be >= 1")
         if self.num_blocks < 0 or self.hidden_dim < 1 or not 0.0 <= self.dropout < 1.0:

@@ -121,12 +121,29 @@ def test_sampler_recovers_the_data_point_under_the_ideal_denoiser():
 
     m.score = Ideal()
     o = torch.rand(3, 3, 16, 16)
-    for steps in (None, 5):
-        for temperature in (0.0, 1.0):
-            x = m.sample(
-                o, o, steps=steps, temperature=temperature, generator=torch.Generator().manual_seed(0)
-            )
-            torch.testing.assert_close(x, c.expand(3, 2, 7), atol=1e-5, rtol=0)
+    for clip_target in ("sample", "x0"):
+        m.config.score.clip_target = clip_target
+        for steps in (None, 5):
+            for temperature in (0.0, 1.0):
+                x = m.sample(
+                    o, o, steps=steps, temperature=temperature, generator=torch.Generator().manual_seed(0)
+                )
+                torch.testing.assert_close(x, c.expand(3, 2, 7), atol=1e-5, rtol=0)
+
+
+def test_noise_samples_share_one_encoder_pass():
+    """noise_samples=n: the loss sees B·n noise draws but encodes each image once."""
+    torch.manual_seed(0)
+    mm = DiffusionPolicy(tiny_config(score=ScoreNetConfig(hidden_dim=32, num_blocks=1, noise_samples=4)))
+    calls = []
+    mm.encoder.register_forward_hook(lambda *a: calls.append(a[1][0].shape[0]))
+    seen = []
+    mm.score.register_forward_hook(lambda mod, inp, out: seen.append(inp[1].shape[0]))
+    og, gg, ag = tiny_data(n=3)
+    mm(og, gg, ag)
+    assert calls == [3] and seen == [12]
+    with pytest.raises(ValueError, match="noise_samples"):
+        ScoreNetConfig(noise_samples=0)
 
 
 def test_overfits_a_tiny_dataset_then_save_load_gives_same_actions(tmp_path):

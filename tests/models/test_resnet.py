@@ -11,6 +11,7 @@ from gevrm_cli.models.resnet import (
     ResNetEncoder,
     load_torchvision_file,
     load_torchvision_weights,
+    spatial_softmax,
 )
 
 
@@ -71,6 +72,18 @@ def test_small_recipe_widths_and_depths():
         ResNetConfig(base_width=6, groups=4)
     with pytest.raises(ValueError, match="images"):
         enc(torch.rand(3, 32, 32, 3))
+
+
+def test_spatial_softmax_head_says_where_features_fire():
+    enc = ResNetEncoder(ResNetConfig(depths=(1, 1), base_width=8, pooling="spatial_softmax"))
+    assert enc.out_dim == 32 and enc(torch.rand(2, 3, 32, 32)).shape == (2, 32)
+    x = torch.zeros(2, 1, 8, 8)
+    x[0, 0, 1, 6] = x[1, 0, 6, 1] = 50.0  # one sharp peak: top right, bottom left
+    kp = spatial_softmax(x)  # (B, 2C) = [x..., y...]
+    ref = torch.linspace(-1, 1, 8)
+    torch.testing.assert_close(kp, torch.stack([ref[[6, 1]], ref[[1, 6]]], dim=1), atol=1e-4, rtol=0)
+    with pytest.raises(ValueError, match="pooling"):
+        ResNetConfig(pooling="max")
 
 
 def test_groupnorm_makes_output_independent_of_batch():

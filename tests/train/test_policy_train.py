@@ -143,7 +143,8 @@ def test_cli_trains_resumes_and_embeds(tiny_h5, tmp_path):
     import h5py
 
     with h5py.File(emb) as f:
-        assert f["z"].shape == (20, 8) and f["z_hat"].shape == (20, 8)
+        # 8 channels, spatial-softmax head (recipe): an (x, y) keypoint per channel
+        assert f["z"].shape == (20, 16) and f["z_hat"].shape == (20, 16)
         np.testing.assert_allclose(np.linalg.norm(f["z"][:], axis=1), 1.0, rtol=1e-5)
         assert f["cluster_z"].shape == (20,) and f.attrs["format"] == "gevrm-embeddings"
         tasks = [t.decode() if isinstance(t, bytes) else t for t in f["task"][:]]

@@ -151,9 +151,9 @@ class DemoConfig:
     """Scene-D play episodes for goal generation and metrics."""
     image_size: int = 64
     """Static camera side (px) for collection, training and evaluation."""
-    vae_steps: int = 400
-    planner_steps: int = 600
-    policy_steps: int = 1500
+    vae_steps: int = 300
+    planner_steps: int = 400
+    policy_steps: int = 1000
     chains: int = 5
     """Evaluation chains per arm (clean + 5 perturbations)."""
     ep_len: int = 180
@@ -168,8 +168,8 @@ class DemoConfig:
     def __post_init__(self) -> None:
         if self.quick:
             self.episodes_per_scene, self.heldout_episodes = 1, 1
-            self.vae_steps, self.planner_steps, self.policy_steps = 20, 20, 30
-            self.chains, self.ep_len, self.generate_samples = 1, 40, 2
+            self.vae_steps, self.planner_steps, self.policy_steps = 10, 10, 10
+            self.chains, self.ep_len, self.generate_samples = 1, 60, 2
 
 
 def default_recipes() -> Path:

@@ -13,12 +13,14 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import itertools
 import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from gevrm_cli.sim.lang import VAL_INSTRUCTIONS
+from gevrm_cli.sim.scene import calvin_initial_states
 
 NUM_SEQUENCES = 1000  # calvin evaluate_policy.py
 SEQUENCE_LENGTH = 5
@@ -27,18 +29,6 @@ EP_LEN = 360  # steps per subtask (12 s at 30 Hz)
 SEQUENCES_SHA256 = "604957a8a2d3102941b278df07df4950bc41f340ed959077b20467d5f692318a"
 
 BLOCKS = ("red_block", "blue_block", "pink_block")
-
-# Key order matters twice: itertools.product enumerates in it, and the FNV seed hashes str(dict.values()).
-POSSIBLE_CONDITIONS: dict[str, list[Any]] = {
-    "led": [0, 1],
-    "lightbulb": [0, 1],
-    "slider": ["right", "left"],
-    "drawer": ["closed", "open"],
-    "red_block": ["table", "slider_right", "slider_left"],
-    "blue_block": ["table", "slider_right", "slider_left"],
-    "pink_block": ["table", "slider_right", "slider_left"],
-    "grasped": [0],
-}
 
 
 def _branch(condition: dict[str, Any], effect: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -115,37 +105,7 @@ SYMBOLIC_TASKS, TASK_CATEGORIES = _build_tasks()
 TASK_NAMES: tuple[str, ...] = tuple(SYMBOLIC_TASKS)
 
 # conf/annotations/new_playtable_validation.yaml, element [0] of each list (calvin.md §2.6).
-VALIDATION_INSTRUCTIONS: dict[str, str] = {
-    **{
-        f"rotate_{c}_block_{d}": f"take the {c} block and rotate it to the {d}"
-        for c in ("red", "blue", "pink")
-        for d in ("right", "left")
-    },
-    **{
-        f"push_{c}_block_{d}": f"go push the {c} block {d}"
-        for c in ("red", "blue", "pink")
-        for d in ("right", "left")
-    },
-    "move_slider_left": "push the sliding door to the left side",
-    "move_slider_right": "push the sliding door to the right side",
-    "open_drawer": "pull the handle to open the drawer",
-    "close_drawer": "push the handle to close the drawer",
-    **{f"lift_{c}_block_table": f"grasp and lift the {c} block" for c in ("red", "blue", "pink")},
-    **{
-        f"lift_{c}_block_slider": f"lift the {c} block from the sliding cabinet"
-        for c in ("red", "blue", "pink")
-    },
-    **{f"lift_{c}_block_drawer": f"Take the {c} block from the drawer" for c in ("red", "blue", "pink")},
-    "place_in_slider": "store the grasped block in the sliding cabinet",
-    "place_in_drawer": "store the grasped block in the drawer",
-    "push_into_drawer": "slide the block that it falls into the drawer",
-    "stack_block": "stack the grasped block",
-    "unstack_block": "remove the stacked block",
-    "turn_on_lightbulb": "use the switch to turn on the light bulb",
-    "turn_off_lightbulb": "use the switch to turn off the light bulb",
-    "turn_on_led": "press the button to turn on the led light",
-    "turn_off_led": "press the button to turn off the led light",
-}
+VALIDATION_INSTRUCTIONS = VAL_INSTRUCTIONS
 
 
 def _matches(state: dict[str, Any], condition: dict[str, Any]) -> bool:
@@ -171,14 +131,7 @@ def check_sequence(state: dict[str, Any], seq: tuple[str, ...] | list[str]) -> b
 
 def initial_states() -> list[dict[str, Any]]:
     """The 192 symbolic initial states in CALVIN's enumeration order."""
-
-    def keep(vals: tuple[Any, ...]) -> bool:
-        return (
-            vals.count("table") in (1, 2) and vals.count("slider_right") < 2 and vals.count("slider_left") < 2
-        )
-
-    keys = list(POSSIBLE_CONDITIONS)
-    return [dict(zip(keys, vals)) for vals in itertools.product(*POSSIBLE_CONDITIONS.values()) if keep(vals)]
+    return calvin_initial_states()
 
 
 def _sequences_for_state(state: dict[str, Any], n: int, index: int) -> list[tuple[str, ...]]:

@@ -143,8 +143,8 @@ def _stage_dir(cfg: CollectConfig, scene: str, k: int) -> Path:
 def rollout_episode(cfg: CollectConfig, scene: str, k: int) -> dict[str, Any]:
     """Roll out and stage episode ``k`` of ``scene``; returns its summary (also saved as done.json)."""
     from gevrm_cli.sim.expert import ScriptedExpert
-    from gevrm_cli.sim.measure import calvin_initial_states
     from gevrm_cli.sim.play import feasible_tasks
+    from gevrm_cli.sim.scene import calvin_initial_states
 
     stage = _stage_dir(cfg, scene, k)
     done = stage / "done.json"

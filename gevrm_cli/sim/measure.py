@@ -11,7 +11,6 @@ a success when the oracle fires, exactly as the CALVIN protocol judges a subtask
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import sys
 from collections.abc import Iterator
@@ -25,25 +24,6 @@ from gevrm_cli.sim.expert import ScriptedExpert
 from gevrm_cli.sim.tasks import TASK_NAMES, Tasks
 
 EP_LEN = 360
-_SPACE = {
-    "led": [0, 1],
-    "lightbulb": [0, 1],
-    "slider": ["right", "left"],
-    "drawer": ["closed", "open"],
-    "red_block": ["table", "slider_right", "slider_left"],
-    "blue_block": ["table", "slider_right", "slider_left"],
-    "pink_block": ["table", "slider_right", "slider_left"],
-    "grasped": [0],
-}
-
-
-def calvin_initial_states() -> list[dict]:
-    """CALVIN's 192 initial conditions in enumeration order (calvin.md §2.2)."""
-    out = []
-    for vals in itertools.product(*_SPACE.values()):
-        if vals.count("table") in (1, 2) and vals.count("slider_right") < 2 and vals.count("slider_left") < 2:
-            out.append(dict(zip(_SPACE, vals)))
-    return out
 
 
 def _color(task: str) -> str:
@@ -105,7 +85,7 @@ def prepare(env: TabletopEnv, task: str, rng: np.random.Generator) -> bool:
 
     Returns False when the preparation itself failed (e.g. the preparatory grasp slipped).
     """
-    conds = [c for c in calvin_initial_states() if _requirement(task, c)]
+    conds = [c for c in sc.calvin_initial_states() if _requirement(task, c)]
     cond = conds[int(rng.integers(len(conds)))]
     robot_obs, scene_obs = sc.state_for_initial_condition(env.scene, cond, rng)
     table_blocks = [i for i, c in enumerate(("red", "blue", "pink")) if cond[f"{c}_block"] == "table"]

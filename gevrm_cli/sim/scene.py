@@ -13,6 +13,7 @@ button and switch, block sizes and the table slots the blocks are put on.
 
 from __future__ import annotations
 
+import itertools
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -406,3 +407,28 @@ def panda_urdf(data_path: str, detailed: bool = False) -> str:
         '<origin xyz="0 0 0.14"/></joint>'
     )
     return text.replace("</robot>", extra + "</robot>")
+
+
+# CALVIN's symbolic initial-condition space (calvin.md §2.2). Key order matters twice:
+# itertools.product enumerates in it, and CALVIN's FNV seed hashes str(dict.values()).
+POSSIBLE_CONDITIONS: dict[str, list] = {
+    "led": [0, 1],
+    "lightbulb": [0, 1],
+    "slider": ["right", "left"],
+    "drawer": ["closed", "open"],
+    "red_block": ["table", "slider_right", "slider_left"],
+    "blue_block": ["table", "slider_right", "slider_left"],
+    "pink_block": ["table", "slider_right", "slider_left"],
+    "grasped": [0],
+}
+
+
+def calvin_initial_states() -> list[dict]:
+    """CALVIN's 192 symbolic initial states in its enumeration order: one or two blocks on the
+    table, at most one in each half of the sliding cabinet."""
+    keys = list(POSSIBLE_CONDITIONS)
+    return [
+        dict(zip(keys, vals))
+        for vals in itertools.product(*POSSIBLE_CONDITIONS.values())
+        if vals.count("table") in (1, 2) and vals.count("slider_right") < 2 and vals.count("slider_left") < 2
+    ]

@@ -145,19 +145,19 @@ class DemoConfig:
     """Processes for collection."""
     recipes: Path | None = None
     """Folder with vae.yaml, planner.yaml, policy.yaml (default: the repo's recipes/minicalvin)."""
-    episodes_per_scene: int = 4
+    episodes_per_scene: int = 8
     """Play episodes collected per training scene (A, B, C)."""
     heldout_episodes: int = 2
     """Scene-D play episodes for goal generation and metrics."""
     image_size: int = 64
     """Static camera side (px) for collection, training and evaluation."""
-    vae_steps: int = 300
-    planner_steps: int = 400
-    policy_steps: int = 1000
-    chains: int = 5
+    vae_steps: int = 500
+    planner_steps: int = 800
+    policy_steps: int = 2500
+    chains: int = 6
     """Evaluation chains per arm (clean + 5 perturbations)."""
-    ep_len: int = 180
-    """Steps per subtask in evaluation (CALVIN: 360; shorter to fit the budget, labelled in the report)."""
+    ep_len: int = 360
+    """Steps per subtask in evaluation (CALVIN: 360; --quick uses fewer, labelled in the report)."""
     generate_samples: int = 8
     tables: bool = False
     """Also run the ablations and sweeps of the paper's tables (recipes/minicalvin/README.md):
@@ -368,12 +368,35 @@ def plan(cfg: DemoConfig) -> list[Stage]:
             "GEVRM closed loop, clean and under each perturbation",
         ),
         Stage(
+            "eval-oracle-goals",
+            [
+                "eval",
+                "--policy",
+                "gevrm",
+                "--checkpoint",
+                "oracle-goals.yaml",
+                "--chains",
+                str(cfg.chains),
+                "--scene",
+                "D",
+                *cam,
+                "--ep-len",
+                str(cfg.ep_len),
+                "--out",
+                "eval/oracle-goals",
+                *seed,
+                "--resume",
+            ],
+            ["eval/oracle-goals/results.json"],
+            "the same policy tracking goals from a recorded expert rollout (the policy's upper bound)",
+        ),
+        Stage(
             "viz",
             ["viz", "goals", "goals.h5", "--save", "goals.rrd"],
             ["goals.rrd"],
             "generated vs real goals in rerun",
         ),
-    ]
+    ] + (table_stages(cfg, r) if cfg.tables else [])
 
 
 def write_gevrm_yaml(run_dir: Path, name: str = "gevrm", policy: str = "policy", **settings: Any) -> Path:
@@ -432,7 +455,7 @@ def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
             [f"eval/{name}/results.json"],
         )  # fmt: skip
 
-    for name in ("oracle-goals", "no-sa", "mlp"):
+    for name in ("no-sa", "mlp"):
         stages.append(ev(name, name, arms))
     for steps in TABLE6_STEPS:
         stages.append(ev(f"steps-{steps}", f"steps-{steps}", "none"))
@@ -650,6 +673,7 @@ def run_demo(cfg: DemoConfig, on_stage: Callable[[Stage, str, float], None] | No
     run = cfg.out.resolve()
     run.mkdir(parents=True, exist_ok=True)
     write_gevrm_yaml(run)
+    write_gevrm_yaml(run, "oracle-goals", goals="oracle")
     if cfg.tables:
         write_table_yamls(run)
     stages = plan(cfg)

@@ -18,6 +18,9 @@ from gevrm_cli.utils import to_json_text
 
 app = typer.Typer(no_args_is_help=True, help="Train the planner VAE, the planner DiT or the policy.")
 
+TrainDataOpt = Annotated[Path, typer.Option("--data", help="A gevrm HDF5 dataset.")]
+TrainSeedOpt = Annotated[Optional[int], typer.Option("--seed", help="Random seed (overrides train.seed).")]
+TrainDeviceOpt = Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:1, auto.")]
 StepsOpt = Annotated[Optional[int], typer.Option("--steps", help="Training steps (overrides train.steps).")]
 OverwriteTrainOpt = Annotated[
     bool, typer.Option("--overwrite", help="Delete existing checkpoints in --out first.")
@@ -47,14 +50,14 @@ def _render(title: str, summary: dict, as_json: bool) -> None:
 
 @app.command("vae")
 def vae(
-    data: Annotated[Path, typer.Option("--data", help="A gevrm HDF5 dataset.")],
+    data: TrainDataOpt,
     recipe: RecipeOpt = None,
     overrides: SetOpt = None,
     out_dir: OutOpt = Path("runs/vae"),
     init: InitOpt = None,
     steps: StepsOpt = None,
-    seed: Annotated[Optional[int], typer.Option("--seed", help="Random seed.")] = None,
-    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:1, auto.")] = None,
+    seed: TrainSeedOpt = None,
+    device: TrainDeviceOpt = None,
     resume: ResumeOpt = False,
     overwrite: OverwriteTrainOpt = False,
     as_json: JsonOpt = False,
@@ -88,8 +91,8 @@ def planner(
     out_dir: OutOpt = Path("runs/planner"),
     init: InitOpt = None,
     steps: StepsOpt = None,
-    seed: Annotated[Optional[int], typer.Option("--seed", help="Random seed.")] = None,
-    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:1, auto.")] = None,
+    seed: TrainSeedOpt = None,
+    device: TrainDeviceOpt = None,
     resume: ResumeOpt = False,
     overwrite: OverwriteTrainOpt = False,
     as_json: JsonOpt = False,
@@ -136,14 +139,14 @@ def _apply_train(cfg, fixed: dict, out_dir: Path, resume: bool, overwrite: bool)
 
 @app.command("policy")
 def policy(
-    data: Annotated[Path, typer.Option("--data", help="A gevrm HDF5 dataset.")],
+    data: TrainDataOpt,
     recipe: RecipeOpt = None,
     overrides: SetOpt = None,
     out_dir: OutOpt = Path("runs/policy"),
     init: InitOpt = None,
     steps: StepsOpt = None,
-    seed: Annotated[Optional[int], typer.Option("--seed", help="Random seed.")] = None,
-    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:1, auto.")] = None,
+    seed: TrainSeedOpt = None,
+    device: TrainDeviceOpt = None,
     resume: ResumeOpt = False,
     overwrite: OverwriteTrainOpt = False,
     as_json: JsonOpt = False,

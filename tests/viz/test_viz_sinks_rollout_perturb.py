@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+import time
 from pathlib import Path
 
 import cv2
@@ -59,7 +60,11 @@ def test_serve_binds_loopback_and_stops(tmp_path: Path) -> None:
     with open_recording("gevrm-test", opts) as rec:
         rec.log("x", __import__("rerun").Scalars(1.0))
         assert _listening(port) == ["0100007F"]  # 127.0.0.1, not 0.0.0.0
-    assert _listening(port) == []  # the server stops with the recording
+    # the server stops with the recording (its thread shuts down asynchronously: allow a few seconds)
+    deadline = time.monotonic() + 10
+    while _listening(port) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _listening(port) == []
     assert (tmp_path / "s.rrd").exists()
 
 

@@ -112,20 +112,6 @@ class DiffusionPolicy(GoalConditionedPolicy):
         return ts, (1 - abar / prev).clamp(max=0.999), abar
 
     @torch.no_grad()
-    def sample(
-        self,
-        obs: torch.Tensor,
-        goal: torch.Tensor,
-        steps: int | None = None,
-        temperature: float = 1.0,
-        generator: torch.Generator | None = None,
-    ) -> torch.Tensor:
-        """Reverse diffusion (Eq. 6) → un-normalised action chunks (B, H, A)."""
-        self._check(obs, goal)
-        z, z_hat = self.encode(obs, goal)
-        return self.sample_from_features(z, z_hat, steps, temperature, generator)
-
-    @torch.no_grad()
     def sample_from_features(
         self,
         z: torch.Tensor,

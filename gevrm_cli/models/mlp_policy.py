@@ -34,23 +34,10 @@ class MLPPolicy(GoalConditionedPolicy):
         return bc + self.config.sa_lambda * sa, {"bc_loss": bc.detach(), **info}
 
     @torch.no_grad()
-    def sample(
-        self,
-        obs: torch.Tensor,
-        goal: torch.Tensor,
-        steps: int | None = None,
-        temperature: float = 1.0,
-        generator: torch.Generator | None = None,
-    ) -> torch.Tensor:
-        """Action chunks (B, H, A), un-normalised; ``steps``/``temperature``/``generator`` are ignored."""
-        self._check(obs, goal)
-        z, z_hat = self.encode(obs, goal)
-        return self.sample_from_features(z, z_hat)
-
-    @torch.no_grad()
     def sample_from_features(
         self, z: torch.Tensor, z_hat: torch.Tensor, *args: object, **kwargs: object
     ) -> torch.Tensor:
+        """Deterministic: ``steps``/``temperature``/``generator`` of ``sample`` are ignored."""
         clip = self.config.score.clip_sample
         return self.normalizer.unnormalize(self._predict(z, z_hat).clamp(-clip, clip))
 

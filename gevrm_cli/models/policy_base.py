@@ -230,6 +230,31 @@ class GoalConditionedPolicy(nn.Module):
         out[..., gi] = torch.where(actions[..., gi] < 0, -1.0, 1.0).to(actions.dtype)
         return out
 
+    @torch.no_grad()
+    def sample(
+        self,
+        obs: torch.Tensor,
+        goal: torch.Tensor,
+        steps: int | None = None,
+        temperature: float = 1.0,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Un-normalised action chunks (B, H, A) for (obs, goal) images (Eq. 6 for the diffusion head)."""
+        self._check(obs, goal)
+        z, z_hat = self.encode(obs, goal)
+        return self.sample_from_features(z, z_hat, steps, temperature, generator)
+
+    def sample_from_features(
+        self,
+        z: torch.Tensor,
+        z_hat: torch.Tensor,
+        steps: int | None = None,
+        temperature: float = 1.0,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Each action head (DiffusionPolicy, MLPPolicy) turns encoded states into action chunks."""
+        raise NotImplementedError(f"{type(self).__name__} must implement sample_from_features")
+
     def _check(self, obs: torch.Tensor, goal: torch.Tensor, actions: torch.Tensor | None = None) -> None:
         s = self.config.image_size
         for name, x in (("obs", obs), ("goal", goal)):

@@ -473,11 +473,7 @@ def ingest_bridge(src: str | Path, opts: BridgeOptions, progress: Progress | Non
         opts.out,
         source_format=f"bridge-{fmt}",
         fps=FPS,
-        codec=opts.codec,
-        jpeg_quality=opts.jpeg_quality,
-        chunk_frames=opts.chunk_frames,
         action_space=ACTION_SPACE,
-        created_by=opts.created_by,
         options={
             "src": str(root.resolve()),
             "fmt": fmt,
@@ -487,8 +483,7 @@ def ingest_bridge(src: str | Path, opts: BridgeOptions, progress: Progress | Non
             "para": opts.all_paraphrases,
             "split": opts.split,
         },
-        resume=opts.resume,
-        overwrite=opts.overwrite,
+        **opts.writer_kwargs(),
     )
     counts = run_with_counts(items, read, writer, opts, summary, progress, total, frames_of)
     summary.skipped.extend(scan_skipped)  # shards that failed the framing scan (found again on resume)

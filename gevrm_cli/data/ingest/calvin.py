@@ -246,11 +246,7 @@ def ingest_calvin(src: str | Path, opts: CalvinOptions, progress: Progress | Non
         opts.out,
         source_format="calvin",
         fps=30.0,
-        codec=opts.codec,
-        jpeg_quality=opts.jpeg_quality,
-        chunk_frames=opts.chunk_frames,
         action_space=ACTION_SPACE,
-        created_by=opts.created_by,
         options={
             "src": str(root.resolve()),
             "cams": opts.cameras,
@@ -258,8 +254,7 @@ def ingest_calvin(src: str | Path, opts: CalvinOptions, progress: Progress | Non
             "depth": opts.depth,
             "range": opts.frame_range,
         },
-        resume=opts.resume,
-        overwrite=opts.overwrite,
+        **opts.writer_kwargs(),
     )
 
     def read(item: Any) -> Block:

@@ -59,6 +59,17 @@ class IngestOptions:
         if self.resume and self.overwrite:
             raise ConfigError("--resume", True, "cannot be combined with --overwrite")
 
+    def writer_kwargs(self) -> dict[str, Any]:
+        """The DatasetWriter arguments every ingester takes straight from these options."""
+        return {
+            "codec": self.codec,
+            "jpeg_quality": self.jpeg_quality,
+            "chunk_frames": self.chunk_frames,
+            "created_by": self.created_by,
+            "resume": self.resume,
+            "overwrite": self.overwrite,
+        }
+
 
 @dataclass
 class Piece:

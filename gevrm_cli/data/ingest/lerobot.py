@@ -314,14 +314,9 @@ def ingest_lerobot(src: str | Path, opts: LeRobotOptions, progress: Progress | N
         opts.out,
         source_format=f"lerobot-{info['codebase_version']}",
         fps=float(info["fps"]),
-        codec=opts.codec,
-        jpeg_quality=opts.jpeg_quality,
-        chunk_frames=opts.chunk_frames,
         action_space=action_space,
-        created_by=opts.created_by,
         options={"src": str(root.resolve()), "cams": sorted(cams), "resize": opts.resize},
-        resume=opts.resume,
-        overwrite=opts.overwrite,
+        **opts.writer_kwargs(),
     )
 
     def read(item: Any) -> Block:

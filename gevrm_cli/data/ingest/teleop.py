@@ -307,19 +307,14 @@ def ingest_teleop(src: str | Path, opts: TeleopOptions, progress: Progress | Non
         opts.out,
         source_format="teleop",
         fps=meta0["fps"],
-        codec=opts.codec,
-        jpeg_quality=opts.jpeg_quality,
-        chunk_frames=opts.chunk_frames,
         action_space=action_space,
-        created_by=opts.created_by,
         options={
             "src": str(root.resolve()),
             "cams": cams,
             "resize": opts.resize,
             "req": opts.require_instruction,
         },
-        resume=opts.resume,
-        overwrite=opts.overwrite,
+        **opts.writer_kwargs(),
     )
 
     def read(item: Any) -> Block:

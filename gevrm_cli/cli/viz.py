@@ -17,6 +17,7 @@ import typer
 from gevrm_cli.cli.console import err, human_bytes, kv_table, out, progress
 from gevrm_cli.cli.options import DataArg, JsonOpt, SeedOpt
 from gevrm_cli.errors import ConfigError
+from gevrm_cli.viz.sinks import DEFAULT_GRPC_PORT, LOOPBACK
 
 app = typer.Typer(
     no_args_is_help=True,
@@ -121,8 +122,8 @@ def dataset_cmd(
     jpeg_quality: Annotated[int, typer.Option("--jpeg-quality", min=1, max=100, help="JPEG quality.")] = 85,
     save: SaveOpt = None,
     serve: ServeOpt = False,
-    bind: BindOpt = "127.0.0.1",
-    port: PortOpt = 9876,
+    bind: BindOpt = LOOPBACK,
+    port: PortOpt = DEFAULT_GRPC_PORT,
     connect: ConnectOpt = None,
     spawn: SpawnOpt = False,
     out_dir: VizOutOpt = Path("runs/viz"),
@@ -172,8 +173,8 @@ def goals_cmd(
     png: PngOpt = None,
     save: SaveOpt = None,
     serve: ServeOpt = False,
-    bind: BindOpt = "127.0.0.1",
-    port: PortOpt = 9876,
+    bind: BindOpt = LOOPBACK,
+    port: PortOpt = DEFAULT_GRPC_PORT,
     connect: ConnectOpt = None,
     spawn: SpawnOpt = False,
     out_dir: VizOutOpt = Path("runs/viz"),
@@ -275,8 +276,8 @@ def tsne_cmd(
     png: PngOpt = None,
     save: SaveOpt = None,
     serve: ServeOpt = False,
-    bind: BindOpt = "127.0.0.1",
-    port: PortOpt = 9876,
+    bind: BindOpt = LOOPBACK,
+    port: PortOpt = DEFAULT_GRPC_PORT,
     connect: ConnectOpt = None,
     spawn: SpawnOpt = False,
     seed: SeedOpt = 0,
@@ -357,8 +358,8 @@ def perturb_cmd(
     png: PngOpt = None,
     save: SaveOpt = None,
     serve: ServeOpt = False,
-    bind: BindOpt = "127.0.0.1",
-    port: PortOpt = 9876,
+    bind: BindOpt = LOOPBACK,
+    port: PortOpt = DEFAULT_GRPC_PORT,
     connect: ConnectOpt = None,
     spawn: SpawnOpt = False,
     seed: SeedOpt = 0,

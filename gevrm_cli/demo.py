@@ -136,39 +136,57 @@ def run_stages(
 
 @dataclass
 class DemoConfig:
-    """What `gevrm demo` runs. Defaults: the 30-minute run on 2 CPU cores; ``quick`` is a smoke run."""
+    """What `gevrm demo` runs. Defaults: the 30-minute run on 2 CPU cores; ``budget="long"`` the 2-hour
+    one; ``quick`` is a smoke run. Training data are expert chains from CALVIN's evaluation start
+    states (`gevrm collect --mode chains`): on this budget, play data covers each task about once per
+    scene and no learned policy solved a subtask from it."""
 
     out: Path = Path("runs/demo")
     quick: bool = False
     """Smoke run (< 5 min): every stage on a tiny budget; numbers are not meaningful."""
+    budget: str = "default"
+    """default (<= 30 min on 2 cores: scene A) or long (<= 2 h: scenes A, B, C, and held-out scene D)."""
     workers: int = 2
-    """Processes for collection."""
+    """Processes for collection and evaluation."""
     recipes: Path | None = None
-    """Folder with vae.yaml, planner.yaml, policy.yaml (default: the repo's recipes/minicalvin)."""
-    episodes_per_scene: int = 8
-    """Play episodes collected per training scene (A, B, C)."""
+    """Folder with vae.yaml, planner.yaml, policy.yaml, policy_state.yaml (default: recipes/minicalvin)."""
+    train_scenes: str = "A"
+    """Scenes the training chains are collected in."""
+    chains_per_scene: int = 60
+    """Expert chains (up to 5 subtasks each) collected per training scene."""
     heldout_episodes: int = 2
     """Scene-D play episodes for goal generation and metrics."""
     image_size: int = 64
     """Static camera side (px) for collection, training and evaluation."""
     vae_steps: int = 500
     planner_steps: int = 800
-    policy_steps: int = 2500
-    chains: int = 6
-    """Evaluation chains per arm (clean + 5 perturbations)."""
+    policy_steps: int = 2000
+    state_steps: int = 3000
+    chains: int = 20
+    """Evaluation chains per arm."""
+    eval_scene: str = "A"
+    """Scene of the main evaluation (a training scene: the targets of issue 11)."""
+    heldout_scene: str | None = None
+    """Also evaluate the oracle-goal and GEVRM policies here (long budget: D, never seen in training)."""
     ep_len: int = 360
     """Steps per subtask in evaluation (CALVIN: 360; --quick uses fewer, labelled in the report)."""
     generate_samples: int = 8
     tables: bool = False
     """Also run the ablations and sweeps of the paper's tables (recipes/minicalvin/README.md):
-    oracle goals, no state alignment (λ = 0), the MLP policy, each under the five perturbations,
-    planner sampling steps 50/40/30/20/10 (Table 6) and open-loop action steps 1–4 (Table 7)."""
+    no state alignment (λ = 0), the MLP policy, each under the five perturbations, planner sampling
+    steps 50/40/30/20/10 (Table 6) and open-loop action steps 1–4 (Table 7) on the noise arm."""
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if self.budget not in ("default", "long"):
+            raise GevrmError(f"--budget {self.budget!r}: expected default or long")
+        if self.budget == "long":
+            self.train_scenes, self.chains_per_scene, self.heldout_scene = "A,B,C", 100, "D"
+            self.vae_steps, self.planner_steps, self.policy_steps, self.state_steps = 1000, 2000, 8000, 5000
+            self.chains = 30
         if self.quick:
-            self.episodes_per_scene, self.heldout_episodes = 1, 1
-            self.vae_steps, self.planner_steps, self.policy_steps = 10, 10, 10
+            self.chains_per_scene, self.heldout_episodes = 1, 1
+            self.vae_steps, self.planner_steps, self.policy_steps, self.state_steps = 10, 10, 10, 10
             self.chains, self.ep_len, self.generate_samples = 1, 60, 2
 
 
@@ -179,6 +197,18 @@ def default_recipes() -> Path:
     return here
 
 
+def _eval_stage(cfg: DemoConfig, name: str, policy: list[str], scene: str, perturb: str = "none",
+                description: str = "", extra: list[str] | None = None) -> Stage:  # fmt: skip
+    return Stage(
+        f"eval-{name}",
+        ["eval", *policy, "--chains", str(cfg.chains), "--scene", scene, "--static-size", str(cfg.image_size),
+         "--gripper-size", "32", "--ep-len", str(cfg.ep_len), "--perturb", perturb, "--out", f"eval/{name}",
+         "--workers", str(cfg.workers), "--seed", str(cfg.seed), *(extra or []), "--resume"],
+        [f"eval/{name}/results.json"],
+        description,
+    )  # fmt: skip
+
+
 def plan(cfg: DemoConfig) -> list[Stage]:
     """The commands of the demo, in order (paths relative to the run folder)."""
     r = (cfg.recipes or default_recipes()).resolve()
@@ -186,217 +216,71 @@ def plan(cfg: DemoConfig) -> list[Stage]:
     cam = ["--static-size", px, "--gripper-size", "32"]
     seed = ["--seed", str(cfg.seed)]
     arms = "none" if cfg.quick else "all"
-    return [
+
+    def train(kind: str, name: str, recipe: str, steps: int, extra: list[str] | None = None) -> Stage:
+        return Stage(
+            f"train-{name.replace('_', '-')}",
+            ["train", kind, "--recipe", str(r / recipe), "--data", "data/train.h5", *(extra or []),
+             "--out", name, "--steps", str(steps), *seed],
+            [f"{name}/checkpoints/last"],
+            resume_dir=name,
+        )  # fmt: skip
+
+    stages = [
         Stage(
             "collect",
-            [
-                "collect",
-                "--scenes",
-                "A,B,C",
-                "--episodes",
-                str(cfg.episodes_per_scene),
-                "--out",
-                "data/abc",
-                "--workers",
-                str(cfg.workers),
-                *cam,
-                *seed,
-                "--resume",
-            ],
-            ["data/abc/training/ep_start_end_ids.npy"],
-            "expert play on scenes A, B, C",
+            ["collect", "--scenes", cfg.train_scenes, "--mode", "chains", "--episodes", str(cfg.chains_per_scene),
+             "--tasks-per-episode", "5", "--out", "data/train", "--workers", str(cfg.workers), *cam, *seed,
+             "--resume"],
+            ["data/train/training/ep_start_end_ids.npy"],
+            f"expert chains from CALVIN's start states on scenes {cfg.train_scenes}",
         ),
         Stage(
             "collect-heldout",
-            [
-                "collect",
-                "--scenes",
-                "D",
-                "--episodes",
-                str(cfg.heldout_episodes),
-                "--split",
-                "validation",
-                "--out",
-                "data/d",
-                "--workers",
-                str(cfg.workers),
-                *cam,
-                "--seed",
-                str(cfg.seed + 1000),
-                "--resume",
-            ],
+            ["collect", "--scenes", "D", "--episodes", str(cfg.heldout_episodes), "--split", "validation",
+             "--out", "data/d", "--workers", str(cfg.workers), *cam, "--seed", str(cfg.seed + 1000), "--resume"],
             ["data/d/validation/ep_start_end_ids.npy"],
             "held-out expert play on scene D",
         ),
-        Stage(
-            "ingest",
-            ["ingest", "calvin", "data/abc/training", "--out", "data/abc.h5", "--overwrite"],
-            ["data/abc.h5"],
-        ),
-        Stage(
-            "ingest-heldout",
-            ["ingest", "calvin", "data/d/validation", "--out", "data/d.h5", "--overwrite"],
-            ["data/d.h5"],
-        ),
-        Stage(
-            "train-vae",
-            [
-                "train",
-                "vae",
-                "--recipe",
-                str(r / "vae.yaml"),
-                "--data",
-                "data/abc.h5",
-                "--out",
-                "vae",
-                "--steps",
-                str(cfg.vae_steps),
-                *seed,
-            ],
-            ["vae/checkpoints/last"],
-            resume_dir="vae",
-        ),
-        Stage(
-            "train-planner",
-            [
-                "train",
-                "planner",
-                "--recipe",
-                str(r / "planner.yaml"),
-                "--data",
-                "data/abc.h5",
-                "--vae",
-                "vae",
-                "--out",
-                "planner",
-                "--steps",
-                str(cfg.planner_steps),
-                *seed,
-            ],
-            ["planner/checkpoints/last"],
-            resume_dir="planner",
-        ),
-        Stage(
-            "train-policy",
-            [
-                "train",
-                "policy",
-                "--recipe",
-                str(r / "policy.yaml"),
-                "--data",
-                "data/abc.h5",
-                "--out",
-                "policy",
-                "--steps",
-                str(cfg.policy_steps),
-                *seed,
-            ],
-            ["policy/checkpoints/last"],
-            resume_dir="policy",
-        ),
+        Stage("ingest", ["ingest", "calvin", "data/train/training", "--out", "data/train.h5", "--overwrite"],
+              ["data/train.h5"]),
+        Stage("ingest-heldout", ["ingest", "calvin", "data/d/validation", "--out", "data/d.h5", "--overwrite"],
+              ["data/d.h5"]),
+        train("vae", "vae", "vae.yaml", cfg.vae_steps),
+        train("planner", "planner", "planner.yaml", cfg.planner_steps, ["--vae", "vae"]),
+        train("policy", "policy", "policy.yaml", cfg.policy_steps),
+        train("policy", "policy_state", "policy_state.yaml", cfg.state_steps),
         Stage(
             "generate",
-            [
-                "generate",
-                "--planner",
-                "planner",
-                "--data",
-                "data/d.h5",
-                "--out",
-                "goals.h5",
-                "--max-samples",
-                str(cfg.generate_samples),
-                *seed,
-                "--overwrite",
-            ],
+            ["generate", "--planner", "planner", "--data", "data/d.h5", "--out", "goals.h5", "--max-samples",
+             str(cfg.generate_samples), *seed, "--overwrite"],
             ["goals.h5"],
             "goal videos for held-out scene-D episodes",
         ),
-        Stage(
-            "metrics",
-            ["metrics", "goals.h5", "--metrics", "ssim,psnr", "--out", "metrics.json", "--force"],
-            ["metrics.json"],
-        ),
-        Stage(
-            "eval-expert",
-            [
-                "eval",
-                "--policy",
-                "expert",
-                "--chains",
-                str(cfg.chains),
-                "--scene",
-                "D",
-                *cam,
-                "--ep-len",
-                str(cfg.ep_len),
-                "--out",
-                "eval/expert",
-                *seed,
-                "--resume",
-            ],
-            ["eval/expert/results.json"],
-            "the scripted expert (upper bound)",
-        ),
-        Stage(
-            "eval-gevrm",
-            [
-                "eval",
-                "--policy",
-                "gevrm",
-                "--checkpoint",
-                "gevrm.yaml",
-                "--chains",
-                str(cfg.chains),
-                "--scene",
-                "D",
-                *cam,
-                "--ep-len",
-                str(cfg.ep_len),
-                "--perturb",
-                arms,
-                "--out",
-                "eval/gevrm",
-                "--video",
-                "videos",
-                "--video-count",
-                "1",
-                *seed,
-                "--resume",
-            ],
-            ["eval/gevrm/results.json"],
-            "GEVRM closed loop, clean and under each perturbation",
-        ),
-        Stage(
-            "eval-oracle-goals",
-            [
-                "eval",
-                "--policy",
-                "gevrm",
-                "--checkpoint",
-                "oracle-goals.yaml",
-                "--chains",
-                str(cfg.chains),
-                "--scene",
-                "D",
-                *cam,
-                "--ep-len",
-                str(cfg.ep_len),
-                "--out",
-                "eval/oracle-goals",
-                *seed,
-                "--resume",
-            ],
-            ["eval/oracle-goals/results.json"],
-            "the same policy tracking goals from a recorded expert rollout (the policy's upper bound)",
-        ),
-        Stage(
-            "viz",
-            ["viz", "goals", "goals.h5", "--save", "goals.rrd"],
-            ["goals.rrd"],
-            "generated vs real goals in rerun",
-        ),
-    ] + (table_stages(cfg, r) if cfg.tables else [])
+        Stage("metrics", ["metrics", "goals.h5", "--metrics", "ssim,psnr", "--out", "metrics.json", "--force"],
+              ["metrics.json"]),
+        _eval_stage(cfg, "expert", ["--policy", "expert"], cfg.eval_scene,
+                    description="the scripted expert (upper bound)"),
+        _eval_stage(cfg, "state", ["--policy", "gevrm", "--checkpoint", "state.yaml"], cfg.eval_scene,
+                    description="privileged-state behaviour cloning (robot_obs + scene_obs + task): is the loop sound?"),
+        _eval_stage(cfg, "oracle-goals", ["--policy", "gevrm", "--checkpoint", "oracle-goals.yaml"], cfg.eval_scene,
+                    description="the visual policy with the subtask's final expert frame as goal (its upper bound)"),
+        _eval_stage(cfg, "gevrm", ["--policy", "gevrm", "--checkpoint", "gevrm.yaml"], cfg.eval_scene, arms,
+                    "GEVRM closed loop (planner goals), clean and under each perturbation",
+                    ["--video", "videos", "--video-count", "1"]),
+    ]  # fmt: skip
+    if cfg.heldout_scene:
+        for name in ("oracle-goals", "gevrm"):
+            stages.append(
+                _eval_stage(cfg, f"{name}-{cfg.heldout_scene.lower()}",
+                            ["--policy", "gevrm", "--checkpoint", f"{name}.yaml"], cfg.heldout_scene,
+                            description=f"{name} on held-out scene {cfg.heldout_scene}")
+            )  # fmt: skip
+    stages.append(
+        Stage("viz", ["viz", "goals", "goals.h5", "--save", "goals.rrd"], ["goals.rrd"],
+              "generated vs real goals in rerun")
+    )  # fmt: skip
+    return stages + (table_stages(cfg, r) if cfg.tables else [])
 
 
 def write_gevrm_yaml(run_dir: Path, name: str = "gevrm", policy: str = "policy", **settings: Any) -> Path:
@@ -408,13 +292,25 @@ def write_gevrm_yaml(run_dir: Path, name: str = "gevrm", policy: str = "policy",
         "checkpoint": str(run_dir / policy / "checkpoints" / "last"),
         "planner": str(run_dir / "planner" / "checkpoints" / "last"),
         "goals": "planner",
-        "replan_every": 20,
-        "action_chunk": 1,
+        **DEMO_AGENT,
         **settings,
     }
     p.write_text(yaml.safe_dump(body, sort_keys=False))
     return p
 
+
+# Closed-loop settings of every demo policy (measured choices: README "Results on the embedded benchmark").
+# The policy is trained on the language window's last frame as goal (recipes/minicalvin/policy.yaml), so
+# the goal is the plan's last frame: with oracle goals the subtask's final frame, with the planner its
+# last generated frame (17 frames, 4 steps apart: 48 steps ahead, about one subtask).
+DEMO_AGENT: dict[str, Any] = {
+    "replan_every": 20,
+    "condition_frames": 5,
+    "goal_frames": 17,
+    "goal_select": "final",
+    "action_chunk": 1,
+    "temperature": 1.0,
+}
 
 # Policies of the paper's Table 2/3 on the embedded benchmark: (eval name, yaml settings, policy run).
 TABLE_POLICIES = {
@@ -428,9 +324,10 @@ TABLE7_CHUNKS = (1, 2, 3, 4)
 
 
 def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
-    """Extra stages for the paper's tables: ablation policies, their evals, and the two sweeps."""
+    """Extra stages for the paper's tables: ablation policies, their evals, and the two sweeps.
+
+    The sweeps run on the noise-perturbed arm, as the paper's Tables 6 and 7 do."""
     seed = ["--seed", str(cfg.seed)]
-    cam = ["--static-size", str(cfg.image_size), "--gripper-size", "32"]
     arms = "none" if cfg.quick else "all"
     stages = []
     for run_name, sets in (
@@ -440,27 +337,25 @@ def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
         stages.append(
             Stage(
                 f"train-{run_name.replace('_', '-')}",
-                ["train", "policy", "--recipe", str(r / "policy.yaml"), "--data", "data/abc.h5", "--out", run_name,
+                ["train", "policy", "--recipe", str(r / "policy.yaml"), "--data", "data/train.h5", "--out", run_name,
                  "--steps", str(cfg.policy_steps), *sets, *seed],
                 [f"{run_name}/checkpoints/last"],
                 resume_dir=run_name,
             )
         )  # fmt: skip
-
-    def ev(name: str, yaml_name: str, perturb: str) -> Stage:
-        return Stage(
-            f"eval-{name}",
-            ["eval", "--policy", "gevrm", "--checkpoint", f"{yaml_name}.yaml", "--chains", str(cfg.chains), "--scene",
-             "D", *cam, "--ep-len", str(cfg.ep_len), "--perturb", perturb, "--out", f"eval/{name}", *seed, "--resume"],
-            [f"eval/{name}/results.json"],
-        )  # fmt: skip
-
     for name in ("no-sa", "mlp"):
-        stages.append(ev(name, name, arms))
+        stages.append(
+            _eval_stage(
+                cfg, name, ["--policy", "gevrm", "--checkpoint", f"{name}.yaml"], cfg.eval_scene, arms
+            )
+        )
+    sweep_arm = "none" if cfg.quick else "noise"
     for steps in TABLE6_STEPS:
-        stages.append(ev(f"steps-{steps}", f"steps-{steps}", "none"))
+        stages.append(_eval_stage(cfg, f"steps-{steps}", ["--policy", "gevrm", "--checkpoint", f"steps-{steps}.yaml"],
+                                  cfg.eval_scene, sweep_arm))  # fmt: skip
     for k in TABLE7_CHUNKS:
-        stages.append(ev(f"chunk-{k}", f"chunk-{k}", "none"))
+        stages.append(_eval_stage(cfg, f"chunk-{k}", ["--policy", "gevrm", "--checkpoint", f"chunk-{k}.yaml"],
+                                  cfg.eval_scene, sweep_arm))  # fmt: skip
     return stages
 
 
@@ -543,8 +438,11 @@ def build_report(cfg: DemoConfig, result: DemoResult) -> dict[str, Any]:
     }
 
 
-_TABLE2 = (("expert", "scripted expert (upper bound)"), ("gevrm", "GEVRM"), ("oracle-goals", "policy with oracle goals"),
-           ("no-sa", "GEVRM without state alignment (λ = 0)"), ("mlp", "MLP policy"))  # fmt: skip
+_TABLE2 = (("expert", "scripted expert (upper bound)"), ("state", "privileged-state BC baseline"),
+           ("gevrm", "GEVRM"), ("oracle-goals", "policy with oracle goals"),
+           ("no-sa", "GEVRM without state alignment (λ = 0)"), ("mlp", "MLP policy"),
+           ("oracle-goals-d", "policy with oracle goals, held-out scene D"),
+           ("gevrm-d", "GEVRM, held-out scene D"))  # fmt: skip
 
 
 def _row(label: str, a: dict[str, Any]) -> str:
@@ -579,8 +477,10 @@ def report_markdown(rep: dict[str, Any]) -> str:
         "| policy | chains | 1 | 2 | 3 | 4 | 5 | avg. len | 95% CI |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
+    c = rep["config"]
     lines += [
-        "## Long-horizon success, clean (paper Table 2 layout; scene D after training on A, B, C)",
+        f"## Long-horizon success, clean (paper Table 2 layout; scene {c.get('eval_scene')} after training on "
+        f"{c.get('train_scenes')})",
         "",
         *head,
     ]
@@ -619,11 +519,11 @@ def report_markdown(rep: dict[str, Any]) -> str:
             "",
             f"## {title}",
             "",
-            f"| {col} | chains | avg. len | 95% CI | s / control step |",
+            f"| {col} | chains | avg. len (noise arm) | 95% CI | s / control step |",
             "| --- | --- | --- | --- | --- |",
         ]
         for n, e in rows:
-            a = e["arms"].get("clean", {})
+            a = e["arms"].get("noise") or e["arms"].get("clean", {})  # the paper sweeps on the noise arm
             t = e.get("seconds_per_step")
             lines.append(
                 f"| {n} | {a.get('n', '')} | {a.get('avg_len', 0.0):.2f} | {_fmt_ci(a.get('avg_len_ci95'))} | {t:.3f} |"
@@ -674,6 +574,7 @@ def run_demo(cfg: DemoConfig, on_stage: Callable[[Stage, str, float], None] | No
     run.mkdir(parents=True, exist_ok=True)
     write_gevrm_yaml(run)
     write_gevrm_yaml(run, "oracle-goals", goals="oracle")
+    write_gevrm_yaml(run, "state", "policy_state", goals="oracle")  # no images: no goals are used
     if cfg.tables:
         write_table_yamls(run)
     stages = plan(cfg)

@@ -5,6 +5,7 @@ Examples:
     gevrm collect --scenes D --episodes 10 --out data/play_d --split validation
     gevrm collect --scenes A,B,C --episodes 50 --out data/play_abc --resume      # after an interruption
     gevrm collect --scenes D --episodes 5 --out data/play_d --hdf5    # also data/play_d/training.h5
+    gevrm collect --scenes A --episodes 100 --mode chains --out data/chains_a --workers 2   # task demos
 """
 
 from __future__ import annotations
@@ -34,6 +35,14 @@ def collect(
     static_size: Annotated[int, typer.Option("--static-size", min=8, help="Static camera size (px).")] = 200,
     gripper_size: Annotated[int, typer.Option("--gripper-size", min=8, help="Wrist camera size (px).")] = 84,
     renderer: Annotated[str, typer.Option("--renderer", help="tiny (CPU) or egl.")] = "tiny",
+    mode: Annotated[
+        str,
+        typer.Option(
+            "--mode",
+            help="play: long-horizon play (CALVIN-like training data); chains: episodes start from "
+            "CALVIN's evaluation start states (task demos matched to evaluation).",
+        ),
+    ] = "play",
     hdf5: Annotated[
         bool, typer.Option("--hdf5", help="Also write the split as a gevrm HDF5 file, OUT/<split>.h5.")
     ] = False,
@@ -63,6 +72,7 @@ def collect(
         workers=workers,
         resume=resume,
         overwrite=overwrite,
+        mode=mode,
     )
     with progress("episodes", enabled=not as_json) as p:
         result = collect_play(cfg, progress=p)

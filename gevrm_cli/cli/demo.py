@@ -25,6 +25,13 @@ def demo(
     recipes: Annotated[
         Path | None, typer.Option("--recipes", help="Folder with vae/planner/policy.yaml.")
     ] = None,
+    budget: Annotated[
+        str,
+        typer.Option(
+            "--budget",
+            help="default (about 30 min on 2 cores: scene A) or long (about 2 h: scenes A, B, C and held-out D).",
+        ),
+    ] = "default",
     tables: Annotated[
         bool,
         typer.Option("--tables", help="Also run the ablations and sweeps of the paper's Tables 2, 3, 6, 7."),
@@ -40,12 +47,13 @@ def demo(
     Examples:
         gevrm demo --quick --out runs/smoke
         gevrm demo --out runs/demo
+        gevrm demo --budget long --out runs/demo-long   # scenes A, B, C; held-out D; about 2 h
         gevrm demo --tables --out runs/minicalvin     # the paper's tables on the embedded benchmark
     """
     from gevrm_cli.demo import DemoConfig, run_demo
     from gevrm_cli.utils import to_json_text
 
-    cfg = DemoConfig(out=out_dir, quick=quick, workers=workers, recipes=recipes, tables=tables)
+    cfg = DemoConfig(out=out_dir, quick=quick, budget=budget, workers=workers, recipes=recipes, tables=tables)
 
     def on_stage(stage, status: str, seconds: float) -> None:
         if status == "start":

@@ -68,7 +68,7 @@ class DiffusionPolicy(GoalConditionedPolicy):
     def __init__(self, config: PolicyModelConfig) -> None:
         super().__init__(config)
         sc = config.score
-        self.score = ScoreNetwork(2 * self.feature_dim, config.horizon, config.action_dim, sc)
+        self.score = ScoreNetwork(self.cond_dim, config.horizon, config.action_dim, sc)
         betas = (
             cosine_beta_schedule(sc.diffusion_steps)
             if sc.beta_schedule == "cosine"
@@ -78,14 +78,17 @@ class DiffusionPolicy(GoalConditionedPolicy):
         self.register_buffer("alpha_bars", torch.cumprod(1 - betas, 0).float(), persistent=False)
 
     def forward(
-        self, obs: torch.Tensor, goal: torch.Tensor, actions: torch.Tensor
+        self,
+        obs: torch.Tensor,
+        goal: torch.Tensor,
+        actions: torch.Tensor,
+        lowdim: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """J = J_φ + λ J_ψ (Eq. 5) for a batch; obs/goal (B, 3, S, S), actions (B, H, A) raw."""
-        self._check(obs, goal, actions)
-        z, z_hat = self.encode(obs, goal)
+        self._check(obs, goal, actions, lowdim=lowdim)
+        cond, z, z_hat = self.condition(obs, goal, lowdim)
         sa, info = self.alignment_loss(z, z_hat)
         a = self.normalizer.normalize(actions)
-        cond = torch.cat([z, z_hat], dim=1)
         n = self.config.score.noise_samples
         if n > 1:  # n (k, ε) draws per sample on the same features: the encoder runs once
             a, cond = a.repeat(n, 1, 1), cond.repeat(n, 1)
@@ -112,16 +115,14 @@ class DiffusionPolicy(GoalConditionedPolicy):
         return ts, (1 - abar / prev).clamp(max=0.999), abar
 
     @torch.no_grad()
-    def sample_from_features(
+    def sample_from_cond(
         self,
-        z: torch.Tensor,
-        z_hat: torch.Tensor,
+        cond: torch.Tensor,
         steps: int | None = None,
         temperature: float = 1.0,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         cfg = self.config
-        cond = torch.cat([z, z_hat], dim=1)
         b = cond.shape[0]
         shape = (b, cfg.horizon, cfg.action_dim)
         gdev = generator.device if generator is not None else cond.device

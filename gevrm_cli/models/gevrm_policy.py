@@ -8,7 +8,17 @@ executed open loop (paper Table 7), so the policy is queried every ``action_chun
 
 ``goals="oracle"`` replaces the planner by a recorded expert rollout of the same subtask from the
 same start state (taken in ``bind(env, task)``): the frames the scripted expert saw become the goals,
-which bounds what the policy alone can do. Perturbations are applied by the evaluation runner to
+which bounds what the policy alone can do. An oracle "plan" starts at the policy's *progress* along
+that rollout (the recorded frame nearest to the current image), not at the policy's clock.
+
+Which frame of a plan is the goal is ``goal_select`` (recorded in results):
+``next`` is Algorithm 1 literally (local step l tracks generated frame l, one step ahead);
+``offset:k`` tracks the frame k steps ahead of now; ``hold`` holds the frame ``replan_every`` steps
+after the plan's start for the whole interval (SuSIE's subgoal); ``final`` is the plan's last frame
+(with oracle goals: the subtask's final frame). The policy should be trained on the same goal
+distribution (``dataset.goal`` of its recipe: ``last`` for final, ``uniform`` 1..k otherwise).
+``ensemble`` averages the overlapping predictions of the chunks queried at each step with ACT's
+exponential weights (temporal ensembling, Zhao et al. 2023) instead of executing chunks open loop. Perturbations are applied by the evaluation runner to
 the observation before :meth:`GevrmPolicy.step` sees it, so planner and policy see the same pixels.
 
 This is the wrapper the evaluator runs (``reset()``, ``step(obs, instruction)``, ``bind``, ``seed``);
@@ -55,16 +65,26 @@ class GevrmPolicyConfig:
     """L_test: control steps between goal generations (fixed_interval_number 20)."""
     condition_frames: int = 5
     """History frames given to the planner (condition_frame_length 5)."""
-    goal_frames: int = 17
-    """Frames the planner generates in total, condition frames included (paper: 51)."""
+    goal_frames: int = 51
+    """Frames the planner generates in total, condition frames included (paper: 51, 15 latents)."""
     planner_steps: int | None = None
     """Planner sampling steps (None: the planner checkpoint's default; paper 50)."""
     cfg_scale: float | None = None
     """Planner text guidance scale (None: the planner's default)."""
     planner_size: int | None = None
     """Resize observations to this square size for the planner (None: the planner's training size, if known)."""
+    plan_stride: int | None = None
+    """Control steps between consecutive planner frames (None: the planner's training clips'
+    ``frame_interval``, else 1).
+    Condition frames are taken this far apart and goal offsets (counted in control steps, as the policy
+    was trained) are converted to generated-frame indices with it."""
     goal_offset: int = 0
-    """Local step l tracks generated frame l + goal_offset (Algorithm 1: 0)."""
+    """Local step l tracks generated frame l + goal_offset (Algorithm 1: 0), for goal_select=next."""
+    goal_select: str = "next"
+    """Which frame of a plan is the goal: next | hold | final | offset:k (module docstring)."""
+    ensemble: float | None = None
+    """Temporal ensembling weight m (ACT: 0.01; weights exp(-m·i), i = 0 the oldest prediction);
+    None executes ``action_chunk`` actions of each chunk open loop. Needs action_chunk = 1."""
     sampling_steps: int | None = None
     """Reverse diffusion steps of the policy (None: all K = 20 training steps)."""
     temperature: float = 1.0
@@ -88,6 +108,53 @@ class GevrmPolicyConfig:
             )
         if self.goal_offset < 0 or self.temperature < 0:
             raise ValueError("goal_offset and temperature must be >= 0")
+        select, k = parse_goal_select(self.goal_select)
+        if self.ensemble is not None and (self.ensemble < 0 or self.action_chunk != 1):
+            raise ValueError(f"ensemble={self.ensemble}: needs ensemble >= 0 and action_chunk=1")
+        # Algorithm 1 must never run past its plan: every local step of the re-plan interval needs its
+        # own generated frame (else the goal is clamped at, or behind, the present).
+        future = self.goal_frames - self.condition_frames
+        need = {"next": self.replan_every + self.goal_offset, "offset": self.replan_every - 1 + k}.get(
+            select, self.replan_every if select == "hold" else 1
+        )
+        if self.plan_stride is not None and self.plan_stride < 1:
+            raise ValueError(f"plan_stride={self.plan_stride}: must be >= 1")
+        stride = self.plan_stride or 1
+        if self.goals == "planner" and future * stride < need:
+            raise ValueError(
+                f"goal_frames={self.goal_frames} - condition_frames={self.condition_frames} = {future} "
+                f"generated frames (x plan_stride {stride} steps), but goal_select={self.goal_select} "
+                f"with replan_every={self.replan_every} needs {need} steps: raise goal_frames or lower replan_every"
+            )
+
+    def goal_steps_ahead(self, since_plan: int) -> int | None:
+        """Control steps after the plan's start whose frame is the goal at local step ``since_plan``
+        (None: the plan's last frame)."""
+        select, k = parse_goal_select(self.goal_select)
+        return {
+            "next": since_plan + 1 + self.goal_offset,
+            "offset": since_plan + k,
+            "hold": self.replan_every,
+            "final": None,
+        }[select]
+
+    def goal_index(self, since_plan: int, n_future: int, stride: int = 1) -> int:
+        """Index into the plan's future frames of the goal at local step ``since_plan`` (clamped)."""
+        ahead = self.goal_steps_ahead(since_plan)
+        if ahead is None:
+            return n_future - 1
+        j = -(-ahead // stride) - 1  # the first generated frame at or after that step
+        return max(0, min(j, n_future - 1))
+
+
+def parse_goal_select(text: str) -> tuple[str, int]:
+    """``next`` | ``hold`` | ``final`` | ``offset:k`` → (kind, k)."""
+    if text in ("next", "hold", "final"):
+        return text, 0
+    kind, _, k = text.partition(":")
+    if kind == "offset" and k.isdigit() and int(k) >= 1:
+        return "offset", int(k)
+    raise ValueError(f"goal_select={text!r}: expected next, hold, final or offset:k with k >= 1")
 
 
 def _static(obs: dict[str, Any]) -> np.ndarray:
@@ -99,6 +166,25 @@ def _static(obs: dict[str, Any]) -> np.ndarray:
     if img.ndim != 3 or img.shape[-1] != 3 or img.dtype != np.uint8:
         raise ValueError(f"rgb_static must be uint8 (H, W, 3), got {img.dtype} {img.shape}")
     return img
+
+
+def _small(img: np.ndarray) -> np.ndarray:
+    """A 16x16 float copy of a frame, for the oracle's nearest-frame progress search."""
+    import cv2
+
+    return cv2.resize(img, (16, 16), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+
+
+def _task_one_hot(instruction: str) -> np.ndarray:
+    """The privileged task input: the CALVIN task whose annotations contain ``instruction``."""
+    from gevrm_cli.sim.lang import task_for_instruction
+    from gevrm_cli.sim.tasks import TASK_NAMES
+
+    v = np.zeros(len(TASK_NAMES))
+    task = task_for_instruction(instruction)
+    if task is not None:
+        v[TASK_NAMES.index(task)] = 1.0
+    return v
 
 
 class GevrmPolicy:
@@ -129,19 +215,27 @@ class GevrmPolicy:
 
     def reset(self) -> None:
         """Start of a subtask: forget history, goals and queued actions (the oracle rollout too)."""
-        self._history: deque[np.ndarray] = deque(maxlen=self.config.condition_frames)
+        self._history: deque[np.ndarray] = deque(
+            maxlen=(self.config.condition_frames - 1) * self._stride() + 1
+        )
         self._queue: deque[np.ndarray] = deque()
         self._goals: torch.Tensor | None = None  # (M, 3, S, S) float goals of the current plan
         self._since_plan = 0
         self._t = 0
         self._oracle = None
+        self._oracle_small: np.ndarray | None = None
+        self._progress = 0
+        self._pending: deque[np.ndarray] = deque()  # ensemble: chunks still covering future steps
+        self._prev_robot: np.ndarray | None = None
+        self.goal_frame: np.ndarray | None = None
         self.n_plans = 0
         self.n_queries = 0
+        self.n_clamped = 0
 
     def bind(self, env: Any, task: str) -> None:
         """goals=oracle: record the scripted expert solving ``task`` from the current state, then restore it."""
-        if self.config.goals != "oracle":
-            return
+        if self.config.goals != "oracle" or not self.model.uses_images:
+            return  # the state baseline needs no goal images
         from gevrm_cli.sim.expert import ScriptedExpert
 
         start = env.get_obs()
@@ -156,6 +250,7 @@ class GevrmPolicy:
                 break
         env.reset(robot_obs=robot, scene_obs=scene)
         self._oracle = frames
+        self._oracle_small = np.stack([_small(f) for f in frames])
 
     def describe(self) -> dict[str, Any]:
         c = self.config
@@ -165,6 +260,13 @@ class GevrmPolicy:
             "goals": c.goals,
             "planner": c.planner,
             "replan_every": c.replan_every,
+            "goal_select": c.goal_select,
+            "goal_frames": c.goal_frames,
+            "condition_frames": c.condition_frames,
+            "condition_unit": "pixel frames",
+            "temperature": c.temperature,
+            "ensemble": c.ensemble,
+            "lowdim": list(self.model.config.lowdim),
             "action_chunk": c.action_chunk,
             "sampling_steps": c.sampling_steps,
             "privileged": c.goals == "oracle",
@@ -174,33 +276,67 @@ class GevrmPolicy:
     def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
         """One control step of Algorithm 1 → a (7,) action (gripper ±1 when the model binarises it)."""
         img = _static(obs)
+        lowdim = self._lowdim(obs, instruction)
         if not self._history:
-            for _ in range(self.config.condition_frames):  # pad the history with the first frame
+            for _ in range(self._history.maxlen or 1):  # pad the history with the first frame
                 self._history.append(img)
         else:
             self._history.append(img)
         if not self._queue:
-            if self._goals is None or self._since_plan >= self.config.replan_every:
-                self._goals = self._plan(instruction)
+            if self.model.uses_images and (
+                self._goals is None or self._since_plan >= self.config.replan_every
+            ):
+                self._goals = self._plan(instruction, img)
                 self._since_plan = 0
-            self._queue.extend(self._query(img))
+            self._queue.extend(self._query(img, lowdim))
         self._since_plan += 1
         self._t += 1
         return self._queue.popleft()
 
-    def _plan(self, instruction: str) -> torch.Tensor:
+    def _lowdim(self, obs: dict[str, Any], instruction: str) -> torch.Tensor | None:
+        """The model's lowdim inputs from the observation, in training order (train.policy.PolicyDataset)."""
+        keys = self.model.config.lowdim
+        if not keys:
+            return None
+        robot = np.asarray(obs["robot_obs"], dtype=np.float64)
+        prev = robot if self._prev_robot is None else self._prev_robot
+        self._prev_robot = robot.copy()
+        parts = []
+        for key in keys:
+            if key == "robot_obs":
+                parts.append(robot)
+            elif key == "scene_obs":
+                parts.append(np.asarray(obs["scene_obs"], dtype=np.float64))
+            elif key == "robot_delta":
+                d = robot[:7] - prev[:7]
+                d[3:6] = (d[3:6] + np.pi) % (2 * np.pi) - np.pi
+                parts.append(d)
+            elif key == "task":
+                parts.append(_task_one_hot(instruction))
+        return torch.from_numpy(np.concatenate(parts).astype(np.float32))[None].to(self.device)
+
+    def _plan(self, instruction: str, img: np.ndarray) -> torch.Tensor:
         """Goals {x_{m,goal}} ~ P_φ(· | x_t, g) as (M, 3, S, S) floats in [0, 1]."""
         c = self.config
         n_future = c.goal_frames - c.condition_frames
         self.n_plans += 1
         if c.goals == "oracle":
-            if self._oracle is None:
+            if self._oracle is None or self._oracle_small is None:
                 raise RuntimeError("goals=oracle needs bind(env, task) before the first step")
-            idx = [min(self._t + 1 + m, len(self._oracle) - 1) for m in range(n_future)]
+            # progress: the nearest recorded frame at or after the last one (monotone, so a policy
+            # that hovers does not jump back along the demonstration)
+            d = ((self._oracle_small[self._progress :] - _small(img)) ** 2).mean(axis=(1, 2, 3))
+            self._progress += int(np.argmin(d))
+            last = len(self._oracle) - 1
+            if parse_goal_select(c.goal_select)[0] == "final":
+                idx = [last] * n_future
+            else:
+                idx = [min(self._progress + 1 + m, last) for m in range(n_future)]
             future = np.stack([self._oracle[i] for i in idx])  # (M, H, W, 3)
             frames = torch.from_numpy(future)
         else:
-            cond = torch.from_numpy(np.stack(list(self._history)))[None]  # (1, Tc, H, W, 3)
+            hist = list(self._history)[:: self._stride()]  # condition frames as far apart as in training
+            cond = torch.from_numpy(np.stack(hist))[None]  # (1, Tc, H, W, 3)
             size = c.planner_size or getattr(getattr(self.planner, "train_clips", None), "size", None)
             if size is not None and tuple(cond.shape[2:4]) != (size, size):
                 x = preprocess_images(cond[0], int(size))  # (Tc, 3, S, S); CALVIN frames are square
@@ -217,25 +353,51 @@ class GevrmPolicy:
             frames = torch.as_tensor(clip)[0, c.condition_frames :]  # (M, H, W, 3): generated future only
         return preprocess_images(frames, self.model.config.image_size).to(self.device)
 
+    def _stride(self) -> int:
+        if self.config.goals != "planner":
+            return 1
+        if self.config.plan_stride is not None:
+            return self.config.plan_stride
+        return int(getattr(getattr(self.planner, "train_clips", None), "frame_interval", 1) or 1)
+
     def _planner_generator(self) -> torch.Generator | None:
         dev = getattr(self.planner, "device", torch.device("cpu"))
         seed = int(torch.randint(0, 2**31 - 1, (1,), generator=self._gen, device=self._gen.device))
         return torch.Generator(device=dev).manual_seed(seed)
 
     @torch.no_grad()
-    def _query(self, img: np.ndarray) -> list[np.ndarray]:
+    def _query(self, img: np.ndarray, lowdim: torch.Tensor | None = None) -> list[np.ndarray]:
         """Sample a chunk for (x_t, x_{l,goal}); return the first ``action_chunk`` actions in order."""
-        if self._goals is None:
-            raise RuntimeError("_query before _plan")
         c = self.config
-        goal = self._goals[min(self._since_plan + c.goal_offset, len(self._goals) - 1)][None]
-        x = preprocess_images(torch.from_numpy(img)[None], self.model.config.image_size).to(self.device)
+        x = goal = None
+        if self.model.uses_images:
+            if self._goals is None:
+                raise RuntimeError("_query before _plan")
+            n_future, stride = len(self._goals), self._stride() if c.goals == "planner" else 1
+            j = c.goal_index(self._since_plan, n_future, stride)
+            ahead = c.goal_steps_ahead(self._since_plan)
+            self.n_clamped += int(ahead is not None and -(-ahead // stride) > n_future)
+            goal = self._goals[j][None]
+            self.goal_frame = (goal[0].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu().numpy()
+            x = preprocess_images(torch.from_numpy(img)[None], self.model.config.image_size).to(self.device)
         chunk = self.model.sample(
-            x, goal, steps=c.sampling_steps, temperature=c.temperature, generator=self._gen
-        )
-        chunk = self.model.postprocess(chunk)[0].cpu().double().numpy()  # (H, A)
+            x, goal, steps=c.sampling_steps, temperature=c.temperature, generator=self._gen, lowdim=lowdim
+        )[0]  # (H, A), un-normalised, gripper not yet binarised
         self.n_queries += 1
-        return [chunk[i].copy() for i in range(c.action_chunk)]
+        if c.ensemble is None:
+            out = self.model.postprocess(chunk[None])[0].cpu().double().numpy()
+            return [out[i].copy() for i in range(c.action_chunk)]
+        # ACT temporal ensembling: chunk q predicted steps t_q .. t_q + H - 1; at step t average the
+        # predictions for t, the oldest weighted most (w_i = exp(-m i)).
+        self._pending.append(chunk.cpu().double().numpy())
+        while len(self._pending) > self.model.config.horizon:
+            self._pending.popleft()
+        n = len(self._pending)
+        preds = np.stack([ch[n - 1 - i] for i, ch in enumerate(self._pending)])  # oldest first
+        w = np.exp(-c.ensemble * np.arange(n))
+        avg = (w[:, None] * preds).sum(0) / w.sum()
+        out = self.model.postprocess(torch.from_numpy(avg)[None, None])[0, 0].double().numpy()
+        return [out.copy()]
 
 
-__all__ = ["GevrmPolicy", "GevrmPolicyConfig", "GoalPlanner"]
+__all__ = ["GevrmPolicy", "GevrmPolicyConfig", "GoalPlanner", "parse_goal_select"]

@@ -69,8 +69,10 @@ class ScoreNetConfig:
 class PolicyModelConfig:
     """Architecture + action handling of a goal-guided policy; saved as config.json in checkpoints."""
 
-    kind: Literal["diffusion", "mlp"] = "diffusion"
-    """diffusion (GEVRM) or mlp (the deterministic baseline of the paper's Table 7)."""
+    kind: Literal["diffusion", "mlp", "state"] = "diffusion"
+    """diffusion (GEVRM), mlp (the deterministic baseline of the paper's Table 7), or state: a
+    privileged-state behaviour-cloning baseline (no images: an MLP on the ``lowdim`` vectors, e.g.
+    robot_obs + scene_obs + task id). It tells in minutes whether data and closed loop are sound."""
     encoder: ResNetConfig = field(default_factory=ResNetConfig)
     """Architecture of f_ψ and f_ψ'."""
     shared_encoder: bool = False
@@ -97,8 +99,30 @@ class PolicyModelConfig:
     """Which action dimension is the gripper (None: no gripper)."""
     gripper_binarize: bool = True
     """At execution, gripper = -1 if value < 0 else +1 (CALVIN: -1 close, +1 open)."""
+    lowdim: list[str] = field(default_factory=list)
+    """Vector inputs concatenated to [z, ẑ] (the paper: none, one static image). Any of
+    robot_obs (15-d proprioception), robot_delta (robot_obs[t] - robot_obs[t-1], first 7 dims: the
+    arm's last move, which exposes the unobserved target-pose lag of relative control), and the
+    privileged scene_obs (24-d) and task (one-hot over the 34 CALVIN tasks, from the instruction)."""
+    lowdim_mean: list[float] | None = None
+    """Per-dimension mean of the concatenated lowdim vector (training fills it from the dataset)."""
+    lowdim_std: list[float] | None = None
+    """Per-dimension std of the concatenated lowdim vector."""
 
     def __post_init__(self) -> None:
+        self.lowdim = list(self.lowdim)
+        for key in self.lowdim:
+            if key not in LOWDIM_DIMS:
+                raise ValueError(f"lowdim={self.lowdim!r}: {key!r} is not one of {', '.join(LOWDIM_DIMS)}")
+        if len(set(self.lowdim)) != len(self.lowdim):
+            raise ValueError(f"lowdim={self.lowdim!r}: an input is listed twice")
+        if self.kind == "state" and not self.lowdim:
+            raise ValueError("kind=state needs lowdim inputs, e.g. [robot_obs, scene_obs, task]")
+        n_low = sum(LOWDIM_DIMS[k] for k in self.lowdim)
+        for name in ("lowdim_mean", "lowdim_std"):
+            v = getattr(self, name)
+            if v is not None and len(v) != n_low:
+                raise ValueError(f"{name}: needs {n_low} values for lowdim={self.lowdim!r}, got {len(v)}")
         if self.horizon < 1 or self.action_dim < 1 or self.image_size < 8:
             raise ValueError(
                 f"horizon={self.horizon}, action_dim={self.action_dim}, image_size={self.image_size}"
@@ -116,6 +140,14 @@ class PolicyModelConfig:
             raise ValueError(f"action_std={self.action_std!r}: must be > 0")
         if self.gripper_index is not None and not 0 <= self.gripper_index < self.action_dim:
             raise ValueError(f"gripper_index={self.gripper_index}: outside 0..{self.action_dim - 1}")
+
+
+LOWDIM_DIMS = {"robot_obs": 15, "robot_delta": 7, "scene_obs": 24, "task": 34}
+"""Size of each lowdim input (CALVIN layouts, calvin.md §1.3; 34 tasks)."""
+
+
+def lowdim_dim(keys: list[str]) -> int:
+    return sum(LOWDIM_DIMS[k] for k in keys)
 
 
 class ActionNormalizer(nn.Module):
@@ -194,31 +226,63 @@ class GoalConditionedPolicy(nn.Module):
     def __init__(self, config: PolicyModelConfig) -> None:
         super().__init__()
         self.config = config
-        self.encoder = ResNetEncoder(config.encoder)  # f_ψ, current state
-        self.goal_encoder = None if config.shared_encoder else ResNetEncoder(config.encoder)  # f_ψ'
+        self.uses_images = config.kind != "state"
+        self.encoder = ResNetEncoder(config.encoder) if self.uses_images else None  # f_ψ, current state
+        self.goal_encoder = (  # f_ψ'
+            ResNetEncoder(config.encoder) if self.uses_images and not config.shared_encoder else None
+        )
         d = config.encoder.out_dim
-        self.alignment = StateAlignment(d, config.alignment) if config.sa_lambda > 0 else None
+        self.alignment = (
+            StateAlignment(d, config.alignment) if self.uses_images and config.sa_lambda > 0 else None
+        )
         self.normalizer = ActionNormalizer(config)
+        n_low = lowdim_dim(config.lowdim)
+        mean = config.lowdim_mean if config.lowdim_mean is not None else [0.0] * n_low
+        std = config.lowdim_std if config.lowdim_std is not None else [1.0] * n_low
+        self.register_buffer("lowdim_mean", torch.tensor(mean, dtype=torch.float32), persistent=False)
+        self.register_buffer("lowdim_std", torch.tensor(std, dtype=torch.float32), persistent=False)
 
     @property
     def feature_dim(self) -> int:
         return self.config.encoder.out_dim
 
+    @property
+    def cond_dim(self) -> int:
+        """Width of the head's input: [z, ẑ] (two image features) plus the normalised lowdim vector."""
+        return (2 * self.feature_dim if self.uses_images else 0) + lowdim_dim(self.config.lowdim)
+
+    def condition(
+        self, obs: torch.Tensor | None, goal: torch.Tensor | None, lowdim: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """(cond, z, ẑ): what the action head sees; z, ẑ are None for the state baseline."""
+        parts: list[torch.Tensor] = []
+        z = z_hat = None
+        if self.uses_images:
+            if obs is None or goal is None:
+                raise ValueError("this policy needs obs and goal images")
+            z, z_hat = self.encode(obs, goal)
+            parts += [z, z_hat]
+        if self.config.lowdim:
+            want = lowdim_dim(self.config.lowdim)
+            if lowdim is None or lowdim.ndim != 2 or lowdim.shape[1] != want:
+                got = None if lowdim is None else tuple(lowdim.shape)
+                raise ValueError(f"lowdim: expected (B, {want}) for {self.config.lowdim}, got {got}")
+            parts.append((lowdim.float() - self.lowdim_mean) / self.lowdim_std)
+        return torch.cat(parts, dim=1), z, z_hat
+
     def encode(self, obs: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """z = f_ψ(x)/‖f_ψ(x)‖, ẑ = f_ψ'(x_goal)/‖f_ψ'(x_goal)‖ (GEVRM paper, Eq. 1), each (B, D)."""
+        if self.encoder is None:
+            raise ValueError("the state baseline has no image encoders")
         z = F.normalize(self.encoder(obs), dim=1)
         genc = self.goal_encoder if self.goal_encoder is not None else self.encoder
         return z, F.normalize(genc(goal), dim=1)
 
-    def encode_goal(self, goal: torch.Tensor) -> torch.Tensor:
-        genc = self.goal_encoder if self.goal_encoder is not None else self.encoder
-        return F.normalize(genc(goal), dim=1)
-
     def alignment_loss(
-        self, z: torch.Tensor, z_hat: torch.Tensor
+        self, z: torch.Tensor | None, z_hat: torch.Tensor | None
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        if self.alignment is None:
-            return z.new_zeros(()), {}
+        if self.alignment is None or z is None or z_hat is None:
+            return self.lowdim_mean.new_zeros(()), {}
         return self.alignment(z, z_hat)
 
     def postprocess(self, actions: torch.Tensor) -> torch.Tensor:
@@ -233,35 +297,47 @@ class GoalConditionedPolicy(nn.Module):
     @torch.no_grad()
     def sample(
         self,
-        obs: torch.Tensor,
-        goal: torch.Tensor,
+        obs: torch.Tensor | None,
+        goal: torch.Tensor | None,
         steps: int | None = None,
         temperature: float = 1.0,
         generator: torch.Generator | None = None,
+        lowdim: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Un-normalised action chunks (B, H, A) for (obs, goal) images (Eq. 6 for the diffusion head)."""
-        self._check(obs, goal)
-        z, z_hat = self.encode(obs, goal)
-        return self.sample_from_features(z, z_hat, steps, temperature, generator)
+        self._check(obs, goal, lowdim=lowdim)
+        cond, _, _ = self.condition(obs, goal, lowdim)
+        return self.sample_from_cond(cond, steps, temperature, generator)
 
-    def sample_from_features(
+    def sample_from_cond(
         self,
-        z: torch.Tensor,
-        z_hat: torch.Tensor,
+        cond: torch.Tensor,
         steps: int | None = None,
         temperature: float = 1.0,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """Each action head (DiffusionPolicy, MLPPolicy) turns encoded states into action chunks."""
-        raise NotImplementedError(f"{type(self).__name__} must implement sample_from_features")
+        """Each action head (DiffusionPolicy, MLPPolicy) turns the head input into action chunks."""
+        raise NotImplementedError(f"{type(self).__name__} must implement sample_from_cond")
 
-    def _check(self, obs: torch.Tensor, goal: torch.Tensor, actions: torch.Tensor | None = None) -> None:
+    def _check(
+        self,
+        obs: torch.Tensor | None,
+        goal: torch.Tensor | None,
+        actions: torch.Tensor | None = None,
+        lowdim: torch.Tensor | None = None,
+    ) -> None:
         s = self.config.image_size
-        for name, x in (("obs", obs), ("goal", goal)):
-            if x.ndim != 4 or tuple(x.shape[1:]) != (3, s, s):
-                raise ValueError(f"{name}: expected (B, 3, {s}, {s}), got {tuple(x.shape)}")
-        if actions is not None:
-            want = (obs.shape[0], self.config.horizon, self.config.action_dim)
+        batch = None
+        if self.uses_images:
+            for name, x in (("obs", obs), ("goal", goal)):
+                if x is None or x.ndim != 4 or tuple(x.shape[1:]) != (3, s, s):
+                    got = None if x is None else tuple(x.shape)
+                    raise ValueError(f"{name}: expected (B, 3, {s}, {s}), got {got}")
+            batch = obs.shape[0]  # type: ignore[union-attr]
+        elif lowdim is not None:
+            batch = lowdim.shape[0]
+        if actions is not None and batch is not None:
+            want = (batch, self.config.horizon, self.config.action_dim)
             if tuple(actions.shape) != want:
                 raise ValueError(f"actions: expected {want}, got {tuple(actions.shape)}")
 
@@ -271,15 +347,18 @@ def build_policy_model(config: PolicyModelConfig) -> GoalConditionedPolicy:
     from gevrm_cli.models.diffusion_policy import DiffusionPolicy
     from gevrm_cli.models.mlp_policy import MLPPolicy
 
-    return {"diffusion": DiffusionPolicy, "mlp": MLPPolicy}[config.kind](config)
+    # the state baseline is the MLP head without image encoders (a deterministic BC regressor)
+    return {"diffusion": DiffusionPolicy, "mlp": MLPPolicy, "state": MLPPolicy}[config.kind](config)
 
 
 __all__ = [
+    "LOWDIM_DIMS",
     "ActionNormalizer",
     "GoalConditionedPolicy",
     "MLPResNet",
     "PolicyModelConfig",
     "ScoreNetConfig",
     "build_policy_model",
+    "lowdim_dim",
     "preprocess_images",
 ]

@@ -77,6 +77,12 @@ class CollectConfig:
     """Keep completed staged episodes of an interrupted run."""
     overwrite: bool = False
     """Replace an existing split folder."""
+    mode: str = "play"
+    """play: long-horizon play from random CALVIN or free block layouts (CALVIN's training data);
+    chains: every episode starts from one of CALVIN's 192 evaluation start states, seeded exactly as
+    `gevrm eval` seeds it, and chains up to ``tasks_per_episode`` feasible subtasks, stopping at the
+    first failure -- demonstrations that match what evaluation asks for (first subtasks from start
+    states), which short CPU runs need: play covers each task ~1.3 times per 8 episodes."""
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
@@ -95,6 +101,8 @@ class CollectConfig:
             raise ConfigError("renderer", self.renderer, "expected tiny or egl")
         if self.resume and self.overwrite:
             raise ConfigError("resume", True, "cannot be combined with overwrite")
+        if self.mode not in ("play", "chains"):
+            raise ConfigError("mode", self.mode, "expected play or chains")
 
 
 @dataclass
@@ -155,7 +163,12 @@ def rollout_episode(cfg: CollectConfig, scene: str, k: int) -> dict[str, Any]:
     stage.mkdir(parents=True)
     rng = np.random.default_rng([cfg.seed, sc.SCENES.index(scene), k])
     env = _env_for(cfg, scene)
-    if rng.random() < 0.5:  # CALVIN's evaluation start states (two table slots)...
+    if cfg.mode == "chains":  # an evaluation start state, with CALVIN's own block slots and yaws
+        states = calvin_initial_states()
+        robot_obs, scene_obs = sc.state_for_initial_condition(
+            scene, states[int(rng.integers(len(states)))], None
+        )
+    elif rng.random() < 0.5:  # CALVIN's evaluation start states (two table slots)...
         states = calvin_initial_states()
         robot_obs, scene_obs = sc.state_for_initial_condition(
             scene, states[int(rng.integers(len(states)))], rng

@@ -207,3 +207,19 @@ TRAIN_INSTRUCTIONS: dict[str, list[str]] = dict(_TRAIN_FIXED)
 for _c in ("red", "blue", "pink"):
     TRAIN_INSTRUCTIONS.update(_block_phrases(_c))
 TRAIN_INSTRUCTIONS = {t: TRAIN_INSTRUCTIONS[t] for t in TASK_NAMES}  # task-id order
+
+
+def task_for_instruction(instruction: str) -> str | None:
+    """The task an instruction names (validation or training phrasing; None if unknown).
+
+    The privileged state baseline reads the task this way at evaluation time; every phrasing is
+    unique to one task, which a test pins.
+    """
+    text = instruction.strip().lower()
+    for task, val in VAL_INSTRUCTIONS.items():
+        if val.lower() == text:
+            return task
+    for task, phrases in TRAIN_INSTRUCTIONS.items():
+        if any(p.lower() == text for p in phrases):
+            return task
+    return text if text in TRAIN_INSTRUCTIONS else None

@@ -44,8 +44,10 @@ log = logging.getLogger(__name__)
 class GoalRelabelConfig:
     """Which future frame of the same episode is the goal (offsets counted from the current frame)."""
 
-    mode: Literal["uniform", "fixed"] = "uniform"
-    """uniform: offset ~ U{min_offset..max_offset} (bridge/SuSIE); fixed: always `offset`."""
+    mode: Literal["uniform", "fixed", "last"] = "uniform"
+    """uniform: offset ~ U{min_offset..max_offset} (bridge/SuSIE); fixed: always `offset`; last: the
+    language window's (with lang_only) or episode's last frame -- what oracle goals with
+    goal_select=final show at evaluation."""
     min_offset: int = 1
     """Smallest goal offset (SuSIE CALVIN delta_goals [0, 24): 0)."""
     max_offset: int = 24
@@ -94,6 +96,8 @@ class PolicyDataConfig:
     """Only frames inside language windows (goals then stay inside the window)."""
     scenes: list[str] | None = None
     """Keep only these scenes (CALVIN ABC→D: [A, B, C])."""
+    max_episodes: int | None = None
+    """Train on the first N episodes only (learning curves against the number of demonstrations)."""
     augment: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
     """Training augmentations."""
 
@@ -135,26 +139,39 @@ class PolicyDataset(torch.utils.data.Dataset):
         image_size: int,
         seed: int = 0,
         resample_goals: bool = True,
+        lowdim: list[str] | tuple[str, ...] = (),
+        images: bool = True,
     ) -> None:
         g = cfg.goal
         spec = GoalSpec(mode=g.mode, min_offset=g.min_offset, max_offset=g.max_offset, offset=g.offset)
         self.windows = WindowDataset(
             path,
             window=1,
-            cameras=(cfg.camera,),
+            cameras=(cfg.camera,) if images else (),  # the state baseline decodes no frames
             keys=(),
             goal=spec,
             resize=(image_size, image_size),
             lang_only=cfg.lang_only,
             scenes=tuple(cfg.scenes) if cfg.scenes else None,
+            episodes=list(range(cfg.max_episodes)) if cfg.max_episodes else None,
             seed=seed,
         )
         with GevrmFile(path) as f:
             if cfg.action_key not in f.keys:
                 raise DatasetFormatError(path, f"no action key {cfg.action_key!r} (has: {', '.join(f.keys)})")
             self.stats = f.stats.get(cfg.action_key, {})
+            for key in lowdim:
+                src = LOWDIM_SOURCE.get(key)
+                if src is not None and src not in f.keys:
+                    raise DatasetFormatError(
+                        path, f"lowdim input {key} needs per-frame {src!r} (has: {', '.join(f.keys)})"
+                    )
+        if "task" in lowdim and not cfg.lang_only:
+            raise ConfigError("model.lowdim", "task", "the task input needs dataset.lang_only=true")
         self.path, self.cfg, self.horizon, self.resample_goals = Path(path), cfg, horizon, resample_goals
+        self.lowdim, self.images = list(lowdim), images
         self._actions: np.ndarray | None = None
+        self._low: dict[str, np.ndarray] | None = None
 
     def __len__(self) -> int:
         return len(self.windows)
@@ -162,7 +179,53 @@ class PolicyDataset(torch.utils.data.Dataset):
     def __getstate__(self) -> dict[str, Any]:
         d = self.__dict__.copy()
         d["_actions"] = None  # re-read per worker
+        d["_low"] = None
         return d
+
+    def _lowdim_arrays(self) -> dict[str, np.ndarray]:
+        if self._low is None:
+            keys = {LOWDIM_SOURCE[k] for k in self.lowdim if k in LOWDIM_SOURCE}
+            with GevrmFile(self.path) as f:
+                self._low = {k: np.asarray(f.read(k), dtype=np.float32) for k in keys}
+        return self._low
+
+    def lowdim_vector(self, row: int, ep: int, task: str) -> np.ndarray:
+        """The concatenated lowdim input of frame ``row`` (order of ``self.lowdim``)."""
+        low = self._lowdim_arrays()
+        parts = []
+        for key in self.lowdim:
+            if key == "robot_obs":
+                parts.append(low["robot_obs"][row])
+            elif key == "scene_obs":
+                parts.append(low["scene_obs"][row])
+            elif key == "robot_delta":
+                first = row <= int(self.windows.ep_start[ep])
+                prev = low["robot_obs"][row if first else row - 1]
+                parts.append(robot_delta(low["robot_obs"][row], prev))
+            elif key == "task":
+                parts.append(task_one_hot(task))
+        return np.concatenate(parts).astype(np.float32)
+
+    def lowdim_stats(self) -> tuple[list[float], list[float]]:
+        """Mean/std of the lowdim vector over every frame (the task one-hot is left unscaled)."""
+        low = self._lowdim_arrays()
+        means, stds = [], []
+        for key in self.lowdim:
+            if key == "task":
+                means += [0.0] * 34
+                stds += [1.0] * 34
+                continue
+            if key == "robot_delta":
+                x = low["robot_obs"]
+                starts = np.zeros(len(x), bool)
+                starts[self.windows.ep_start] = True
+                prev = np.where(starts[:, None], x, np.roll(x, 1, axis=0))
+                x = np.stack([robot_delta(a, b) for a, b in zip(x, prev)])
+            else:
+                x = low[key]
+            means += x.mean(0).tolist()
+            stds += [float(v) if v > 1e-6 else 1.0 for v in x.std(0)]
+        return means, stds
 
     def _all_actions(self) -> np.ndarray:
         if self._actions is None:
@@ -180,14 +243,39 @@ class PolicyDataset(torch.utils.data.Dataset):
         end = int(self.windows.ep_start[ep] + self.windows.ep_len[ep])  # exclusive
         idx = np.minimum(np.arange(row, row + self.horizon), end - 1)
         cam = self.cfg.camera
-        return {
-            "obs": w[cam][0],  # uint8 (3, S, S)
-            "goal": w[f"goal.{cam}"],  # uint8 (3, S, S)
+        none = torch.zeros(0, dtype=torch.uint8)
+        out = {
+            "obs": w[cam][0] if self.images else none,  # uint8 (3, S, S)
+            "goal": w[f"goal.{cam}"] if self.images else none,  # uint8 (3, S, S)
             "actions": torch.from_numpy(self._all_actions()[idx]),  # (H, A)
             "episode": ep,
             "row": row,
             "goal_offset": int(w["goal_offset"]),
         }
+        if self.lowdim:
+            out["lowdim"] = torch.from_numpy(self.lowdim_vector(row, ep, str(w.get("task", ""))))
+        return out
+
+
+LOWDIM_SOURCE = {"robot_obs": "robot_obs", "robot_delta": "robot_obs", "scene_obs": "scene_obs"}
+"""The per-frame dataset key each lowdim input is computed from (task comes from the language window)."""
+
+
+def robot_delta(robot_obs: np.ndarray, prev: np.ndarray) -> np.ndarray:
+    """The arm's last move: first 7 dims of robot_obs[t] - robot_obs[t-1], Euler angles wrapped to ±π."""
+    d = np.asarray(robot_obs[:7], dtype=np.float64) - np.asarray(prev[:7], dtype=np.float64)
+    d[3:6] = (d[3:6] + np.pi) % (2 * np.pi) - np.pi
+    return d.astype(np.float32)
+
+
+def task_one_hot(task: str) -> np.ndarray:
+    """One-hot over the 34 CALVIN tasks (zeros for an unknown or empty task)."""
+    from gevrm_cli.sim.tasks import TASK_NAMES
+
+    v = np.zeros(len(TASK_NAMES), np.float32)
+    if task in TASK_NAMES:
+        v[TASK_NAMES.index(task)] = 1.0
+    return v
 
 
 # --------------------------------------------------------------------------------------------------
@@ -251,11 +339,14 @@ def augment_pair(
 
 def make_loss(aug: AugmentConfig):
     def loss_fn(model: torch.nn.Module, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-        obs = batch["obs"].float() / 255.0  # (B, 3, S, S)
-        goal = batch["goal"].float() / 255.0
-        if aug.enabled:
-            obs, goal = augment_pair(obs, goal, aug)
-        loss, info = model(obs, goal, batch["actions"].float())  # forward = J (DDP hooks run)
+        obs = goal = None
+        if batch["obs"].numel():  # the state baseline's batches carry no images
+            obs = batch["obs"].float() / 255.0  # (B, 3, S, S)
+            goal = batch["goal"].float() / 255.0
+            if aug.enabled:
+                obs, goal = augment_pair(obs, goal, aug)
+        lowdim = batch.get("lowdim")
+        loss, info = model(obs, goal, batch["actions"].float(), lowdim=lowdim)  # forward = J (DDP hooks run)
         return loss, {k: float(v) for k, v in info.items()}
 
     return loss_fn
@@ -277,9 +368,14 @@ def _with_action_stats(model: PolicyModelConfig, stats: dict[str, Any], key: str
     return dataclasses.replace(model, action_mean=list(stats["mean"]), action_std=std)
 
 
-def build_policy(cfg: PolicyTrainConfig, stats: dict[str, Any]) -> GoalConditionedPolicy:
+def build_policy(
+    cfg: PolicyTrainConfig, stats: dict[str, Any], data: PolicyDataset | None = None
+) -> GoalConditionedPolicy:
     """Fresh (or `init`) model; ImageNet encoder weights when `encoder_weights` is set."""
     model_cfg = _with_action_stats(cfg.model, stats, cfg.dataset.action_key)
+    if model_cfg.lowdim and model_cfg.lowdim_mean is None and data is not None:
+        mean, std = data.lowdim_stats()
+        model_cfg = dataclasses.replace(model_cfg, lowdim_mean=mean, lowdim_std=std)
     state = None
     if cfg.init:
         state, stored = ckpt.load_weights(cfg.init, ema=True)
@@ -311,8 +407,16 @@ def train_policy(cfg: PolicyTrainConfig, progress: Progress | None = None) -> Tr
     if not cfg.data:
         raise ConfigError("--data", cfg.data, "a gevrm HDF5 dataset is required")
     torch.manual_seed(cfg.train.seed)  # model init is part of the run's seed
-    data = PolicyDataset(cfg.data, cfg.dataset, cfg.model.horizon, cfg.model.image_size, seed=cfg.train.seed)
-    model = build_policy(cfg, data.stats)
+    data = PolicyDataset(
+        cfg.data,
+        cfg.dataset,
+        cfg.model.horizon,
+        cfg.model.image_size,
+        seed=cfg.train.seed,
+        lowdim=cfg.model.lowdim,
+        images=cfg.model.kind != "state",
+    )
+    model = build_policy(cfg, data.stats, data)
     stage = {**to_dict(dataclasses.replace(cfg, model=model.config)), "kind": "policy"}
     return train(model, make_loss(cfg.dataset.augment), data, cfg.train, config=stage, progress=progress)
 

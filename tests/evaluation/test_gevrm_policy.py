@@ -55,7 +55,7 @@ class ScriptedModel(DiffusionPolicy):
         super().__init__(config)
         self.goal_means: list[float] = []
 
-    def sample(self, obs, goal, steps=None, temperature=1.0, generator=None):
+    def sample(self, obs, goal, steps=None, temperature=1.0, generator=None, lowdim=None):
         q = len(self.goal_means)
         self.goal_means.append(float(goal.mean()))
         out = torch.zeros(1, self.config.horizon, 7)
@@ -65,7 +65,7 @@ class ScriptedModel(DiffusionPolicy):
 
 
 class FakePlanner:
-    """Frame j of every generated clip is filled with 10·j, so the goal index can be read off the pixels."""
+    """Frame j of every generated clip is filled with 4·j, so the goal index can be read off the pixels."""
 
     def __init__(self) -> None:
         self.calls: list[tuple[np.ndarray, list[str], int]] = []
@@ -76,7 +76,7 @@ class FakePlanner:
         b, _, h, w, _ = cond.shape
         clip = np.zeros((b, num_frames, h, w, 3), np.uint8)
         for j in range(num_frames):
-            clip[:, j] = 10 * j
+            clip[:, j] = 4 * j
         return torch.from_numpy(clip)
 
 
@@ -85,7 +85,7 @@ def _obs(value: int, size: int = 16) -> dict:
 
 
 def _goal_index(mean: float, condition_frames: int) -> int:
-    return round(mean * 255 / 10) - condition_frames
+    return round(mean * 255 / 4) - condition_frames
 
 
 def test_chunks_are_executed_open_loop_in_order_and_goals_follow_algorithm_1():
@@ -113,13 +113,52 @@ def test_reset_drops_queued_actions_and_goals():
     assert len(planner.calls) == 2 and planner.calls[1][1] == ["b"]
 
 
-def test_goal_offset_and_goal_clipping_to_the_last_generated_frame():
+def test_a_plan_too_short_for_the_replan_interval_is_refused():
+    # Algorithm 1's old defaults: 17 frames, 5 condition frames -> 12 goals for a 20-step interval
+    with pytest.raises(ValueError, match="needs 20"):
+        GevrmPolicyConfig(goal_frames=17, condition_frames=5, replan_every=20)
+    with pytest.raises(ValueError, match="needs 110"):
+        GevrmPolicyConfig(replan_every=100, goal_offset=10, condition_frames=1, goal_frames=9)
+    GevrmPolicyConfig(
+        goal_frames=17, condition_frames=5, replan_every=20, goals="oracle"
+    )  # oracle: no plan length
+    GevrmPolicyConfig(goal_frames=17, condition_frames=5, replan_every=20, goal_select="final")
+
+
+@pytest.mark.parametrize(
+    ("select", "expected"),
+    [("next", [0, 1, 2, 3, 0, 1]), ("offset:3", [2, 3, 4, 5, 2, 3]), ("hold", [3, 3, 3, 3, 3, 3]),
+     ("final", [11, 11, 11, 11, 11, 11])],
+)  # fmt: skip
+def test_goal_select_picks_the_documented_frame_of_each_plan(select, expected):
     model, planner = ScriptedModel(tiny_model_config(horizon=1)), FakePlanner()
-    cfg = GevrmPolicyConfig(replan_every=100, goal_offset=10, condition_frames=1, goal_frames=9)
+    cfg = GevrmPolicyConfig(replan_every=4, goal_select=select, condition_frames=5, goal_frames=17)
     pol = GevrmPolicy(model, cfg, planner=planner)
-    for t in range(3):
+    for t in range(6):
         pol.step(_obs(t), "a")
-    assert [_goal_index(m, 1) for m in model.goal_means] == [7, 7, 7]  # 8 generated frames: index ≤ 7
+    assert [_goal_index(m, 5) for m in model.goal_means] == expected
+    assert pol.n_plans == 2 and pol.n_clamped == 0
+    assert pol.describe()["goal_select"] == select
+
+
+def test_goal_select_is_validated():
+    with pytest.raises(ValueError, match="goal_select"):
+        GevrmPolicyConfig(goal_select="offset:0")
+    with pytest.raises(ValueError, match="goal_select"):
+        GevrmPolicyConfig(goal_select="later")
+
+
+def test_temporal_ensembling_averages_overlapping_chunk_predictions():
+    model, planner = ScriptedModel(tiny_model_config(horizon=3)), FakePlanner()
+    cfg = GevrmPolicyConfig(replan_every=4, ensemble=0.0, condition_frames=5, goal_frames=17)
+    pol = GevrmPolicy(model, cfg, planner=planner)
+    got = [pol.step(_obs(t), "a")[0] for t in range(4)]
+    # query q predicts 10q + i for step q + i; with m = 0 the weights are equal:
+    # t0: 0; t1: mean(1, 10); t2: mean(2, 11, 20); t3: mean(12, 21, 30) (chunk 0 no longer covers t3)
+    assert got == pytest.approx([0.0, 5.5, 11.0, 21.0])
+    assert pol.n_queries == 4  # ensembling queries every step
+    with pytest.raises(ValueError, match="ensemble"):
+        GevrmPolicyConfig(ensemble=0.01, action_chunk=2)
 
 
 def test_invalid_settings_are_refused():

@@ -158,10 +158,10 @@ class DemoConfig:
     """Scene-D play episodes for goal generation and metrics."""
     image_size: int = 64
     """Static camera side (px) for collection, training and evaluation."""
-    vae_steps: int = 500
-    planner_steps: int = 800
-    policy_steps: int = 2000
-    state_steps: int = 3000
+    vae_steps: int = 300
+    planner_steps: int = 600
+    policy_steps: int = 1500
+    state_steps: int = 2000
     chains: int = 20
     """Evaluation chains per arm."""
     eval_scene: str = "A"
@@ -265,8 +265,9 @@ def plan(cfg: DemoConfig) -> list[Stage]:
                     description="privileged-state behaviour cloning (robot_obs + scene_obs + task): is the loop sound?"),
         _eval_stage(cfg, "oracle-goals", ["--policy", "gevrm", "--checkpoint", "oracle-goals.yaml"], cfg.eval_scene,
                     description="the visual policy with the subtask's final expert frame as goal (its upper bound)"),
-        _eval_stage(cfg, "gevrm", ["--policy", "gevrm", "--checkpoint", "gevrm.yaml"], cfg.eval_scene, arms,
-                    "GEVRM closed loop (planner goals), clean and under each perturbation",
+        _eval_stage(cfg, "gevrm", ["--policy", "gevrm", "--checkpoint", "gevrm.yaml"], cfg.eval_scene,
+                    arms if cfg.tables else "none",
+                    "GEVRM closed loop (planner goals)" + (", clean and under each perturbation" if cfg.tables else ""),
                     ["--video", "videos", "--video-count", "1"]),
     ]  # fmt: skip
     if cfg.heldout_scene:

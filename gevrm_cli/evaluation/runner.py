@@ -12,6 +12,7 @@ finished units are appended to ``chains*.jsonl`` as they finish and never rerun.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -20,6 +21,7 @@ import multiprocessing as mp
 import os
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -224,6 +226,27 @@ def _close_worker() -> None:
     _WORKER.clear()
 
 
+@contextlib.contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """Run a chain's batch-1 policy forwards on one intra-op thread, whatever runs it.
+
+    Why: two eval workers with torch's default two threads each on a 2-core machine made a width-16
+    encoder forward 5x slower (40 ms vs 8.6 ms measured), and the thread count changes the order of
+    float reductions, so results could differ between --workers 0, 1, 2. One thread everywhere is both
+    the fast setting for batch-1 inference and the one that keeps results independent of --workers.
+    """
+    torch = sys.modules.get("torch")
+    if torch is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def run_unit(cfg: EvalConfig, arm: str, chain: int, observer: Any = None) -> dict[str, Any]:
     """Run (arm, chain) in this process and return its JSONL record."""
     condition, tasks = eval_chains(cfg.chains)[chain]
@@ -238,11 +261,12 @@ def run_unit(cfg: EvalConfig, arm: str, chain: int, observer: Any = None) -> dic
     video = None
     if cfg.video_dir is not None and chain < cfg.video_count:
         video = Path(cfg.video_dir) / f"{arm}_chain{chain:04d}.mp4"
-    res: ChainResult = run_chain(
-        st["env"], st["policy"], chain, condition, tasks, arm=arm, perturber=perturber,
-        perturb_seed=perturb_seed, policy_seed=policy_seed, ep_len=cfg.ep_len, cameras=cfg.cameras,
-        video_path=video, observer=observer,
-    )  # fmt: skip
+    with one_torch_thread():
+        res: ChainResult = run_chain(
+            st["env"], st["policy"], chain, condition, tasks, arm=arm, perturber=perturber,
+            perturb_seed=perturb_seed, policy_seed=policy_seed, ep_len=cfg.ep_len, cameras=cfg.cameras,
+            video_path=video, observer=observer,
+        )  # fmt: skip
     record = res.to_json()
     record["policy"] = st["policy_id"]
     try:

@@ -61,6 +61,28 @@ class ScoreNetwork(nn.Module):
         h = torch.cat([self.time_mlp(self.time(k)), cond, x.reshape(b, -1)], dim=-1)  # (B, T + C + H·A)
         return self.net(h).view(b, self.horizon, self.action_dim)
 
+    def prepared(self, cond: torch.Tensor, ks: torch.Tensor):
+        """ε̂(x, i) for the reverse steps ``ks`` with what does not change between them computed once.
+
+        The first layer is linear in [time features, cond, x], so its cond and time parts are
+        precomputed for the whole denoising loop; the result equals ``forward`` up to float
+        summation order. Why: at batch 1 the sampler is dominated by per-call overhead (20 steps per
+        query, every control step), and this halves its work.
+        """
+        b, t_dim, c_dim = cond.shape[0], self.time.weight.shape[0] * 2, cond.shape[1]
+        w, bias = self.net.inp.weight, self.net.inp.bias
+        w_t, w_c, w_x = w[:, :t_dim], w[:, t_dim : t_dim + c_dim], w[:, t_dim + c_dim :]
+        base_c = cond @ w_c.t() + bias  # (B, h)
+        base_t = self.time_mlp(self.time(ks)) @ w_t.t()  # (S, h)
+
+        def eps(x: torch.Tensor, i: int) -> torch.Tensor:
+            h = base_c + base_t[i] + x.reshape(b, -1) @ w_x.t()
+            for block in self.net.blocks:
+                h = h + block(h)
+            return self.net.out(torch.nn.functional.silu(h)).view(b, self.horizon, self.action_dim)
+
+        return eps
+
 
 class DiffusionPolicy(GoalConditionedPolicy):
     """GEVRM's goal-guided diffusion policy (encoders + state alignment + DDPM head)."""
@@ -134,20 +156,29 @@ class DiffusionPolicy(GoalConditionedPolicy):
         x = noise()
         clip = cfg.score.clip_sample
         x0_clip = cfg.score.clip_target == "x0"
+        if isinstance(self.score, ScoreNetwork):
+            eps_at = self.score.prepared(cond, ts)
+        else:  # any other ε̂(cond, x, k) module (tests swap in analytic denoisers)
+
+            def eps_at(x: torch.Tensor, i: int) -> torch.Tensor:
+                return self.score(cond, x, ts[i].expand(b))
+
+        # per-step coefficients as Python floats: no scalar tensor ops inside the loop
+        beta_l, abar_l = betas.double().tolist(), abars.double().tolist()
         for i in range(len(ts) - 1, -1, -1):
-            k = ts[i].expand(b)
-            alpha, beta, abar = 1 - betas[i], betas[i], abars[i]
-            eps_hat = self.score(cond, x, k)
+            beta, abar = beta_l[i], abar_l[i]
+            alpha = 1 - beta
+            eps_hat = eps_at(x, i)
             if x0_clip:  # DDPM posterior q(x_{k-1} | x_k, x̂_0) with x̂_0 clipped (Ho et al. 2020, Eq. 7)
-                abar_prev = abars[i - 1] if i > 0 else abar.new_ones(())
-                x0 = ((x - (1 - abar).sqrt() * eps_hat) / abar.sqrt()).clamp(-clip, clip)
-                x = (abar_prev.sqrt() * beta * x0 + alpha.sqrt() * (1 - abar_prev) * x) / (1 - abar)
+                abar_prev = abar_l[i - 1] if i > 0 else 1.0
+                x0 = ((x - math.sqrt(1 - abar) * eps_hat) / math.sqrt(abar)).clamp(-clip, clip)
+                x = (math.sqrt(abar_prev) * beta * x0 + math.sqrt(alpha) * (1 - abar_prev) * x) / (1 - abar)
                 if i > 0 and temperature > 0:
-                    x = x + ((1 - abar_prev) / (1 - abar) * beta).sqrt() * temperature * noise()
+                    x = x + math.sqrt((1 - abar_prev) / (1 - abar) * beta) * temperature * noise()
                 continue
-            x = (x - (1 - alpha) / (1 - abar).sqrt() * eps_hat) / alpha.sqrt()
+            x = (x - (1 - alpha) / math.sqrt(1 - abar) * eps_hat) / math.sqrt(alpha)
             if i > 0 and temperature > 0:
-                x = x + beta.sqrt() * temperature * noise()
+                x = x + math.sqrt(beta) * temperature * noise()
             x = x.clamp(-clip, clip)  # jaxrl_m clip_sampler: every step, to ±2
         return self.normalizer.unnormalize(x)
 

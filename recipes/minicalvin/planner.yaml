@@ -22,6 +22,10 @@ planner:
 clips:
   camera: rgb_static
   frames: 17
+  # 4 control steps between frames: 16 generated frames reach 48-64 steps ahead, about one subtask
+  # (the policy tracks the plan's last frame; with frame_interval 1 the plan ended 12 steps ahead).
+  # The closed loop reads this interval from the checkpoint (GevrmPolicyConfig.plan_stride).
+  frame_interval: 4
   size: 64
   source: lang
   stride: 2

@@ -1,5 +1,6 @@
 # Tiny CPU recipe: a small goal-guided diffusion policy (ResNet 2 stages x 1 block, width 16) with
-# state alignment, trained on the embedded mini-CALVIN renders at 64 px (1000 steps: ~8-16 min on 2 shared cores).
+# state alignment, trained on expert chains of the embedded benchmark at 64 px (`gevrm collect --mode
+# chains`; 2000 steps: about 11 min on 2 cores).
 #   gevrm train policy --recipe recipes/minicalvin/policy.yaml --data mini.h5 --out runs/mini/policy
 # Ablations: --set model.sa_lambda=0 (no SA), --set model.kind=mlp (Table 7 "MLP").
 # Measure it: python bench/bench_policy_learning.py --out /tmp/bpl (held-out error vs the mean action).
@@ -17,6 +18,13 @@
 # - score.dropout 0 (paper 0.1): nothing to regularise against in 1000 steps.
 # - lr 1e-3 with 100 warm-up steps and EMA 0.99 (paper: 3e-4, 2000 warm-up, EMA 0.998 -- longer than
 #   the whole run).
+# - model.lowdim [robot_obs, robot_delta]: proprioception and the arm's last move (paper: the image
+#   only). Relative actions accumulate on a target pose the image does not show (the arm lags it by
+#   12 mm on average); the last move exposes that lag.
+# - dataset.goal last + lang_only: the goal is the language window's last frame, which is what the
+#   closed loop shows (goal_select=final: the subtask's final expert frame, or the planner's last
+#   generated frame, 48 steps ahead). With goals 1 step ahead (Algorithm 1 literally, 64 px) the goal
+#   differs from the current frame by 1.1/255 on average: no signal.
 model:
   kind: diffusion
   encoder: {depths: [1, 1], base_width: 16, groups: 4, act: swish, add_spatial_coordinates: true, input_norm: bridge, pooling: spatial_softmax}
@@ -30,19 +38,20 @@ model:
   action_norm: none
   gripper_index: 6
   gripper_binarize: true
+  lowdim: [robot_obs, robot_delta]
 dataset:
   camera: rgb_static
   action_key: rel_actions
-  goal: {mode: uniform, min_offset: 1, max_offset: 20}
-  lang_only: false
+  goal: {mode: last}
+  lang_only: true
   augment: {enabled: true}
 train:
-  steps: 1000
+  steps: 2000
   batch_size: 32
   lr: 1.0e-3
   warmup_steps: 100
   schedule: cosine
   grad_clip: null
   ema_decay: 0.99
-  log_every: 25
+  log_every: 100
   ckpt_every: 500

@@ -11,6 +11,31 @@ import pytest
 from gevrm_cli.cli.app import run
 
 
+def test_demo_budgets_and_the_paper_sweeps_on_the_noise_arm() -> None:
+    from gevrm_cli.demo import DemoConfig, plan
+    from gevrm_cli.errors import GevrmError
+
+    names = {s.name: s for s in plan(DemoConfig())}
+    assert {
+        "collect",
+        "train-policy",
+        "train-policy-state",
+        "eval-state",
+        "eval-oracle-goals",
+        "eval-gevrm",
+    } <= set(names)
+    assert names["collect"].argv[names["collect"].argv.index("--mode") + 1] == "chains"
+    long = {s.name: s for s in plan(DemoConfig(budget="long", tables=True))}
+    assert "eval-oracle-goals-d" in long and "eval-gevrm-d" in long
+    assert long["collect"].argv[long["collect"].argv.index("--scenes") + 1] == "A,B,C"
+    for name in ("eval-steps-20", "eval-chunk-2"):
+        argv = long[name].argv
+        assert argv[argv.index("--perturb") + 1] == "noise"  # Tables 6 and 7 are measured under noise
+    assert long["eval-gevrm"].argv[long["eval-gevrm"].argv.index("--perturb") + 1] == "all"
+    with pytest.raises(GevrmError, match="budget"):
+        DemoConfig(budget="huge")
+
+
 @pytest.mark.slow
 def test_quick_demo_artifacts_and_reuse(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "demo"
@@ -21,14 +46,18 @@ def test_quick_demo_artifacts_and_reuse(tmp_path: Path, capsys: pytest.CaptureFi
     assert names[:4] == ["collect", "collect-heldout", "ingest", "ingest-heldout"] and "eval-gevrm" in names
     assert all(s["status"] == "done" for s in rep["stages"])
     assert {"ssim", "psnr"} <= set(rep["goal_metrics"])
-    assert {"expert", "gevrm"} <= set(rep["eval"])
+    assert {"expert", "gevrm", "state", "oracle-goals"} <= set(rep["eval"])
     for ev in rep["eval"].values():
         assert "clean" in ev["arms"] and 0.0 <= ev["arms"]["clean"]["avg_len"] <= 5.0
 
     saved = json.loads((out / "report.json").read_text())
     assert saved["stages"] == rep["stages"]
     md = (out / "report.md").read_text()
-    assert "Smoke run" in md and "gevrm collect --scenes A,B,C" in md and "| GEVRM" not in md.splitlines()[0]
+    assert (
+        "Smoke run" in md
+        and "gevrm collect --scenes A --mode chains" in md
+        and "| GEVRM" not in md.splitlines()[0]
+    )
 
     from tests.viz.viz_helpers import rrd_entities
 

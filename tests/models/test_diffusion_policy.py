@@ -10,7 +10,7 @@ from safetensors.torch import load_file, save_file
 
 from gevrm_cli.config import from_dict, to_dict
 from gevrm_cli.models.alignment import AlignmentConfig
-from gevrm_cli.models.diffusion_policy import DiffusionPolicy, cosine_beta_schedule
+from gevrm_cli.models.diffusion_policy import ScoreNetwork, DiffusionPolicy, cosine_beta_schedule
 from gevrm_cli.models.policy_base import (
     PolicyModelConfig,
     ScoreNetConfig,
@@ -129,6 +129,15 @@ def test_sampler_recovers_the_data_point_under_the_ideal_denoiser():
                     o, o, steps=steps, temperature=temperature, generator=torch.Generator().manual_seed(0)
                 )
                 torch.testing.assert_close(x, c.expand(3, 2, 7), atol=1e-5, rtol=0)
+
+
+def test_the_prepared_denoiser_equals_the_score_network():
+    torch.manual_seed(0)
+    net = ScoreNetwork(10, 4, 7, ScoreNetConfig(hidden_dim=16, num_blocks=2)).eval()
+    cond, x, ks = torch.randn(3, 10), torch.randn(3, 4, 7), torch.tensor([0, 7, 19])
+    eps = net.prepared(cond, ks)
+    for i, k in enumerate(ks):
+        torch.testing.assert_close(eps(x, i), net(cond, x, k.expand(3)), atol=1e-5, rtol=1e-5)
 
 
 def test_noise_samples_share_one_encoder_pass():

@@ -99,3 +99,22 @@ def test_cli_collect_json(tmp_path, capfd):
     assert d["episodes"] == 1 and d["frames"] > 0 and "calvin_scene_B" in d["scene_info"]
     assert (tmp_path / "training.h5").is_file() and d["hdf5"] == str(tmp_path / "training.h5")
     assert run([*argv, "--static-size", "16", "--gripper-size", "8"]) == 2  # exists, no --overwrite
+
+
+def test_chains_mode_starts_every_episode_from_an_evaluation_start_state(tmp_path):
+    from gevrm_cli.sim.scene import calvin_initial_states, state_for_initial_condition
+
+    cfg = CollectConfig(out=tmp_path, scenes=("A",), episodes=2, seed=5, mode="chains", **TINY)
+    starts = [state_for_initial_condition("A", c, None) for c in calvin_initial_states()]
+    for k in range(2):
+        summary = rollout_episode(cfg, "A", k)
+        z = np.load(tmp_path / ".staging" / f"A_{k:05d}" / "frame_00000.npz")
+        # the first recorded state is one of CALVIN's 192 start states, seeded as `gevrm eval` seeds it
+        assert any(
+            np.allclose(z["robot_obs"][:6], r[:6], atol=2e-3) and np.allclose(z["scene_obs"][6:9], s[6:9], atol=2e-3)
+            and np.allclose(z["scene_obs"][:6], s[:6], atol=2e-3)
+            for r, s in starts
+        )  # fmt: skip
+        assert summary["windows"] and summary["windows"][0]["start"] == 0
+    with pytest.raises(ConfigError, match="mode"):
+        CollectConfig(out=tmp_path, mode="random")

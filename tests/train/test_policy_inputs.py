@@ -1,0 +1,169 @@
+"""Policy inputs beyond the static image: lowdim vectors, the privileged-state baseline, and that the
+closed loop builds exactly the vectors training saw."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from gevrm_cli.config import load_config
+from gevrm_cli.data.writer import DatasetWriter
+from gevrm_cli.models.gevrm_policy import GevrmPolicy, GevrmPolicyConfig
+from gevrm_cli.models.policy_base import PolicyModelConfig, ScoreNetConfig, build_policy_model
+from gevrm_cli.sim.lang import TRAIN_INSTRUCTIONS, VAL_INSTRUCTIONS, task_for_instruction
+from gevrm_cli.sim.tasks import TASK_NAMES
+from gevrm_cli.train.policy import (
+    PolicyDataConfig,
+    PolicyDataset,
+    PolicyTrainConfig,
+    robot_delta,
+    task_one_hot,
+    train_policy,
+)
+from tests.train.conftest import one_thread
+
+RECIPES = Path(__file__).resolve().parents[2] / "recipes" / "minicalvin"
+TASKS = ("open_drawer", "turn_on_led", "push_red_block_left")
+# each task has its own constant action, so a policy that reads the task input can fit it exactly
+TASK_ACTION = {
+    t: np.array([0.8 * (i - 1), 0.5, -0.5 * i, 0, 0, 0, 1 - 2 * (i % 2)]) for i, t in enumerate(TASKS)
+}
+
+
+def make_state_h5(path: Path, length: int = 24) -> Path:
+    rng = np.random.default_rng(0)
+    w = DatasetWriter(path, source_format="calvin", fps=30, codec="none")
+    row = 0
+    for e, task in enumerate(TASKS):
+        robot = rng.normal(0, 0.2, (length, 15)).astype(np.float32)
+        scene = rng.normal(0, 0.2, (length, 24)).astype(np.float32)
+        acts = np.tile(TASK_ACTION[task], (length, 1)).astype(np.float32)
+        frames = rng.integers(0, 255, (length, 16, 16, 3), dtype=np.uint8)
+        w.add_episode(
+            {"rel_actions": acts, "robot_obs": robot, "scene_obs": scene},
+            {"rgb_static": frames},
+            source=f"ep{e}",
+            scene="A",
+        )
+        w.add_lang(episode=e, start=row, end=row + length, ann=VAL_INSTRUCTIONS[task], task=task)
+        row += length
+    return w.finalize()
+
+
+@pytest.fixture(scope="module")
+def state_h5(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_state_h5(tmp_path_factory.mktemp("state") / "state.h5")
+
+
+def test_every_instruction_names_exactly_one_task() -> None:
+    for task in TASK_NAMES:
+        assert task_for_instruction(VAL_INSTRUCTIONS[task]) == task
+        for phrase in TRAIN_INSTRUCTIONS[task]:
+            assert task_for_instruction(phrase.upper() + " ") == task
+    assert task_for_instruction("dance a little") is None
+
+
+def test_lowdim_vectors_follow_the_documented_layout(state_h5: Path) -> None:
+    keys = ["robot_obs", "robot_delta", "scene_obs", "task"]
+    ds = PolicyDataset(state_h5, PolicyDataConfig(lang_only=True), 4, 16, lowdim=keys, images=False)
+    from gevrm_cli.data.reader import GevrmFile
+
+    with GevrmFile(state_h5) as f:
+        robot, scene = f.read("robot_obs"), f.read("scene_obs")
+    v0 = ds.lowdim_vector(0, 0, "open_drawer")  # first frame of an episode: no previous move
+    assert v0.shape == (15 + 7 + 24 + 34,)
+    np.testing.assert_allclose(v0[:15], robot[0])
+    np.testing.assert_array_equal(v0[15:22], 0)
+    np.testing.assert_allclose(v0[22:46], scene[0])
+    assert v0[46 + TASK_NAMES.index("open_drawer")] == 1 and v0[46:].sum() == 1
+    v5 = ds.lowdim_vector(5, 0, "open_drawer")
+    np.testing.assert_allclose(v5[15:22], robot_delta(robot[5], robot[4]), atol=1e-6)
+    v24 = ds.lowdim_vector(24, 1, "turn_on_led")  # second episode starts at row 24: delta resets
+    np.testing.assert_array_equal(v24[15:22], 0)
+    item = ds[0]
+    assert item["obs"].numel() == 0 and item["lowdim"].shape == (80,)
+    mean, std = ds.lowdim_stats()
+    assert len(mean) == len(std) == 80 and all(s > 0 for s in std) and mean[46:] == [0.0] * 34
+
+
+def test_robot_delta_wraps_euler_angles() -> None:
+    a, b = np.zeros(15), np.zeros(15)
+    a[3], b[3] = np.pi - 0.01, -np.pi + 0.01
+    assert robot_delta(a, b)[3] == pytest.approx(-0.02, abs=1e-6)
+    assert task_one_hot("not a task").sum() == 0
+
+
+def test_bad_lowdim_settings_are_refused(state_h5: Path) -> None:
+    with pytest.raises(ValueError, match="lowdim"):
+        PolicyModelConfig(kind="state")
+    with pytest.raises(ValueError, match="wrist"):
+        PolicyModelConfig(lowdim=["wrist"])
+    with pytest.raises(ValueError, match="twice"):
+        PolicyModelConfig(lowdim=["task", "task"])
+    from gevrm_cli.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="lang_only"):
+        PolicyDataset(state_h5, PolicyDataConfig(lang_only=False), 4, 16, lowdim=["task"])
+
+
+def test_state_baseline_learns_the_task_to_action_map_and_runs_closed_loop(
+    state_h5: Path, tmp_path: Path
+) -> None:
+    cfg = load_config(
+        PolicyTrainConfig,
+        RECIPES / "policy_state.yaml",
+        data=str(state_h5),
+        overrides=[
+            "model.score.hidden_dim=64",
+            "model.score.num_blocks=1",
+            "train.steps=300",
+            "train.lr=3e-3",
+            "train.schedule=constant",
+            "train.batch_size=16",
+            "train.log_every=10",
+            "train.ckpt_every=300",
+            "train.warmup_steps=1",
+            "train.ema_decay=null",
+            f"train.out={tmp_path / 'state'}",
+        ],
+    )
+    with one_thread():
+        res = train_policy(cfg)
+    assert res.final_loss < res.first_loss / 20, (res.first_loss, res.final_loss)
+    from gevrm_cli.train.policy import load_policy_model
+
+    model = load_policy_model(res.checkpoint)
+    assert model.encoder is None and model.alignment is None  # no images at all
+    agent = GevrmPolicy(model, GevrmPolicyConfig(goals="oracle", temperature=0.0))
+    from gevrm_cli.data.reader import GevrmFile
+
+    with GevrmFile(state_h5) as f:
+        robot, scene = f.read("robot_obs"), f.read("scene_obs")
+    for e, task in enumerate(TASKS):  # each episode's first frame (no previous move, as after reset)
+        agent.reset()
+        obs = {"robot_obs": robot[24 * e], "scene_obs": scene[24 * e], "rgb_obs": {
+            "rgb_static": np.zeros((16, 16, 3), np.uint8)}}  # fmt: skip
+        a = agent.step(obs, VAL_INSTRUCTIONS[task])
+        np.testing.assert_allclose(a[:6], TASK_ACTION[task][:6], atol=0.15)
+        assert a[6] == TASK_ACTION[task][6]
+
+
+def test_the_agent_builds_the_lowdim_vector_training_saw(state_h5: Path) -> None:
+    keys = ["robot_obs", "robot_delta", "scene_obs", "task"]
+    ds = PolicyDataset(state_h5, PolicyDataConfig(lang_only=True), 4, 16, lowdim=keys, images=False)
+    from gevrm_cli.data.reader import GevrmFile
+
+    with GevrmFile(state_h5) as f:
+        robot, scene = f.read("robot_obs"), f.read("scene_obs")
+    cfg = PolicyModelConfig(kind="state", lowdim=keys, score=ScoreNetConfig(hidden_dim=8, num_blocks=1))
+    agent = GevrmPolicy(build_policy_model(cfg), GevrmPolicyConfig(goals="oracle"))
+    agent.reset()
+    for row in range(24, 30):  # the second episode, from its first frame, as a closed loop sees it
+        obs = {"robot_obs": robot[row].astype(np.float64), "scene_obs": scene[row].astype(np.float64)}
+        got = agent._lowdim(obs, VAL_INSTRUCTIONS["turn_on_led"])
+        want = ds.lowdim_vector(row, 1, "turn_on_led")
+        np.testing.assert_allclose(got[0].numpy(), want, atol=1e-5)
+    assert isinstance(got, torch.Tensor)

@@ -10,7 +10,7 @@ from safetensors.torch import load_file, save_file
 
 from gevrm_cli.config import from_dict, to_dict
 from gevrm_cli.models.alignment import AlignmentConfig
-from gevrm_cli.models.diffusion_policy import ScoreNetwork, DiffusionPolicy, cosine_beta_schedule
+from gevrm_cli.models.diffusion_policy import DiffusionPolicy, ScoreNetwork, cosine_beta_schedule
 from gevrm_cli.models.policy_base import (
     PolicyModelConfig,
     ScoreNetConfig,

@@ -16,6 +16,22 @@ sides in [15, 60] px filled with uniform random pixels.
 `Perturber` keeps the parameters fixed between resamples: once per subtask (default for shift,
 rotation, color and occlusion), per episode, or per step (default for noise). The evaluation calls
 ``reset("episode")`` at a chain start and ``reset("subtask")`` before every subtask.
+
+Severity levels (beyond the paper, ImageNet-C style): ``severity="paper"`` (the default) draws the
+paper's random magnitudes above, unchanged; levels 1-5 fix the magnitude (`SEVERITY_LEVELS`; only the
+parts that do not change the strength stay random: block positions, noise pixels, whether a colour
+factor brightens or darkens). The paper's setting draws uniformly up to level 4 (`PAPER_LEVEL`):
+
+| level | shift (up-left, both axes) | rotation (CCW) | color (each factor f or 1/f) | occlusion / noise blocks |
+|---|---|---|---|---|
+| 1 | 0.025 of the image | 5° | 1.25 | 1 block, side 30 px |
+| 2 | 0.05 | 10° | 1.5 | 2 blocks, side 40 px |
+| 3 | 0.075 | 20° | 2 | 3 blocks, side 50 px |
+| 4 | 0.1 (paper's maximum) | 30° (paper's maximum) | 3 (paper's maximum) | 3 blocks, side 60 px (paper's maximum) |
+| 5 | 0.15 | 45° | 4 | 4 blocks, side 70 px |
+| paper | U(0, 0.1) per axis | U(0°, 30°) | log-U(1/3, 3) per factor | 1-3 blocks, sides U(15, 60) px |
+
+Block sides are at 200 px and scale with the image like the paper's.
 """
 
 from __future__ import annotations
@@ -39,6 +55,17 @@ MAX_ROTATION = 30.0
 MAX_COLOR_FACTOR = 3.0
 BLOCK_SIDE = (15, 60)  # px at 200 px
 REFERENCE_SIZE = 200
+PAPER = "paper"
+SEVERITIES = (1, 2, 3, 4, 5)
+PAPER_LEVEL = 4  # the paper's draws are uniform up to this level's magnitude
+# Per kind, the fixed magnitude of levels 1-5 (the table in the module docstring).
+SEVERITY_LEVELS: dict[str, tuple[Any, ...]] = {
+    "shift": (0.025, 0.05, 0.075, 0.1, 0.15),  # fraction of the image size, both axes
+    "rotation": (5.0, 10.0, 20.0, 30.0, 45.0),  # degrees counter-clockwise
+    "color": (1.25, 1.5, 2.0, 3.0, 4.0),  # every enhancement factor is f or 1/f
+    "occlusion": ((1, 30), (2, 40), (3, 50), (3, 60), (4, 70)),  # (blocks, side px at 200 px)
+    "noise": ((1, 30), (2, 40), (3, 50), (3, 60), (4, 70)),
+}
 
 
 def _check_kind(kind: str) -> None:
@@ -46,22 +73,47 @@ def _check_kind(kind: str) -> None:
         raise ValueError(f"perturbation {kind!r}: expected one of {', '.join(PERTURBATIONS)}")
 
 
-def _blocks(rng: np.random.Generator, h: int, w: int) -> list[tuple[int, int, int, int]]:
+def check_severity(severity: int | str) -> int | str:
+    """``severity`` as ``"paper"`` or an int in 1..5 (strings "1".."5" accepted); ValueError otherwise."""
+    if isinstance(severity, str) and severity.strip().lower() == PAPER:
+        return PAPER
+    try:
+        level = int(severity)
+    except (TypeError, ValueError):
+        level = -1
+    if level not in SEVERITIES or (isinstance(severity, float) and severity != level):
+        raise ValueError(f"severity {severity!r}: expected paper or one of 1-5")
+    return level
+
+
+def _blocks(
+    rng: np.random.Generator, h: int, w: int, fixed: tuple[int, int] | None = None
+) -> list[tuple[int, int, int, int]]:
     scale = min(h, w) / REFERENCE_SIZE
-    lo, hi = max(1, round(BLOCK_SIDE[0] * scale)), max(1, round(BLOCK_SIDE[1] * scale))
+    if fixed is not None:  # a severity level: fixed count and side, random positions
+        count, side = fixed
+        lo = hi = max(1, round(side * scale))
+    else:
+        count = None
+        lo, hi = max(1, round(BLOCK_SIDE[0] * scale)), max(1, round(BLOCK_SIDE[1] * scale))
     out = []
-    for _ in range(int(rng.integers(1, 4))):
-        bh, bw = int(rng.integers(lo, hi + 1)), int(rng.integers(lo, hi + 1))
+    for _ in range(int(rng.integers(1, 4)) if count is None else count):
+        bh, bw = (int(rng.integers(lo, hi + 1)), int(rng.integers(lo, hi + 1))) if fixed is None else (lo, lo)
         bh, bw = min(bh, h), min(bw, w)
         y, x = int(rng.integers(0, h - bh + 1)), int(rng.integers(0, w - bw + 1))
         out.append((y, x, bh, bw))
     return out
 
 
-def sample_params(kind: str, rng: np.random.Generator, size: tuple[int, int]) -> dict[str, Any]:
-    """Draw the parameters of one perturbation for images of ``size = (H, W)``."""
+def sample_params(
+    kind: str, rng: np.random.Generator, size: tuple[int, int], severity: int | str = PAPER
+) -> dict[str, Any]:
+    """Draw the parameters of one perturbation for images of ``size = (H, W)`` at ``severity``."""
     _check_kind(kind)
+    severity = check_severity(severity)
     h, w = size
+    if severity != PAPER:
+        return _level_params(kind, rng, h, w, SEVERITY_LEVELS[kind][severity - 1])
     if kind == "shift":
         return {"dx": float(rng.uniform(0, MAX_SHIFT)), "dy": float(rng.uniform(0, MAX_SHIFT))}
     if kind == "rotation":
@@ -72,6 +124,21 @@ def sample_params(kind: str, rng: np.random.Generator, size: tuple[int, int]) ->
     if kind == "occlusion":
         return {"blocks": _blocks(rng, h, w)}
     blocks = _blocks(rng, h, w)
+    noise = [rng.integers(0, 256, size=(bh, bw, 3), dtype=np.uint8) for (_, _, bh, bw) in blocks]
+    return {"blocks": blocks, "noise": noise}
+
+
+def _level_params(kind: str, rng: np.random.Generator, h: int, w: int, level: Any) -> dict[str, Any]:
+    if kind == "shift":
+        return {"dx": float(level), "dy": float(level)}
+    if kind == "rotation":
+        return {"angle": float(level)}
+    if kind == "color":
+        signs = rng.choice([-1.0, 1.0], size=4)
+        return dict(zip(("brightness", "contrast", "saturation", "sharpness"), map(float, level**signs)))
+    blocks = _blocks(rng, h, w, fixed=level)
+    if kind == "occlusion":
+        return {"blocks": blocks}
     noise = [rng.integers(0, 256, size=(bh, bw, 3), dtype=np.uint8) for (_, _, bh, bw) in blocks]
     return {"blocks": blocks, "noise": noise}
 
@@ -160,9 +227,11 @@ def apply_params(img: Any, kind: str, params: dict[str, Any]) -> Any:
     return out
 
 
-def apply_perturbation(img: Any, kind: str, rng: np.random.Generator, **params: Any) -> Any:
+def apply_perturbation(
+    img: Any, kind: str, rng: np.random.Generator, severity: int | str = PAPER, **params: Any
+) -> Any:
     """Draw params for ``kind`` from ``rng`` (any given in ``params`` override the draw) and apply them."""
-    drawn = sample_params(kind, rng, _image_size(img))
+    drawn = sample_params(kind, rng, _image_size(img), severity)
     drawn.update(params)
     return apply_params(img, kind, drawn)
 
@@ -174,10 +243,14 @@ class Perturber:
         kind: one of `PERTURBATIONS`.
         seed: seeds the parameter stream; the same seed and call sequence give the same images.
         resample: "subtask", "episode" or "step"; None takes `DEFAULT_RESAMPLE[kind]`.
+        severity: "paper" (the paper's random magnitudes) or a level 1-5 (`SEVERITY_LEVELS`).
     """
 
-    def __init__(self, kind: str, seed: int = 0, resample: str | None = None) -> None:
+    def __init__(
+        self, kind: str, seed: int = 0, resample: str | None = None, severity: int | str = PAPER
+    ) -> None:
         _check_kind(kind)
+        self.severity = check_severity(severity)
         resample = resample or DEFAULT_RESAMPLE[kind]
         if resample not in RESAMPLE:
             raise ValueError(f"resample={resample!r}: expected one of {', '.join(RESAMPLE)}")
@@ -202,5 +275,5 @@ class Perturber:
     def __call__(self, img: Any) -> Any:
         size = _image_size(img)
         if size not in self.params or self.resample == "step":
-            self.params[size] = sample_params(self.kind, self.rng, size)
+            self.params[size] = sample_params(self.kind, self.rng, size, self.severity)
         return apply_params(img, self.kind, self.params[size])

@@ -3,6 +3,7 @@
 gevrm eval --policy expert --chains 10 --static-size 0
 gevrm eval --policy random --chains 10 --perturb rotation --paired --out runs/eval_rot
 gevrm eval --policy mypkg.policy:MyPolicy --checkpoint ckpt/ --perturb all --workers 2 --resume
+gevrm eval --policy random --chains 10 --perturb rotation,rotation+noise --severity all --out runs/eval_sev
 torchrun --nproc-per-node 2 --no-python gevrm eval --policy expert --chains 100 --static-size 0
 """
 
@@ -32,8 +33,25 @@ def eval_cmd(
     perturb: Annotated[
         Optional[str],
         typer.Option(
-            "--perturb", help="none, shift, rotation, color, occlusion, noise, a comma list, or all."
+            "--perturb",
+            help="none, shift, rotation, color, occlusion, noise, a+b (composed, in order), "
+            "module:fn (fn(img, rng, severity) -> img), a comma list, or all.",
         ),
+    ] = None,
+    severity: Annotated[
+        Optional[str],
+        typer.Option(
+            "--severity",
+            help="paper (the paper's setting, default), 1-5, a comma list, a range 2-4, or all (= 1-5).",
+        ),
+    ] = None,
+    perturb_cameras: Annotated[
+        Optional[str],
+        typer.Option("--perturb-cameras", help="Which images are perturbed: static (default), gripper, both."),
+    ] = None,
+    relative_to: Annotated[
+        Optional[Path],
+        typer.Option("--relative-to", help="A reference run's results.json: corruption errors (mCE) vs it."),
     ] = None,
     paired: Annotated[
         bool, typer.Option("--paired", help="Run a clean control arm on the same chains and seeds.")
@@ -99,10 +117,20 @@ def eval_cmd(
       gevrm eval --policy random --chains 20 --perturb rotation --paired --workers 2
       gevrm eval --policy gevrm --checkpoint runs/policy/checkpoints/last --perturb all --resume
       gevrm eval --policy expert --chains 2 --perturb rotation --rerun       # writes OUT/rollouts.rrd
+      gevrm eval --policy random --chains 20 --perturb rotation,rotation+noise --severity all \\
+          --relative-to runs/eval_ref/results.json     # severity table, mCE, OUT/robustness.png
     """
     from gevrm_cli.config import load_config
+    from gevrm_cli.errors import ConfigError
+    from gevrm_cli.evaluation.arms import CAMERAS
     from gevrm_cli.evaluation.runner import EvalConfig, run_eval
     from gevrm_cli.utils import to_json_text
+
+    cameras = None
+    if perturb_cameras is not None:
+        if perturb_cameras not in CAMERAS:
+            raise ConfigError("--perturb-cameras", perturb_cameras, "expected static, gripper or both")
+        cameras = CAMERAS[perturb_cameras]
 
     cfg = load_config(
         EvalConfig,
@@ -112,6 +140,9 @@ def eval_cmd(
         checkpoint=checkpoint,
         chains=chains,
         perturb=perturb,
+        severity=severity,
+        cameras=cameras,
+        relative_to=relative_to,
         paired=paired or None,
         env=env,
         calvin_root=calvin_root,
@@ -148,6 +179,10 @@ def eval_cmd(
         stack.enter_context(c_stdout_to_stderr())
         bar = stack.enter_context(progress("chain", enabled=not as_json and rank0))
         result = run_eval(cfg, progress=bar, observer=observer)
+        if observer is not None and result.complete and "robustness" in result.report:
+            from gevrm_cli.evaluation.robustness import CURVE_NAME, log_rerun
+
+            log_rerun(observer.rec, result.report, Path(cfg.out) / CURVE_NAME)
     if not result.complete:
         err.print(
             f"rank {result.rank}/{result.world_size}: shard done ({result.ran} chains run); rank 0 writes results"
@@ -158,6 +193,14 @@ def eval_cmd(
         return
     render_summary(result.report)
     out.print(f"results: {result.results_json}  table: {result.results_md}")
+    rob = result.report.get("robustness")
+    if rob:
+        line = f"robustness curve: {Path(cfg.out) / rob['curve']}"
+        if rob["mean_relative_drop"] is not None:
+            line += f"  mean relative drop {rob['mean_relative_drop']:.1%}"
+        if rob.get("mCE") is not None:
+            line += f"  mCE {rob['mCE']:.3f} (relative {rob['relative_mCE'] or float('nan'):.3f})"
+        out.print(line)
 
 
 def render_summary(report: dict) -> None:

@@ -236,4 +236,7 @@ def markdown(report: dict[str, Any]) -> str:
                 v = arms[a]["task_info"].get(t)
                 cells.append(f"{v['success']}/{v['total']}" if v else "–")
             lines.append(_row([t, *cells]))
+    from gevrm_cli.evaluation.robustness import markdown as robustness_markdown
+
+    lines += robustness_markdown(report)
     return "\n".join(lines) + "\n"

@@ -28,7 +28,9 @@ import numpy as np
 
 from gevrm_cli.config import to_dict
 from gevrm_cli.errors import ConfigError
+from gevrm_cli.evaluation import arms as arms_mod
 from gevrm_cli.evaluation import report as rep
+from gevrm_cli.evaluation import robustness
 from gevrm_cli.evaluation.rollout import ChainResult, run_chain
 from gevrm_cli.evaluation.sequences import EP_LEN, NUM_SEQUENCES, eval_chains, sequences_sha256
 from gevrm_cli.perturb import PERTURBATIONS as PERTURBATION_KINDS
@@ -60,7 +62,11 @@ class EvalConfig:
     workers: int = 0
     """Worker processes (0 = run in this process). Results do not depend on it."""
     perturb: str = "none"
-    """none, one of shift/rotation/color/occlusion/noise, a comma list, or all (= clean + each)."""
+    """none, one of shift/rotation/color/occlusion/noise, a comma list, a+b compositions, module:fn, or all (= clean + each)."""
+    severity: str = "paper"
+    """paper (the paper's setting), a level 1-5, a comma list, a range 2-4, or all (see gevrm_cli.perturb)."""
+    relative_to: Path | None = None
+    """A reference run's results.json: corruption errors relative to it (ImageNet-C's CE)."""
     paired: bool = False
     """Also run the clean arm on the same chains and seeds as every perturbed arm."""
     resample: str = "auto"
@@ -120,23 +126,14 @@ class EvalConfig:
         if self.static_size < 0 or self.gripper_size < 0:
             raise ConfigError("static_size", self.static_size, "image sizes must be >= 0")
         self.cameras = tuple(self.cameras)
-        self.arms()  # validates perturb
+        self.severity = str(self.severity)
+        if self.gripper_size == 0 and "rgb_gripper" in self.cameras and self.env == "builtin":
+            raise ConfigError("cameras", self.cameras, "the gripper camera is off (--gripper-size 0)")
+        self.arms()  # validates perturb and severity
 
     def arms(self) -> list[str]:
-        """Arms in report order: clean first when it runs, then the perturbations."""
-        p = self.perturb.strip().lower()
-        if p == "none":
-            return ["clean"]
-        if p == "all":
-            return ["clean", *PERTURBATION_KINDS]
-        kinds = [k.strip() for k in p.split(",") if k.strip()]
-        bad = [k for k in kinds if k not in PERTURBATION_KINDS]
-        if bad or not kinds:
-            raise ConfigError(
-                "perturb", self.perturb, f"expected one of {', '.join(PERTURB_CHOICES)} or a comma list"
-            )
-        kinds = [k for k in PERTURBATION_KINDS if k in kinds]
-        return (["clean"] if self.paired else []) + kinds
+        """Arms in report order: clean first when it runs, then the perturbations (see evaluation.arms)."""
+        return [a.name for a in arms_mod.arms(self.perturb, self.severity, self.paired)]
 
 
 @dataclass
@@ -163,9 +160,8 @@ def seed_for(seed: int, chain: int, kind: str | None = None) -> int:
 
 def config_key(cfg: EvalConfig) -> str:
     d = to_dict(cfg)
-    return hashlib.sha256(json.dumps({k: d[k] for k in RESULT_FIELDS}, sort_keys=True).encode()).hexdigest()[
-        :16
-    ]
+    keyed = {k: d[k] for k in RESULT_FIELDS} | arms_mod.key_extras(cfg.arms())  # extras: user fn sources
+    return hashlib.sha256(json.dumps(keyed, sort_keys=True).encode()).hexdigest()[:16]
 
 
 # ----------------------------------------------------------------------------------------- one unit
@@ -193,13 +189,6 @@ def _make_env(cfg: EvalConfig) -> Any:
     return BuiltinEvalEnv(
         cfg.scene, cfg.static_size, cfg.gripper_size, cfg.renderer, cfg.seed, cfg.button_bug
     )
-
-
-def _make_perturber(cfg: EvalConfig, kind: str, seed: int) -> Any:
-    from gevrm_cli.perturb import Perturber
-
-    # auto: the perturb module's defaults (noise redrawn every step, the geometric ones per subtask)
-    return Perturber(kind, seed=seed, resample=None if cfg.resample == "auto" else cfg.resample)
 
 
 def _state(cfg: EvalConfig) -> dict[str, Any]:
@@ -231,10 +220,9 @@ def run_unit(cfg: EvalConfig, arm: str, chain: int, observer: Any = None) -> dic
     policy_seed = seed_for(cfg.seed, chain)
     if "torch" in sys.modules:  # learned policies sample with torch's global generator
         sys.modules["torch"].manual_seed(policy_seed)
-    perturber, perturb_seed = None, None
+    perturber, perturb_seed, perturb_info = None, None, None
     if arm != "clean":
-        perturb_seed = seed_for(cfg.seed, chain, arm)
-        perturber = _make_perturber(cfg, arm, perturb_seed)
+        perturber, perturb_seed, perturb_info = arms_mod.make_perturber(cfg, arm, chain)
     video = None
     if cfg.video_dir is not None and chain < cfg.video_count:
         video = Path(cfg.video_dir) / f"{arm}_chain{chain:04d}.mp4"
@@ -251,6 +239,8 @@ def run_unit(cfg: EvalConfig, arm: str, chain: int, observer: Any = None) -> dic
         record["env_info"] = {"error": f"{type(e).__name__}: {e}"}
     if perturber is not None:
         record["perturb_resample"] = perturber.resample
+    if perturb_info is not None:
+        record["perturb"] = perturb_info
     if res.error is not None:
         _close_worker()  # the env may be in a bad state: rebuild for the next unit
     record["config_key"] = config_key(cfg)
@@ -359,6 +349,8 @@ def _meta(cfg: EvalConfig, chains: list[int], recs: list[dict[str, Any]]) -> dic
         "instruction_rule": "CALVIN validation annotation [0] per task",
         "perturbed_cameras": list(cfg.cameras),
         "perturbations": _perturbation_ranges(),
+        "severity": cfg.severity,
+        "arm_specs": arms_mod.describe(cfg.arms()),
         "resample": cfg.resample,
         "config": to_dict(cfg),
     }
@@ -377,6 +369,8 @@ def _perturbation_ranges() -> dict[str, Any]:
         "BLOCK_SIDE",
         "REFERENCE_SIZE",
         "DEFAULT_RESAMPLE",
+        "SEVERITY_LEVELS",
+        "PAPER_LEVEL",
     )
     return {n.lower(): getattr(perturb, n) for n in names if hasattr(perturb, n)}
 
@@ -407,6 +401,7 @@ def run_eval(cfg: EvalConfig, progress: Progress | None = None, observer: Any = 
             "a live recording (--rerun) runs chains in this process: use --workers 0",
         )
     rank, world = _shard_env()
+    reference = robustness.load_reference(cfg.relative_to) if cfg.relative_to else None
     out = Path(cfg.out)
     own = out / ("chains.jsonl" if world == 1 else f"chains.rank{rank}.jsonl")
     _prepare_out(cfg, own, rank, world)
@@ -468,6 +463,7 @@ def run_eval(cfg: EvalConfig, progress: Progress | None = None, observer: Any = 
         records = _load_done(out, key)
     recs = [records[u] for u in sorted(expected, key=lambda u: (u[1], arms.index(u[0])))]
     report = rep.build_report(recs, arms, _meta(cfg, all_chains, recs))
+    robustness.attach(report, reference, cfg.relative_to, out)  # severity table, scores, curve PNG
     results_json = write_json(out / "results.json", report)
     results_md = out / "results.md"
     with atomic_path(results_md) as tmp:

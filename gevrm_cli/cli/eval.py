@@ -47,7 +47,9 @@ def eval_cmd(
     ] = None,
     perturb_cameras: Annotated[
         Optional[str],
-        typer.Option("--perturb-cameras", help="Which images are perturbed: static (default), gripper, both."),
+        typer.Option(
+            "--perturb-cameras", help="Which images are perturbed: static (default), gripper, both."
+        ),
     ] = None,
     relative_to: Annotated[
         Optional[Path],

@@ -36,3 +36,21 @@ class TwoCameraEnv(FakeEnv):
 
 def make_two_camera_env(cfg: Any) -> TwoCameraEnv:
     return TwoCameraEnv(cfg)
+
+
+class RedTopPolicy:
+    """Moves +x in proportion to how much of the top half of the static image is still the fake env's red.
+
+    Clean images solve each FakeEnv subtask in 3 steps; perturbations that blacken or cover the top
+    half slow it down, so success falls with severity.
+    """
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
+        img = obs["rgb_obs"]["rgb_static"]
+        frac = float((img[: img.shape[0] // 2, :, 0] == 200).mean())
+        a = np.zeros(7)
+        a[0] = 0.6 * frac**3
+        return a

@@ -1,8 +1,9 @@
 """Evaluation arms: which perturbations, at which severity, composed in which order.
 
-``--perturb`` is ``none``, ``all`` (clean + the paper's five) or a comma list of arms. An arm is one
-perturbation or several joined by ``+``, applied left to right (``rotation+noise`` rotates, then adds
-noise blocks to the rotated image). A perturbation is one of the paper's image perturbations
+``--perturb`` is ``none``, ``all`` (clean + the paper's five), or a comma list of arms and ``scene``
+(one arm per scene perturbation). An arm is one perturbation or several joined by ``+``, applied left
+to right (``rotation+noise`` rotates, then adds noise blocks to the rotated image); scene perturbations
+change the world before the chain starts. A perturbation is one of the paper's image perturbations
 (`gevrm_cli.perturb`), a scene perturbation of the builtin env (`gevrm_cli.sim.scene_perturb`) or a
 user function ``module:fn`` called as ``fn(img, rng, severity) -> img`` (uint8 HWC in and out; ``rng`` a
 seeded ``numpy.random.Generator`` that restarts from the same state for every frame of a subtask, so
@@ -139,6 +140,9 @@ def arms(perturb: str, severity: Any = PAPER, paired: bool = False) -> list[Arm]
     else:
         specs, clean = [], paired or sweep
         for tok in (t for t in p.split(",") if t.strip()):
+            if tok.strip().lower() == "scene":  # every scene perturbation, one arm each
+                specs += [(k,) for k in scene_kinds() if (k,) not in specs]
+                continue
             comps = tuple(_component(c, p) for c in tok.split("+"))
             if len(set(comps)) != len(comps):
                 raise ConfigError("perturb", p, f"{tok.strip()!r} names a perturbation twice")
@@ -308,3 +312,43 @@ def key_extras(arm_names: list[str]) -> dict[str, Any]:
     if not users:
         return {}
     return {"user_perturbations": {u: load_user_fn(u)[1]["source_sha256"] for u in users}}
+
+
+# ----------------------------------------------------------------------------------------- scene perturbations
+
+
+def check_env(env: str, arm_names: list[str]) -> None:
+    """Refuse scene perturbations outside the builtin env (they change its pybullet world)."""
+    scene = sorted({c for n in arm_names for c in parse_arm(n).scene})
+    if scene and env != "builtin":
+        raise ConfigError(
+            "perturb", "+".join(scene), f"scene perturbations need --env builtin (not {env}); "
+            "--env calvin supports the image perturbations only",
+        )  # fmt: skip
+
+
+def prepare_scene(
+    env: Any, cfg: Any, name: str, chain: int, condition: dict[str, Any]
+) -> dict[str, Any] | None:
+    """Set the builtin env's scene for (arm, chain) before its reset; the record of what was drawn.
+
+    Every arm restores the scene first (the env is reused across units), so a clean or image arm
+    after a scene arm sees the env as built. Each scene perturbation draws from its own seed of the
+    chain (`component_seed`), so the same seed and chain always give the same scene.
+    """
+    raw = getattr(env, "raw", None)
+    arm = parse_arm(name)
+    if cfg.env != "builtin" or raw is None or not hasattr(raw, "blocks"):
+        return None
+    from gevrm_cli.sim import scene_perturb
+
+    if not arm.scene:
+        scene_perturb.restore(raw)
+        return None
+    from gevrm_cli.sim.scene import state_for_initial_condition
+
+    _, scene_obs = state_for_initial_condition(env.scene, condition, None)  # where reset_to puts the blocks
+    seeds = {c: component_seed(cfg.seed, chain, c) for c in arm.scene}
+    info = scene_perturb.perturb(raw, arm.scene, seeds, arm.severity, scene_obs)
+    info["seeds"] = seeds
+    return info

@@ -129,7 +129,7 @@ class EvalConfig:
         self.severity = str(self.severity)
         if self.gripper_size == 0 and "rgb_gripper" in self.cameras and self.env == "builtin":
             raise ConfigError("cameras", self.cameras, "the gripper camera is off (--gripper-size 0)")
-        self.arms()  # validates perturb and severity
+        arms_mod.check_env(self.env, self.arms())  # validates perturb, severity and where scene arms run
 
     def arms(self) -> list[str]:
         """Arms in report order: clean first when it runs, then the perturbations (see evaluation.arms)."""
@@ -223,6 +223,7 @@ def run_unit(cfg: EvalConfig, arm: str, chain: int, observer: Any = None) -> dic
     perturber, perturb_seed, perturb_info = None, None, None
     if arm != "clean":
         perturber, perturb_seed, perturb_info = arms_mod.make_perturber(cfg, arm, chain)
+    scene_info = arms_mod.prepare_scene(st["env"], cfg, arm, chain, condition)  # builtin env only
     video = None
     if cfg.video_dir is not None and chain < cfg.video_count:
         video = Path(cfg.video_dir) / f"{arm}_chain{chain:04d}.mp4"
@@ -241,6 +242,8 @@ def run_unit(cfg: EvalConfig, arm: str, chain: int, observer: Any = None) -> dic
         record["perturb_resample"] = perturber.resample
     if perturb_info is not None:
         record["perturb"] = perturb_info
+    if scene_info is not None:
+        record["scene_perturb"] = scene_info
     if res.error is not None:
         _close_worker()  # the env may be in a bad state: rebuild for the next unit
     record["config_key"] = config_key(cfg)

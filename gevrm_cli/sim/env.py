@@ -136,6 +136,7 @@ class TabletopEnv:
         cv2.imwrite(str(tmp / "desk.png"), cv2.cvtColor(sc.table_texture(lay), cv2.COLOR_RGB2BGR))
         tex = p.loadTexture(str(tmp / "desk.png"))
         p.changeVisualShape(self.table, -1, textureUniqueId=tex)
+        self.desk_texture = tex
         self.table_links = {"base_link": -1}
         self.table_joints: dict[str, int] = {}
         for j in range(p.getNumJoints(self.table)):
@@ -175,6 +176,8 @@ class TabletopEnv:
         self._view = p.computeViewMatrix(STATIC_EYE, STATIC_TARGET, STATIC_UP)
         self._proj = p.computeProjectionMatrixFOV(STATIC_FOV, 1.0, 0.01, 10.0)
         self._grip_proj = p.computeProjectionMatrixFOV(75, 1.0, 0.01, 2.0)
+        # extra getCameraImage lighting arguments (sim.scene_perturb); empty = pybullet's default light
+        self.light: dict[str, Any] = {}
         self.target_pos = np.zeros(3)
         self.target_orn = np.zeros(3)
         self.gripper_action = 1.0
@@ -374,8 +377,9 @@ class TabletopEnv:
     def render_static(self, size: int | None = None) -> np.ndarray:
         s = size or self.static_size or 200
         img = self.p.getCameraImage(
-            s, s, self._view, self._proj, renderer=self._renderer, flags=pb.ER_NO_SEGMENTATION_MASK, shadow=0
-        )[2]
+            s, s, self._view, self._proj, renderer=self._renderer, flags=pb.ER_NO_SEGMENTATION_MASK, shadow=0,
+            **self.light,
+        )[2]  # fmt: skip
         return np.asarray(img, dtype=np.uint8).reshape(s, s, 4)[:, :, :3].copy()
 
     def render_gripper(self, size: int | None = None) -> np.ndarray:
@@ -386,8 +390,9 @@ class TabletopEnv:
         # calvin.md §3.5: eye at the link, target pos + R[:,1], up -R[:,2]
         view = self.p.computeViewMatrix(pos, pos + rot[:, 1], -rot[:, 2])
         img = self.p.getCameraImage(
-            s, s, view, self._grip_proj, renderer=self._renderer, flags=pb.ER_NO_SEGMENTATION_MASK, shadow=0
-        )[2]
+            s, s, view, self._grip_proj, renderer=self._renderer, flags=pb.ER_NO_SEGMENTATION_MASK, shadow=0,
+            **self.light,
+        )[2]  # fmt: skip
         return np.asarray(img, dtype=np.uint8).reshape(s, s, 4)[:, :, :3].copy()
 
     def get_obs(self) -> dict[str, Any]:

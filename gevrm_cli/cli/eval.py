@@ -35,7 +35,8 @@ def eval_cmd(
         typer.Option(
             "--perturb",
             help="none, shift, rotation, color, occlusion, noise, a+b (composed, in order), "
-            "module:fn (fn(img, rng, severity) -> img), a comma list, or all.",
+            "module:fn (fn(img, rng, severity) -> img), camera, lighting, desk, blocks, distractors "
+            "or scene (builtin env), a comma list, or all.",
         ),
     ] = None,
     severity: Annotated[
@@ -121,6 +122,7 @@ def eval_cmd(
       gevrm eval --policy expert --chains 2 --perturb rotation --rerun       # writes OUT/rollouts.rrd
       gevrm eval --policy random --chains 20 --perturb rotation,rotation+noise --severity all \\
           --relative-to runs/eval_ref/results.json     # severity table, mCE, OUT/robustness.png
+      gevrm eval --policy random --chains 20 --perturb scene,camera+noise --severity 2-4  # builtin env only
     """
     from gevrm_cli.config import load_config
     from gevrm_cli.errors import ConfigError

@@ -250,20 +250,31 @@ def test_cli_sweep_writes_table_curve_and_compares_to_a_reference(
 
 
 def test_rerun_gets_the_curve_and_the_points(tmp_path: Path) -> None:
-    class Rec:
-        def __init__(self) -> None:
-            self.logged: list[tuple[str, int | None]] = []
-            self.t: int | None = None
+    from viz.viz_helpers import rrd_entities
 
-        def set_time(self, name: str, sequence: int) -> None:
-            self.t = sequence
+    args = ["eval", "--policy", "evaluation.severityfakes:RedTopPolicy", "--env", FAKE_ENV, "--chains", "2",
+            "--ep-len", "6", "--static-size", "24", "--perturb", "rotation", "--severity", "1,5", "--rerun",
+            "--out", str(tmp_path)]  # fmt: skip
+    assert run(args) == 0
+    ents = rrd_entities(tmp_path / "rollouts.rrd")
+    assert ents["/robustness/curve"]["static_rows"] == 1
+    assert "EncodedImage:blob" in ents["/robustness/curve"]["cols"]
+    for series in ("success_1", "avg_len"):  # clean (severity 0), 1 and 5
+        assert ents[f"/robustness/rotation/{series}"]["rows"] == 3
+        assert "severity" in ents[f"/robustness/rotation/{series}"]["timelines"]
 
-        def log(self, path: str, data: object, static: bool = False) -> None:
-            self.logged.append((path, None if static else self.t))
 
-    report = _report({"clean": [4, 4], "rotation@1": [3, 3], "rotation@5": [1, 1]})
-    robustness.attach(report, None, None, tmp_path)
-    rec = Rec()
-    robustness.log_rerun(rec, report, tmp_path / "robustness.png")
-    assert ("robustness/curve", None) in rec.logged
-    assert [t for p, t in rec.logged if p == "robustness/rotation/success_1"] == [0, 1, 5]
+def test_sweep_results_do_not_depend_on_workers(tmp_path: Path) -> None:
+    kw = dict(policy="evaluation.severityfakes:RedTopPolicy", perturb=f"rotation+noise,{DARKEN}", severity="2,5",
+              chains=3, ep_len=6)  # fmt: skip
+    r0 = run_eval(_cfg(tmp_path / "w0", workers=0, **kw))
+    r2 = run_eval(_cfg(tmp_path / "w2", workers=2, **kw))
+    assert r0.report["calvin_results"] == r2.report["calvin_results"]
+    assert r0.report["robustness"]["table"] == r2.report["robustness"]["table"]
+
+    def keep(out: Path) -> list:
+        return sorted((r["arm"], r["chain"], r["completed"], json.dumps(r["perturb_params"]), json.dumps(r.get("perturb")))
+                      for r in _records(out))  # fmt: skip
+
+    assert keep(tmp_path / "w0") == keep(tmp_path / "w2")
+    assert {r["completed"] for r in _records(tmp_path / "w0")} != {0}

@@ -80,3 +80,26 @@ def resize_frames(frames: np.ndarray, size: tuple[int, int] | None) -> np.ndarra
         return frames
     interp = cv2.INTER_AREA if (h < frames.shape[1] or w < frames.shape[2]) else cv2.INTER_LINEAR
     return np.stack([cv2.resize(f, (w, h), interpolation=interp) for f in frames])
+
+
+def split_channels(frames: np.ndarray, size: tuple[int, int] | None = None) -> np.ndarray:
+    """(T, H, W, C) uint8 → a fresh (T, C, h, w) array, resized to ``size`` (as :func:`resize_frames`).
+
+    The HWC → CHW reorder is one ``cv2.split`` over the whole window: each output plane
+    ``out[:, c]`` viewed as (T, h*w) is a strided 2-D matrix OpenCV writes into directly, at about
+    memcpy speed, where numpy's transpose copy of the same bytes costs ~10x a memcpy."""
+    frames = resize_frames(frames, size)
+    t, h, w, c = frames.shape
+    out = np.empty((t, c, h, w), np.uint8)
+    if t == 0 or h * w == 0:
+        return out
+    if c == 1:
+        out[:, 0] = frames[..., 0]
+        return out
+    planes = [out[:, k].reshape(t, h * w) for k in range(c)]
+    got = cv2.split(np.ascontiguousarray(frames).reshape(t, h * w, c), planes)
+    # OpenCV reallocates instead of writing in place when it dislikes a destination: copy then.
+    for k, g in enumerate(got):
+        if not np.may_share_memory(g, out):
+            out[:, k] = g.reshape(t, h, w)
+    return out

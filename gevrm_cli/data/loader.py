@@ -13,6 +13,8 @@ frame as the goal (goal relabelling, bridge_policy.md A.4).
     s["instruction"], s["task"], s["episode"], s["row"]
 
 The file is opened lazily inside each DataLoader worker (h5py handles cannot cross processes).
+A window costs one hyperslab read per camera into a reused buffer (through a chunk cache sized
+for the window) and one channel split into the (T, 3, H, W) output; low-dim keys come from RAM.
 """
 
 from __future__ import annotations
@@ -21,11 +23,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+import h5py
 import numpy as np
 import torch
 
-from gevrm_cli.data.codecs import resize_frames
-from gevrm_cli.data.reader import GevrmFile
+from gevrm_cli.data.reader import GevrmFile, set_blosc_threads
 from gevrm_cli.errors import ConfigError, DatasetFormatError
 
 
@@ -79,6 +81,7 @@ class WindowDataset(torch.utils.data.Dataset):
         scenes: tuple[str, ...] | None = None,
         seed: int = 0,
         cache_lowdim_mb: float = 512.0,
+        decode_threads: int | None = None,
     ) -> None:
         if window < 1:
             raise ConfigError("window", window, "must be >= 1")
@@ -90,7 +93,10 @@ class WindowDataset(torch.utils.data.Dataset):
         self.lang_only, self.seed, self.epoch = lang_only, int(seed), 0
         self.span = (self.window - 1) * self.stride + 1
         self._f: GevrmFile | None = None
+        self._cams: dict[str, h5py.Dataset] = {}
         self.cache_lowdim_mb = cache_lowdim_mb
+        # Blosc threads per chunk (None: leave Blosc's default, one thread or $BLOSC_NTHREADS).
+        self.decode_threads = decode_threads
         self._lowdim: dict[str, np.ndarray] | None = None
         with GevrmFile(self.path) as f:
             for c in self.cameras:
@@ -183,7 +189,10 @@ class WindowDataset(torch.utils.data.Dataset):
     # ---------------------------------------------------------------- reading
     def _file(self) -> GevrmFile:
         if self._f is None:
+            if self.decode_threads is not None:
+                set_blosc_threads(self.decode_threads)
             self._f = GevrmFile(self.path)
+            self._cams = {c: self._f.open_camera(c, self.span) for c in self.cameras}
             # Low-dim arrays are small next to images: hold them in RAM (per worker) when they fit,
             # so a window costs one read per camera.
             nbytes = sum(self._f.f["frames"][k].nbytes for k in self.keys)
@@ -194,6 +203,7 @@ class WindowDataset(torch.utils.data.Dataset):
     def __getstate__(self) -> dict[str, Any]:
         d = self.__dict__.copy()
         d["_f"] = None
+        d["_cams"] = {}
         d["_lowdim"] = None
         return d
 
@@ -217,18 +227,14 @@ class WindowDataset(torch.utils.data.Dataset):
             off = int(rng.integers(g.min_offset, g.max_offset + 1))
         return min(last + off, end)
 
-    def _frames(self, f: GevrmFile, cam: str, row: int) -> np.ndarray:
-        x = f.read_frames(cam, row, row + self.span, self.stride)
-        return resize_frames(x, self.resize)
-
     def __getitem__(self, i: int) -> dict[str, Any]:
         f = self._file()
         row, ep, li = int(self.rows[i]), int(self.row_ep[i]), int(self.row_lang[i])
         out: dict[str, Any] = {}
-        for c in self.cameras:
+        for c in self.cameras:  # (T, 3, H, W)
             out[c] = torch.from_numpy(
-                np.ascontiguousarray(self._frames(f, c, row).transpose(0, 3, 1, 2))
-            )  # (T, 3, H, W)
+                f.read_chw(self._cams[c], row, row + self.span, self.stride, self.resize)
+            )
         for k in self.keys:
             src = (
                 self._lowdim[k][row : row + self.span]
@@ -239,9 +245,8 @@ class WindowDataset(torch.utils.data.Dataset):
         if self.goal is not None:
             g = self.goal_row(i)
             out["goal_offset"] = g - (row + self.span - 1)
-            for c in self.cameras:
-                img = resize_frames(f.read_frames(c, g, g + 1), self.resize)[0]
-                out[f"goal.{c}"] = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))
+            for c in self.cameras:  # (3, H, W)
+                out[f"goal.{c}"] = torch.from_numpy(f.read_chw(self._cams[c], g, g + 1, 1, self.resize)[0])
         out["instruction"] = self.lang_ann[li] if li >= 0 else ""
         out["task"] = self.lang_task[li] if li >= 0 else ""
         out["lang_index"] = li

@@ -8,6 +8,7 @@ acts = ds.read("rel_actions", 100, 116)          # (16, 7)
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -18,8 +19,12 @@ import numpy as np
 
 from gevrm_cli.data import codecs as _codecs  # noqa: F401  (registers hdf5plugin filters)
 from gevrm_cli.data import schema as S
-from gevrm_cli.data.codecs import decode_image
+from gevrm_cli.data.codecs import decode_image, split_channels
 from gevrm_cli.errors import DatasetFormatError
+
+# Slots in a per-camera chunk cache: a prime well above the chunks it holds (HDF5 hashes a chunk by
+# its linear index modulo this, so consecutive chunks of one window never collide).
+_CACHE_SLOTS = 1009
 
 
 @dataclass(frozen=True)
@@ -38,6 +43,25 @@ class LangTable:
 
 def _strs(ds: h5py.Dataset) -> list[str]:
     return [s.decode() if isinstance(s, bytes) else str(s) for s in ds[...]]
+
+
+def window_cache_bytes(ds: h5py.Dataset, window_rows: int) -> int:
+    """Bytes of chunk cache that hold every chunk a ``window_rows`` read touches, plus one (the goal
+    frame after a window usually lies in the window's last chunk or the next one). Random windows
+    rarely revisit older chunks, so a bigger cache only costs memory per DataLoader worker."""
+    if ds.chunks is None:
+        return 0
+    rows = int(ds.chunks[0])
+    per_chunk = int(np.prod(ds.chunks)) * ds.dtype.itemsize
+    n = -(-max(1, window_rows) // rows) + 2
+    return n * per_chunk
+
+
+def set_blosc_threads(n: int) -> None:
+    """Blosc threads per chunk decompression in this process. c-blosc (inside hdf5plugin's filter)
+    reads BLOSC_NTHREADS on every call, so this takes effect at once; it only helps on idle cores
+    (bench/bench_loader.py measures it), so DataLoader workers keep 1."""
+    os.environ["BLOSC_NTHREADS"] = str(max(1, int(n)))
 
 
 def check_format(f: h5py.File, path: str | Path) -> int:
@@ -78,6 +102,7 @@ class GevrmFile:
             raise DatasetFormatError(
                 self.path, f"not a readable HDF5 file{hint}: {str(e).splitlines()[0]}"
             ) from None
+        self._slabs: dict[tuple[int, int], _Hyperslab] = {}
         try:
             self.version = check_format(self.f, self.path)
         except DatasetFormatError:
@@ -182,14 +207,27 @@ class GevrmFile:
                 self.path, f"no camera {name!r} (has: {', '.join(self.cameras) or 'none'})"
             ) from None
 
+    def open_camera(self, name: str, window_rows: int = 1) -> h5py.Dataset:
+        """The camera's dataset with its own chunk cache sized for reads of ``window_rows`` rows
+        (:func:`window_cache_bytes`) instead of the file-wide default. HDF5 keeps the cache of the
+        first open handle, so call this before anything else opens the camera in this file."""
+        nbytes = window_cache_bytes(self._cam(name), window_rows)  # that handle is dropped here
+        if nbytes == 0:
+            return self._cam(name)
+        dapl = h5py.h5p.create(h5py.h5p.DATASET_ACCESS)
+        # w0 = 1: chunks read in full are evicted first; a window never needs them again.
+        dapl.set_chunk_cache(_CACHE_SLOTS, nbytes, 1.0)
+        return h5py.Dataset(h5py.h5d.open(self.f[S.CAMERAS].id, name.encode(), dapl=dapl))
+
     def read_frames(self, camera: str, start: int, stop: int, step: int = 1) -> np.ndarray:
         """uint8 (T, H, W, 3) for rows start:stop:step, decoded the same way for every codec."""
         ds = self._cam(camera)
         if ds.dtype == np.uint8:
-            if step == 1:
-                return ds[start:stop]
-            return ds[start:stop][::step]
-        return np.stack([decode_image(ds[i]) for i in range(start, stop, step)])
+            out = np.empty((len(range(start, stop, step)), *ds.shape[1:]), np.uint8)
+            if len(out):
+                ds.read_direct(out, np.s_[start:stop:step])  # one hyperslab read, no temporaries
+            return out
+        return np.stack([decode_image(b) for b in ds[start:stop:step]])
 
     def read_frame_rows(self, camera: str, rows: np.ndarray) -> np.ndarray:
         """uint8 (len(rows), H, W, 3) at arbitrary sorted-or-not row indices."""
@@ -207,6 +245,24 @@ class GevrmFile:
             res[order] = out
             return res
         return np.stack([decode_image(ds[int(i)]) for i in rows])
+
+    def read_chw(
+        self, ds: h5py.Dataset, start: int, stop: int, step: int = 1, size: tuple[int, int] | None = None
+    ) -> np.ndarray:
+        """uint8 (T, C, h, w) for rows start:stop:step of a camera dataset (from :meth:`open_camera`),
+        resized to ``size``: one hyperslab read into a reused buffer, then one channel split into a
+        fresh output in the layout torch wants (see :func:`codecs.split_channels`)."""
+        if ds.dtype != np.uint8:  # per-frame JPEG/PNG bytes: one read, then decode each frame
+            frames = [decode_image(b) for b in ds[start:stop:step]]
+            return split_channels(np.stack(frames) if frames else np.zeros((0, 1, 1, 3), np.uint8), size)
+        return split_channels(self._slab(ds, len(range(start, stop, step))).read(start, step), size)
+
+    def _slab(self, ds: h5py.Dataset, rows: int) -> _Hyperslab:
+        key = (ds.id.id, rows)
+        slab = self._slabs.get(key)
+        if slab is None:
+            slab = self._slabs[key] = _Hyperslab(ds, rows)
+        return slab
 
     def read(self, key: str, start: int | None = None, stop: int | None = None) -> np.ndarray:
         g = self.f[S.FRAMES]
@@ -226,6 +282,35 @@ class GevrmFile:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class _Hyperslab:
+    """Reads of ``rows`` rows of one uint8 camera dataset into one reused buffer, through the
+    low-level API: h5py's ``read_direct`` spends ~0.3 ms per call in Python building selections."""
+
+    def __init__(self, ds: h5py.Dataset, rows: int) -> None:
+        self.dsid, self.rows = ds.id, rows
+        self.frame = tuple(ds.shape[1:])
+        self.n = int(ds.shape[0])
+        self.fspace = ds.id.get_space()
+        self.buf = np.empty((rows, *self.frame), np.uint8)
+        self.mspace = h5py.h5s.create_simple(self.buf.shape)
+
+    def read(self, start: int, step: int = 1) -> np.ndarray:
+        if self.rows == 0:
+            return self.buf
+        last = start + (self.rows - 1) * step
+        if start < 0 or last >= self.n:
+            raise IndexError(f"rows {start}..{last} outside 0..{self.n - 1}")
+        zeros = (0,) * len(self.frame)
+        self.fspace.select_hyperslab(
+            (start, *zeros),
+            (self.rows, *(1,) * len(self.frame)),
+            (step, *(1,) * len(self.frame)),
+            (1, *self.frame),
+        )
+        self.dsid.read(self.mspace, self.fspace, self.buf)
+        return self.buf
 
 
 def open_dataset(path: str | Path) -> GevrmFile:

@@ -34,6 +34,7 @@ def info(
         gevrm info calvin_d.h5
         gevrm info calvin_d.h5 --validate --json
     """
+    from gevrm_cli.data.filters import describe as describe_filters
     from gevrm_cli.data.reader import open_dataset
     from gevrm_cli.data.summary import summarize
     from gevrm_cli.utils import to_json_text
@@ -62,6 +63,7 @@ def info(
             )
             or "none",
             "size": f"{human_bytes(s['bytes'])} (raw {human_bytes(s['raw_bytes'])}, {s['compression_ratio']:.1f}x)",
+            "filter plugins": describe_filters(s["filter_plugins"]),
             "created by": s["created_by"],
         }
         out.print(kv_table("dataset", rows))

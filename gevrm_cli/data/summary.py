@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections import Counter
 from typing import Any
 
+from gevrm_cli.data.filters import plugin_filters
 from gevrm_cli.data.reader import GevrmFile
 
 
@@ -45,4 +46,8 @@ def summarize(ds: GevrmFile) -> dict[str, Any]:
         "raw_bytes": raw,
         "compression_ratio": raw / size if size else 0.0,
         "stats": stats,
+        "filter_plugins": {
+            name: {"id": e["id"], "needs": e["needs"], "datasets": len(e["datasets"])}
+            for name, e in plugin_filters(ds.f).items()
+        },
     }

@@ -56,6 +56,7 @@ COMMANDS: list[tuple[str, str, str, str, str | None]] = [
     ("ingest", "ingest", "app", "group", "Convert CALVIN, Bridge, teleop or LeRobot data into one gevrm HDF5 file."),
     ("info", "info", "info", "command", "Summarise (and with --validate, check) a gevrm HDF5 dataset."),
     ("convert", "convert", "convert", "command", "Re-encode a dataset's cameras with another codec (e.g. plugin-free gzip)."),
+    ("export", "export", "app", "group", "Write a gevrm dataset as a LeRobotDataset v3.0 folder."),
     ("train", "train", "app", "group", "Train the planner VAE, the planner DiT or the goal-guided policy."),
     ("encode", "encode", "encode", "command", "VAE-encode training clips once, for fast planner training."),
     ("generate", "generate", "generate", "command", "Sample goal videos with a trained planner into a generated-goals HDF5."),

@@ -8,14 +8,17 @@ resumed after a kill; its outputs are checked before skipping.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
 import shlex
+import signal
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,7 +46,7 @@ class StageResult:
     name: str
     command: str
     seconds: float
-    status: str  # "done" | "reused" | "failed"
+    status: str  # "done" | "reused" | "failed" | "interrupted"
     log: str
     returncode: int = 0
 
@@ -81,54 +84,130 @@ def run_stages(
     stages: list[Stage],
     on_stage: Callable[[Stage, str, float], None] | None = None,
     env: dict[str, str] | None = None,
+    launcher: Sequence[str] | None = None,
 ) -> DemoResult:
-    """Run (or reuse) each stage in order; stop at the first failure with its log tail."""
+    """Run (or reuse) each stage in order; stop at the first failure with its log tail.
+
+    Each stage is a child process group that dies with the demo: SIGTERM, SIGHUP or SIGINT to
+    the demo stops the running stage (and its workers) and raises StageInterruptedError; a
+    SIGKILL of the demo reaches the stage through its parent-death signal. ``launcher`` is the
+    command the stage arguments follow (default: this Python's ``-m gevrm_cli``).
+    """
+    from gevrm_cli.children import spawn_child
+
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "stages").mkdir(exist_ok=True)
     (run_dir / "logs").mkdir(exist_ok=True)
+    prefix = list(launcher) if launcher is not None else [sys.executable, "-m", "gevrm_cli"]
     result = DemoResult(run_dir)
     t_all = time.perf_counter()
-    for st in stages:
-        log_path = run_dir / "logs" / f"{st.name}.log"
-        cmd = command_line(st)
-        rec = _done(run_dir, st)
-        if rec is not None:
-            result.stages.append(StageResult(st.name, cmd, float(rec["seconds"]), "reused", str(log_path)))
+    with _stop_signals() as stop:
+        for st in stages:
+            stop.raise_if_stopped(run_dir, f"before stage {st.name!r}")
+            log_path = run_dir / "logs" / f"{st.name}.log"
+            cmd = command_line(st)
+            rec = _done(run_dir, st)
+            if rec is not None:
+                result.stages.append(
+                    StageResult(st.name, cmd, float(rec["seconds"]), "reused", str(log_path))
+                )
+                if on_stage:
+                    on_stage(st, "reused", float(rec["seconds"]))
+                continue
             if on_stage:
-                on_stage(st, "reused", float(rec["seconds"]))
-            continue
-        if on_stage:
-            on_stage(st, "start", 0.0)
-        t0 = time.perf_counter()
-        argv = list(st.argv)
-        if st.resume_dir is not None:  # continue a killed training run, or start one
-            argv.append(
-                "--resume" if (run_dir / st.resume_dir / "checkpoints" / "last").exists() else "--overwrite"
+                on_stage(st, "start", 0.0)
+            t0 = time.perf_counter()
+            argv = list(st.argv)
+            if st.resume_dir is not None:  # continue a killed training run, or start one
+                argv.append(
+                    "--resume"
+                    if (run_dir / st.resume_dir / "checkpoints" / "last").exists()
+                    else "--overwrite"
+                )
+            with open(log_path, "w") as logf:
+                logf.write(f"$ gevrm {shlex.join(argv)}\n")
+                logf.flush()
+                proc = spawn_child(
+                    [*prefix, *argv],
+                    cwd=run_dir,
+                    stdout=logf,
+                    stderr=None,  # progress bars stay on the terminal
+                    env={**os.environ, **(env or {})},
+                )
+                code = stop.wait(proc)
+            dt = time.perf_counter() - t0
+            if code != 0 and stop.signum is not None:
+                result.stages.append(StageResult(st.name, cmd, dt, "interrupted", str(log_path), code))
+                stop.raise_if_stopped(run_dir, f"during stage {st.name!r} (stage stopped)")
+            if code != 0:
+                tail = " | ".join(log_path.read_text().strip().splitlines()[-3:])
+                result.stages.append(StageResult(st.name, cmd, dt, "failed", str(log_path), code))
+                raise StageFailedError(st.name, log_path, code, tail)
+            write_json(
+                run_dir / "stages" / f"{st.name}.json", {"command": cmd, "seconds": dt, "outputs": st.outputs}
             )
-        with open(log_path, "w") as logf:
-            logf.write(f"$ gevrm {shlex.join(argv)}\n")
-            logf.flush()
-            proc = subprocess.run(
-                [sys.executable, "-m", "gevrm_cli", *argv],
-                cwd=run_dir,
-                stdout=logf,
-                stderr=None,  # progress bars stay on the terminal
-                env={**os.environ, **(env or {})},
-                check=False,
-            )
-        dt = time.perf_counter() - t0
-        if proc.returncode != 0:
-            tail = " | ".join(log_path.read_text().strip().splitlines()[-3:])
-            result.stages.append(StageResult(st.name, cmd, dt, "failed", str(log_path), proc.returncode))
-            raise StageFailedError(st.name, log_path, proc.returncode, tail)
-        write_json(
-            run_dir / "stages" / f"{st.name}.json", {"command": cmd, "seconds": dt, "outputs": st.outputs}
-        )
-        result.stages.append(StageResult(st.name, cmd, dt, "done", str(log_path)))
-        if on_stage:
-            on_stage(st, "done", dt)
+            result.stages.append(StageResult(st.name, cmd, dt, "done", str(log_path)))
+            if on_stage:
+                on_stage(st, "done", dt)
+        stop.raise_if_stopped(run_dir, "after the last stage")
     result.seconds = time.perf_counter() - t_all
     return result
+
+
+class StageInterruptedError(GevrmError):
+    def __init__(self, run_dir: Path, when: str, signum: int) -> None:
+        self.signum = signum
+        self.exit_code = 128 + signum  # what a shell reports for a process ended by that signal
+        name = signal.Signals(signum).name
+        super().__init__(f"{run_dir}: demo interrupted by {name} {when}; rerun the same command to resume")
+
+
+class _StopSignals:
+    """SIGTERM/SIGHUP/SIGINT to the demo: remembered here and passed on to the running stage's group."""
+
+    STAGE_GRACE_S = 10.0
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._at = 0.0
+
+    def handle(self, signum: int, _frame: object) -> None:
+        if self.signum is None:
+            self.signum, self._at = signum, time.monotonic()
+
+    def wait(self, proc: subprocess.Popen[bytes]) -> int:
+        """Wait for the stage; once a stop signal came, stop its group (SIGKILL after the grace)."""
+        from gevrm_cli.children import stop_group
+
+        while True:
+            try:
+                return proc.wait(timeout=0.1)
+            except subprocess.TimeoutExpired:
+                pass
+            if self.signum is not None:
+                # Python stages turn SIGINT into a clean "interrupted"; the rest get SIGTERM.
+                sig = signal.SIGINT if self.signum == signal.SIGINT else signal.SIGTERM
+                left = self.STAGE_GRACE_S - (time.monotonic() - self._at)
+                return stop_group(proc, sig, grace_s=max(left, 0.5))
+
+    def raise_if_stopped(self, run_dir: Path, when: str) -> None:
+        if self.signum is not None:
+            raise StageInterruptedError(run_dir, when, self.signum)
+
+
+@contextlib.contextmanager
+def _stop_signals() -> Iterator[_StopSignals]:
+    stop = _StopSignals()
+    if threading.current_thread() is not threading.main_thread():  # handlers live in the main thread
+        yield stop
+        return
+    sigs = (signal.SIGTERM, signal.SIGHUP, signal.SIGINT)
+    before = {s: signal.signal(s, stop.handle) for s in sigs}
+    try:
+        yield stop
+    finally:
+        for s, h in before.items():
+            signal.signal(s, h)
 
 
 # --------------------------------------------------------------------------- the demo's plan

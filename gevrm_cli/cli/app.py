@@ -115,4 +115,7 @@ def run(argv: list[str] | None = None) -> int:
 
 
 def main() -> None:
+    from gevrm_cli.children import arm_child
+
+    arm_child()  # a stage of `gevrm demo`: end with the demo, taking our workers along
     sys.exit(run())

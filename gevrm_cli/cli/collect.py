@@ -16,6 +16,7 @@ import typer
 
 from gevrm_cli.cli.console import kv_table, out, progress
 from gevrm_cli.cli.options import JsonOpt, OverwriteOpt, ResumeOpt, SeedOpt, WorkersOpt
+from gevrm_cli.locks import output_lock
 from gevrm_cli.utils import to_json_text
 
 
@@ -64,21 +65,22 @@ def collect(
         resume=resume,
         overwrite=overwrite,
     )
-    with progress("episodes", enabled=not as_json) as p:
-        result = collect_play(cfg, progress=p)
-    summary = result.as_dict()
-    if hdf5:
-        # through `gevrm ingest calvin` (its DatasetWriter): the HDF5 is exactly what ingesting the folder gives
-        from gevrm_cli.data.ingest.calvin import CalvinOptions, ingest_calvin
+    with output_lock(out_dir):  # before --overwrite or --resume touch anything
+        with progress("episodes", enabled=not as_json) as p:
+            result = collect_play(cfg, progress=p)
+        summary = result.as_dict()
+        if hdf5:
+            # through `gevrm ingest calvin` (its DatasetWriter): the HDF5 is exactly what ingesting the folder gives
+            from gevrm_cli.data.ingest.calvin import CalvinOptions, ingest_calvin
 
-        h5 = out_dir / f"{split}.h5"
-        with progress("frames", enabled=not as_json) as p:
-            ing = ingest_calvin(
-                result.split_dir,
-                CalvinOptions(out=h5, overwrite=overwrite or resume, created_by="gevrm collect"),
-                progress=p,
-            )
-        summary["hdf5"] = ing.out
+            h5 = out_dir / f"{split}.h5"
+            with progress("frames", enabled=not as_json) as p:
+                ing = ingest_calvin(
+                    result.split_dir,
+                    CalvinOptions(out=h5, overwrite=overwrite or resume, created_by="gevrm collect"),
+                    progress=p,
+                )
+            summary["hdf5"] = ing.out
     if as_json:
         print(to_json_text(summary))
         return

@@ -43,6 +43,7 @@ def demo(
         gevrm demo --tables --out runs/minicalvin     # the paper's tables on the embedded benchmark
     """
     from gevrm_cli.demo import DemoConfig, run_demo
+    from gevrm_cli.locks import output_lock
     from gevrm_cli.utils import to_json_text
 
     cfg = DemoConfig(out=out_dir, quick=quick, workers=workers, recipes=recipes, tables=tables)
@@ -57,7 +58,8 @@ def demo(
         else:
             err.print(f"[green]✓ {stage.name}[/] in {seconds:.0f} s", highlight=False)
 
-    rep = run_demo(cfg, on_stage=None if as_json else on_stage)
+    with output_lock(out_dir):  # a second demo on the same folder is refused, not interleaved
+        rep = run_demo(cfg, on_stage=None if as_json else on_stage)
     if as_json:
         print(to_json_text(rep))
         return

@@ -44,6 +44,7 @@ def embed(
         gevrm embed runs/policy/checkpoints/last --data calvin_d.h5 --out emb_rot.npz --perturb rotation
     """
     from gevrm_cli.config import load_config
+    from gevrm_cli.locks import output_lock
     from gevrm_cli.train.embed import EmbedConfig, export_embeddings
     from gevrm_cli.utils import to_json_text, write_json
 
@@ -61,9 +62,10 @@ def embed(
         seed=seed,
         device=device,
     )
-    with progress("frame", enabled=not as_json) as bar:
-        summary = export_embeddings(cfg, progress=bar)
-    write_json(Path(cfg.out).with_suffix(".json"), summary)
+    with output_lock(cfg.out):
+        with progress("frame", enabled=not as_json) as bar:
+            summary = export_embeddings(cfg, progress=bar)
+        write_json(Path(cfg.out).with_suffix(".json"), summary)
     if as_json:
         out.print_json(to_json_text(summary))
     else:

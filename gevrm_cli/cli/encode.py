@@ -13,6 +13,7 @@ import typer
 
 from gevrm_cli.cli.console import kv_table, out, progress
 from gevrm_cli.cli.options import JsonOpt, OverwriteOpt, RecipeOpt, SeedOpt, SetOpt
+from gevrm_cli.locks import output_lock
 from gevrm_cli.utils import to_json_text, write_json
 
 
@@ -52,9 +53,10 @@ def encode(
         device=device,
         overwrite=overwrite,
     )
-    with progress("clip", enabled=not as_json) as bar:
-        summary = encode_latents(cfg, progress=bar)
-    write_json(out_path.with_suffix(".json"), summary)
+    with output_lock(out_path):  # before --overwrite replaces anything
+        with progress("clip", enabled=not as_json) as bar:
+            summary = encode_latents(cfg, progress=bar)
+        write_json(out_path.with_suffix(".json"), summary)
     if as_json:
         out.print_json(to_json_text(summary))
     else:

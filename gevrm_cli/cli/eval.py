@@ -17,6 +17,7 @@ import typer
 
 from gevrm_cli.cli.console import c_stdout_to_stderr, err, out, progress
 from gevrm_cli.cli.options import JsonOpt, OverwriteOpt, RecipeOpt, ResumeOpt, SeedOpt, SetOpt, WorkersOpt
+from gevrm_cli.locks import output_lock
 
 
 def eval_cmd(
@@ -132,6 +133,9 @@ def eval_cmd(
     )
     rank0 = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 draws a bar
     with contextlib.ExitStack() as stack:
+        # Rank 0 locks the folder before --overwrite deletes or --resume reads anything; the other
+        # ranks write only their own chains.rankN.jsonl.
+        stack.enter_context(output_lock(cfg.out))
         observer = None
         if rerun:
             from gevrm_cli.viz.rollout import RolloutLogger

@@ -14,6 +14,7 @@ import typer
 
 from gevrm_cli.cli.console import kv_table, out, progress
 from gevrm_cli.cli.options import JsonOpt, OverwriteOpt, SeedOpt
+from gevrm_cli.locks import output_lock
 from gevrm_cli.utils import to_json_text, write_json
 
 
@@ -98,10 +99,11 @@ def generate(
         ema=not no_ema,
         overwrite=overwrite,
     )
-    with progress("clip", enabled=not as_json) as bar:
-        result = generate_goals(cfg, progress=bar)
-    summary = result.summary()
-    write_json(out_path.with_suffix(".json"), summary)
+    with output_lock(out_path):  # before --overwrite replaces anything
+        with progress("clip", enabled=not as_json) as bar:
+            result = generate_goals(cfg, progress=bar)
+        summary = result.summary()
+        write_json(out_path.with_suffix(".json"), summary)
     if as_json:
         out.print_json(to_json_text(summary))
     else:

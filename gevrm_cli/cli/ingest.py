@@ -18,6 +18,7 @@ from gevrm_cli.cli.console import err, human_bytes, kv_table, out, progress
 from gevrm_cli.cli.options import JsonOpt, OverwriteOpt, ResumeOpt, WorkersOpt
 from gevrm_cli.data.schema import DEFAULT_CHUNK_FRAMES, DEFAULT_CODEC
 from gevrm_cli.errors import ConfigError
+from gevrm_cli.locks import output_lock
 
 app = typer.Typer(no_args_is_help=True, help="Convert a dataset into the gevrm HDF5 format.")
 
@@ -174,9 +175,10 @@ def calvin(
         lang_folder=lang_folder,
         require_lang=not no_lang,
     )
-    with progress("frames", enabled=not as_json) as p:
-        summary = ingest_calvin(src, opts, progress=p)
-    render_summary(summary, as_json)
+    with output_lock(out_path):  # before --overwrite or --resume touch anything
+        with progress("frames", enabled=not as_json) as p:
+            summary = ingest_calvin(src, opts, progress=p)
+        render_summary(summary, as_json)
 
 
 InstrFromPathOpt = Annotated[
@@ -238,9 +240,10 @@ def bridge(
         all_paraphrases=all_paraphrases,
         split=split,
     )
-    with progress("frames", enabled=not as_json) as p:
-        summary = ingest_bridge(src, opts, progress=p)
-    render_summary(summary, as_json)
+    with output_lock(out_path):  # before --overwrite or --resume touch anything
+        with progress("frames", enabled=not as_json) as p:
+            summary = ingest_bridge(src, opts, progress=p)
+        render_summary(summary, as_json)
 
 
 @app.command("teleop")
@@ -278,9 +281,10 @@ def teleop(
         ),
         require_instruction=require_instruction,
     )
-    with progress("frames", enabled=not as_json) as p:
-        summary = ingest_teleop(src, opts, progress=p)
-    render_summary(summary, as_json)
+    with output_lock(out_path):  # before --overwrite or --resume touch anything
+        with progress("frames", enabled=not as_json) as p:
+            summary = ingest_teleop(src, opts, progress=p)
+        render_summary(summary, as_json)
 
 
 @app.command("lerobot")
@@ -313,6 +317,7 @@ def lerobot(
             out_path, cameras, resize, codec, jpeg_quality, chunk_frames, workers, skip_bad, resume, overwrite
         )
     )
-    with progress("frames", enabled=not as_json) as p:
-        summary = ingest_lerobot(src, opts, progress=p)
-    render_summary(summary, as_json)
+    with output_lock(out_path):  # before --overwrite or --resume touch anything
+        with progress("frames", enabled=not as_json) as p:
+            summary = ingest_lerobot(src, opts, progress=p)
+        render_summary(summary, as_json)

@@ -16,6 +16,7 @@ from rich.table import Table
 from gevrm_cli.cli.console import err, out, progress
 from gevrm_cli.cli.options import DeviceOpt, JsonOpt, SeedOpt
 from gevrm_cli.errors import ConfigError
+from gevrm_cli.locks import output_lock
 
 
 def metrics(
@@ -125,12 +126,13 @@ def metrics(
         err.print(
             "[yellow]warning:[/yellow] weight hash checks skipped (--unsafe-skip-weight-hashes); results are marked unverified"
         )
-    with progress("videos", enabled=not as_json) as bar:
-        result = compute_metrics(cfg, progress=bar)
-    data = result.to_dict()
-    data["meta"] = run_metadata()
     dest = out_path or generated.with_name(generated.stem + "_metrics.json")
-    write_json(dest, data)
+    with output_lock(dest):
+        with progress("videos", enabled=not as_json) as bar:
+            result = compute_metrics(cfg, progress=bar)
+        data = result.to_dict()
+        data["meta"] = run_metadata()
+        write_json(dest, data)
     if as_json:
         out.print_json(to_json_text(data))
         return

@@ -14,6 +14,7 @@ import typer
 
 from gevrm_cli.cli.console import err, kv_table, out, progress
 from gevrm_cli.cli.options import JsonOpt, OutOpt, RecipeOpt, ResumeOpt, SetOpt
+from gevrm_cli.locks import output_lock
 from gevrm_cli.utils import to_json_text
 
 app = typer.Typer(no_args_is_help=True, help="Train the planner VAE, the planner DiT or the policy.")
@@ -74,7 +75,8 @@ def vae(
     fixed_train = {k: v for k, v in {"steps": steps, "seed": seed, "device": device}.items() if v is not None}
     cfg = load_config(VAETrainConfig, recipe, overrides, data=str(data), init=str(init) if init else None)
     cfg = _apply_train(cfg, fixed_train, out_dir, resume, overwrite)
-    with progress("step", enabled=not as_json and _main()) as bar:
+    # Rank 0 locks the run folder before --overwrite deletes or --resume reads anything.
+    with output_lock(cfg.train.out), progress("step", enabled=not as_json and _main()) as bar:
         result = train_vae(cfg, progress=bar)
     _render("gevrm train vae", result.summary(), as_json)
 
@@ -117,7 +119,8 @@ def planner(
         init=str(init) if init else None,
     )
     cfg = _apply_train(cfg, fixed_train, out_dir, resume, overwrite)
-    with progress("step", enabled=not as_json and _main()) as bar:
+    # Rank 0 locks the run folder before --overwrite deletes or --resume reads anything.
+    with output_lock(cfg.train.out), progress("step", enabled=not as_json and _main()) as bar:
         result = train_planner(cfg, progress=bar)
     _render("gevrm train planner", result.summary(), as_json)
 
@@ -164,7 +167,8 @@ def policy(
     fixed_train = {k: v for k, v in {"steps": steps, "seed": seed, "device": device}.items() if v is not None}
     cfg = load_config(PolicyTrainConfig, recipe, overrides, data=str(data), init=str(init) if init else None)
     cfg = _apply_train(cfg, fixed_train, out_dir, resume, overwrite)
-    with progress("step", enabled=not as_json and _main()) as bar:
+    # Rank 0 locks the run folder before --overwrite deletes or --resume reads anything.
+    with output_lock(cfg.train.out), progress("step", enabled=not as_json and _main()) as bar:
         result = train_policy(cfg, progress=bar)
     _render("gevrm train policy", result.summary(), as_json)
 

@@ -102,14 +102,27 @@ def spawn_child(
 
 def stop_group(proc: subprocess.Popen[Any], sig: int = signal.SIGTERM, grace_s: float = 10.0) -> int:
     """Send ``sig`` to the child's process group; SIGKILL the group if it is not gone in ``grace_s``."""
+    deadline = time.monotonic() + grace_s
     with contextlib.suppress(ProcessLookupError, PermissionError):
         os.killpg(proc.pid, sig)
     try:
-        return proc.wait(timeout=grace_s)
+        code = proc.wait(timeout=grace_s)
     except subprocess.TimeoutExpired:
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(proc.pid, signal.SIGKILL)
-        return proc.wait()
+        code = None
+    # The leader may be gone while its workers linger: the group lives until its last member does.
+    while code is not None and time.monotonic() < deadline and _group_alive(proc.pid):
+        time.sleep(0.05)
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, signal.SIGKILL)
+    return proc.wait() if code is None else code
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except (ProcessLookupError, PermissionError):
+        return False
+    return True
 
 
 def _end_group(signum: int, _frame: object = None) -> None:

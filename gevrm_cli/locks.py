@@ -194,7 +194,3 @@ def output_lock(out: str | Path) -> Iterator[Path | None]:
                         lp.unlink()
                 os.close(entry[0])
 
-
-def holds_lock(out: str | Path) -> bool:
-    """True when this process holds ``out``'s lock."""
-    return str(lock_path(out)) in _held

@@ -193,4 +193,3 @@ def output_lock(out: str | Path) -> Iterator[Path | None]:
                     if os.path.samestat(os.fstat(entry[0]), os.stat(lp)):
                         lp.unlink()
                 os.close(entry[0])
-

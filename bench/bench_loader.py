@@ -1,105 +1,209 @@
 """Loader and ingest throughput: random 16-frame windows/s from gevrm HDF5 (each codec) versus
-reading the same windows from CALVIN's per-frame npz files, measured in one run.
+reading the same windows from CALVIN's per-frame npz files and versus a memcpy of the same bytes
+from RAM, all measured in one run; in this process and through a torch DataLoader with 1 and 2
+worker processes.
 
-    python bench/bench_loader.py [--frames 800] [--size 200] [--windows 200]
+    python bench/bench_loader.py [--frames 800] [--size 200] [--windows 160] [--rounds 3]
 
-Target (issue 2): >= 10x the npz baseline for lossless 16-frame windows.
+Targets (issue 17): >= 20x the npz baseline for the default codec, and >= 50 % of the memcpy rate.
+Run it with ``nice -n 10`` on a shared machine; the ratios are what compare across runs.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import platform
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import torch
 
 from gevrm_cli.data.ingest.calvin import CalvinOptions, ingest_calvin
 from gevrm_cli.data.loader import WindowDataset
+from gevrm_cli.data.reader import GevrmFile
 from gevrm_cli.data.samples import make_calvin_split
 
-KEYS = ("rgb_static", "rgb_gripper", "rel_actions", "robot_obs")
+CAMS = ("rgb_static", "rgb_gripper")
+LOWDIM = ("rel_actions", "robot_obs")
+KEYS = CAMS + LOWDIM
 CODECS = ("lz4", "zstd", "gzip", "lzf", "none", "jpeg")
 
 
-def npz_windows(root: Path, starts: list[int], window: int) -> float:
-    t0 = time.perf_counter()
-    for s in starts:
+class NpzWindows(torch.utils.data.Dataset):
+    """CALVIN's layout: one npz per frame, a window is ``window`` file opens."""
+
+    def __init__(self, root: Path, starts: list[int], window: int) -> None:
+        self.root, self.starts, self.window = root, starts, window
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         frames = []
-        for fid in range(s, s + window):
-            with np.load(root / f"episode_{fid:07d}.npz") as z:
+        for fid in range(self.starts[i], self.starts[i] + self.window):
+            with np.load(self.root / f"episode_{fid:07d}.npz") as z:
                 frames.append({k: z[k] for k in KEYS})
-        {k: np.stack([f[k] for f in frames]) for k in KEYS}
-    return len(starts) / (time.perf_counter() - t0)
+        return {k: torch.from_numpy(np.stack([f[k] for f in frames])) for k in KEYS}
 
 
-def h5_windows(path: Path, rows: list[int], window: int) -> float:
-    """Through the training loader (WindowDataset), as the stages read it."""
-    ds = WindowDataset(path, window=window, cameras=KEYS[:2], keys=KEYS[2:])
-    index = {int(r): i for i, r in enumerate(ds.rows)}
-    ds[0]  # open the file (and cache low-dim arrays) before timing, as a persistent worker would
+class MemcpyWindows(torch.utils.data.Dataset):
+    """The ceiling: the same window bytes copied out of arrays already in RAM (no decoding, no
+    layout change; DataLoader workers share the arrays copy-on-write)."""
+
+    def __init__(self, arrays: dict[str, np.ndarray], rows: list[int], window: int) -> None:
+        self.arrays, self.rows, self.window = arrays, rows, window
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        r = self.rows[i]
+        return {k: torch.from_numpy(a[r : r + self.window].copy()) for k, a in self.arrays.items()}
+
+
+class Picked(torch.utils.data.Dataset):
+    """A WindowDataset restricted to the benchmark's windows (same rows for every reader)."""
+
+    def __init__(self, ds: WindowDataset, rows: list[int]) -> None:
+        index = {int(r): i for i, r in enumerate(ds.rows)}
+        self.ds, self.idx = ds, [index[r] for r in rows]
+
+    def __len__(self) -> int:
+        return len(self.idx)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return self.ds[self.idx[i]]
+
+
+def rate(ds: torch.utils.data.Dataset, workers: int, batch: int) -> float:
+    """Windows/s. In-process: one pass after a warm-up item. Workers: a persistent DataLoader,
+    a few warm-up batches (fork, file opens), then one timed epoch."""
+    if workers == 0:
+        ds[0]  # open the file (and cache low-dim arrays), as a persistent worker would have
+        t0 = time.perf_counter()
+        for i in range(len(ds)):
+            ds[i]
+        return len(ds) / (time.perf_counter() - t0)
+    dl = torch.utils.data.DataLoader(
+        ds, batch_size=batch, num_workers=workers, persistent_workers=True, prefetch_factor=4
+    )
+    for k, _ in enumerate(dl):  # warm-up: workers forked, files opened, low-dim arrays cached
+        if k == 2 * workers:
+            break
     t0 = time.perf_counter()
-    for r in rows:
-        ds[index[r]]
-    return len(rows) / (time.perf_counter() - t0)
+    for _ in dl:
+        pass
+    out = len(ds) / (time.perf_counter() - t0)
+    del dl
+    return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=800)
     ap.add_argument("--size", type=int, default=200)
-    ap.add_argument("--windows", type=int, default=200)
+    ap.add_argument("--windows", type=int, default=160)
     ap.add_argument("--window", type=int, default=16)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument(
+        "--workers", type=int, nargs="*", default=[0, 1, 2], help="DataLoader workers (0: in-process)"
+    )
+    ap.add_argument("--codecs", nargs="*", default=list(CODECS))
     args = ap.parse_args()
+    torch.set_num_threads(1)
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         half = args.frames // 2
-        src = make_calvin_split(
-            tmp / "training",
-            segments=((0, half - 1), (10_000, 10_000 + half - 1)),
-            static_size=args.size,
-            gripper_size=84,
-        )
         segs = [(0, half - 1), (10_000, 10_000 + half - 1)]
+        src = make_calvin_split(
+            tmp / "training", segments=tuple(segs), static_size=args.size, gripper_size=84
+        )
         picks = [
             (int(rng.integers(2)), int(rng.integers(0, half - args.window))) for _ in range(args.windows)
         ]
         starts = [segs[e][0] + o for e, o in picks]
         rows = [e * half + o for e, o in picks]
         outs, ingest_rate = {}, {}
-        for codec in CODECS:
+        for codec in args.codecs:
             out = tmp / f"{codec}.h5"
             t0 = time.perf_counter()
             s = ingest_calvin(src, CalvinOptions(out=out, codec=codec))
             ingest_rate[codec] = s.frames / (time.perf_counter() - t0)
             outs[codec] = out
-        # Interleaved rounds, best of each: the machine may be shared, and the ratio should not
-        # depend on which reader happened to run while something else was busy.
-        best = {"npz": 0.0, **{c: 0.0 for c in CODECS}}
+        with GevrmFile(outs[args.codecs[0]]) as f:
+            arrays = {c: f.read_frames(c, 0, f.n_frames) for c in CAMS}
+            arrays.update({k: np.asarray(f.read(k), np.float32) for k in LOWDIM})
+        window_mib = sum(a[: args.window].nbytes for a in arrays.values()) / 2**20
+
+        def readers() -> dict[str, torch.utils.data.Dataset]:
+            r: dict[str, torch.utils.data.Dataset] = {
+                "npz": NpzWindows(src, starts, args.window),
+                "memcpy": MemcpyWindows(arrays, rows, args.window),
+            }
+            for codec in args.codecs:
+                ds = WindowDataset(outs[codec], window=args.window, cameras=CAMS, keys=LOWDIM)
+                r[codec] = Picked(ds, rows)
+            if "lz4" in args.codecs:
+                ds = WindowDataset(
+                    outs["lz4"], window=args.window, cameras=CAMS, keys=LOWDIM, decode_threads=2
+                )
+                r["lz4 2 Blosc threads"] = Picked(ds, rows)
+            return r
+
+        # Interleaved rounds, best of each: the machine is shared, and a ratio should not depend
+        # on which reader happened to run while something else was busy.
+        best: dict[tuple[str, int], float] = {}
         for _ in range(args.rounds):
-            best["npz"] = max(best["npz"], npz_windows(src, starts, args.window))
-            for codec in CODECS:
-                best[codec] = max(best[codec], h5_windows(outs[codec], rows, args.window))
-        base = best["npz"]
+            for w in args.workers:
+                for name, ds in readers().items():
+                    if name.startswith("lz4 2") and w > 0:
+                        continue  # workers already use both cores; one Blosc thread each
+                    best[(name, w)] = max(best.get((name, w), 0.0), rate(ds, w, args.batch))
+                    os.environ.pop("BLOSC_NTHREADS", None)  # decode_threads=2 set it process-wide
+
+        # Ingest with 2 worker processes vs 1 process, interleaved.
+        ing = {0: 0.0, 2: 0.0}
+        for _ in range(2):
+            for w in ing:
+                out = tmp / f"lz4_w{w}.h5"
+                t0 = time.perf_counter()
+                s = ingest_calvin(src, CalvinOptions(out=out, workers=w, overwrite=True))
+                ing[w] = max(ing[w], s.frames / (time.perf_counter() - t0))
+
+        load = os.getloadavg()
         print(
-            f"machine: {__import__('platform').processor() or 'cpu'}, {__import__('os').cpu_count()} cores; {args.frames} frames {args.size}px; best of {args.rounds} rounds"
+            f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average "
+            f"{load[0]:.1f}/{load[1]:.1f}; {args.frames} frames, static {args.size}px + gripper 84px, "
+            f"{args.windows} random {args.window}-frame windows ({window_mib:.2f} MiB each), best of {args.rounds} rounds"
         )
-        print(f"{'reader':<22}{'windows/s':>12}{'vs npz':>10}{'ingest frames/s':>18}{'MiB':>9}")
+        head = "".join(f"{f'w={w} win/s':>12}{'x npz':>8}{'x memcpy':>10}" for w in args.workers)
+        print(f"{'reader':<22}{head}{'ingest fr/s':>13}{'MiB':>8}")
+        names = ["npz", "memcpy", *args.codecs] + (["lz4 2 Blosc threads"] if "lz4" in args.codecs else [])
+        for name in names:
+            cells = ""
+            for w in args.workers:
+                r = best.get((name, w))
+                if r is None:
+                    cells += f"{'':>12}{'':>8}{'':>10}"
+                    continue
+                cells += f"{r:>12.1f}{r / best[('npz', w)]:>8.1f}{r / best[('memcpy', w)]:>10.2f}"
+            extra = ""
+            if name in outs:
+                extra = f"{ingest_rate[name]:>13.0f}{outs[name].stat().st_size / 2**20:>8.1f}"
+            elif name == "npz":
+                extra = f"{'':>13}{sum(p.stat().st_size for p in src.glob('*.npz')) / 2**20:>8.1f}"
+            label = name if name in ("npz", "memcpy") else f"hdf5 {name}"
+            print(f"{label:<22}{cells}{extra}")
         print(
-            f"{'per-frame npz':<22}{base:>12.1f}{1.0:>10.1f}{'':>18}{sum(p.stat().st_size for p in src.glob('*.npz')) / 2**20:>9.1f}"
+            f"ingest lz4: 1 process {ing[0]:.0f} frames/s, 2 worker processes {ing[2]:.0f} frames/s "
+            f"-> {ing[2] / ing[0]:.2f}x"
         )
-        for codec in CODECS:
-            rate = best[codec]
-            print(
-                f"{'hdf5 ' + codec:<22}{rate:>12.1f}{rate / base:>10.1f}{ingest_rate[codec]:>18.0f}{outs[codec].stat().st_size / 2**20:>9.1f}"
-            )
-        out = tmp / "lz4_w2.h5"
-        t0 = time.perf_counter()
-        s = ingest_calvin(src, CalvinOptions(out=out, workers=2))
-        print(f"ingest lz4 with 2 worker processes: {s.frames / (time.perf_counter() - t0):.0f} frames/s")
 
 
 if __name__ == "__main__":

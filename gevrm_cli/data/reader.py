@@ -49,7 +49,7 @@ def window_cache_bytes(ds: h5py.Dataset, window_rows: int) -> int:
     """Bytes of chunk cache that hold every chunk a ``window_rows`` read touches, plus one (the goal
     frame after a window usually lies in the window's last chunk or the next one). Random windows
     rarely revisit older chunks, so a bigger cache only costs memory per DataLoader worker."""
-    if ds.chunks is None:
+    if ds.chunks is None or ds.dtype != np.uint8:  # contiguous, or per-frame JPEG/PNG heap refs
         return 0
     rows = int(ds.chunks[0])
     per_chunk = int(np.prod(ds.chunks)) * ds.dtype.itemsize

@@ -18,6 +18,8 @@ one time axis, with episode and language-window index arrays — no group per fr
 
 from __future__ import annotations
 
+import math
+
 FORMAT = "gevrm-dataset"
 FORMAT_VERSION = 1
 SUPPORTED_VERSIONS = (1,)
@@ -63,8 +65,20 @@ CODECS = (*LOSSLESS_CODECS, "jpeg", "png")
 
 LANG_FIELDS = ("episode", "start", "end", "ann", "task")
 
-# Defaults chosen with bench/bench_loader.py: Blosc-LZ4 in chunks of 2 frames reads 16-frame
-# windows about as fast as uncompressed storage (>= 10x CALVIN's per-frame npz) at ~0.9x the size;
-# zstd is ~30 % smaller but decodes 3x slower.
+# Defaults chosen with bench/bench_loader.py. Blosc-LZ4 decodes 16-frame windows within ~1.5x of
+# uncompressed storage at ~0.9x the size; zstd is ~30 % smaller but decodes 3x slower.
 DEFAULT_CODEC = "lz4"
-DEFAULT_CHUNK_FRAMES = 2
+DEFAULT_WINDOW = 16  # frames per training window the chunking is tuned for (planner clips, bench)
+
+
+def chunk_frames_for_window(window: int) -> int:
+    """Frames per camera chunk for reads of ``window`` consecutive frames: a random window touches
+    about window/c + 1 chunks and decodes window + c - 1 frames, so per-chunk overhead falls and
+    wasted decoding grows with c; the sum is smallest near c = sqrt(window) (rounded to a power of
+    two: 16 → 4, 1 → 1, 64 → 8)."""
+    if window < 1:
+        raise ValueError("window must be >= 1")
+    return 1 << round(math.log2(window) / 2)
+
+
+DEFAULT_CHUNK_FRAMES = chunk_frames_for_window(DEFAULT_WINDOW)

@@ -28,10 +28,10 @@ def array_stats(x: np.ndarray, quantiles: bool = True) -> dict[str, Any]:
     return out
 
 
-def image_stats(frames: np.ndarray) -> dict[str, Any]:
+def image_stats(frames: np.ndarray, pixel_step: int = 2) -> dict[str, Any]:
     """Per-channel mean/std of uint8 frames (T, H, W, 3) scaled to [0, 1]."""
-    # Every 2nd pixel of the sampled frames: the statistics are for normalisation, not exactness.
-    x = frames[:, ::2, ::2].reshape(-1, frames.shape[-1]).astype(np.float32) / 255.0
+    # Every ``pixel_step``-th pixel of the sampled frames: the statistics are for normalisation.
+    x = frames[:, ::pixel_step, ::pixel_step].reshape(-1, frames.shape[-1]).astype(np.float32) / 255.0
     return {
         "count": int(frames.shape[0]),
         "mean": x.mean(0, dtype=np.float64).tolist(),

@@ -36,7 +36,10 @@ from gevrm_cli.errors import ConfigError, DatasetFormatError
 
 log = logging.getLogger(__name__)
 _STR = h5py.string_dtype("utf-8")
-_IMG_STATS_FRAMES = 128
+# Image statistics come from a bounded, deterministic sample: evenly spaced frames, each on a
+# regular pixel grid (normalisation needs a mean/std, not every pixel).
+_IMG_STATS_FRAMES = 32
+_IMG_STATS_PIXELS = 4096  # per sampled frame
 
 
 class DatasetWriter:
@@ -78,6 +81,8 @@ class DatasetWriter:
         self.resume_state: dict[str, Any] | None = None
         self._ep_start: int | None = None
         self._ep_meta: tuple[str, str] | None = None
+        # Per camera: has a nonzero pixel been written (None: unknown, e.g. JPEG bytes)?
+        self._nonzero: dict[str, bool | None] = {}
 
         if self.path.exists() and not overwrite and not resume:
             raise DatasetFormatError(self.path, "output exists (use --overwrite to replace it)")
@@ -132,6 +137,7 @@ class DatasetWriter:
             return False
         self.n_frames, self.n_episodes, self.n_lang = side["frames"], side["episodes"], side["lang"]
         self.scene_names = list(side["scene_names"])
+        self._nonzero = dict(side.get("nonzero", {}))
         for name, ds in self._row_datasets():
             n = (
                 self.n_episodes
@@ -248,6 +254,7 @@ class DatasetWriter:
                 shape = v.shape[1:]
                 enc = encode_frames(v, self.codec, self.jpeg_quality) if self.codec in ("jpeg", "png") else v
             ds = self._camera(name, shape)
+            self._track_nonzero(name, enc)
             ds.resize(n0 + t, axis=0)
             if self.codec in ("jpeg", "png"):
                 for i, b in enumerate(enc):
@@ -255,6 +262,16 @@ class DatasetWriter:
             else:
                 ds[n0:] = enc
         self.n_frames = n0 + t
+
+    def _track_nonzero(self, name: str, frames: Any) -> None:
+        seen = self._nonzero.get(name, False)
+        if seen is None or seen is True:
+            return
+        if isinstance(frames, np.ndarray):
+            # Only an all-zero camera so far pays for this scan: the first nonzero frame ends it.
+            self._nonzero[name] = bool(frames.any())
+        else:
+            self._nonzero[name] = None
 
     def end_episode(self) -> int:
         """Close the open episode; returns its index. Empty episodes are dropped."""
@@ -324,6 +341,7 @@ class DatasetWriter:
             "lang": self.n_lang,
             "scene_names": self.scene_names,
             "open_episode": None if self._ep_start is None else [self._ep_start, *self._ep_meta],
+            "nonzero": self._nonzero,
             "state": state,
         }
         tmp = self.sidecar.with_name(self.sidecar.name + ".tmp")
@@ -348,16 +366,7 @@ class DatasetWriter:
                 continue
             stats[key] = array_stats(ds[...], quantiles=True)
         for name, ds in self.f[S.CAMERAS].items():
-            idx = np.unique(
-                np.linspace(0, self.n_frames - 1, min(self.n_frames, _IMG_STATS_FRAMES)).astype(int)
-            )
-            if ds.dtype == np.uint8:
-                frames = np.stack([ds[i] for i in idx])
-            else:
-                from gevrm_cli.data.codecs import decode_image
-
-                frames = np.stack([decode_image(ds[i]) for i in idx])
-            stats[f"cameras/{name}"] = image_stats(frames)
+            stats[f"cameras/{name}"] = self._camera_stats(name, ds)
         stats.update(extra_stats or {})
         for name, emb in (lang_embeddings or {}).items():
             emb = np.asarray(emb, dtype=np.float32)
@@ -375,6 +384,25 @@ class DatasetWriter:
         os.replace(self.partial, self.path)
         self.sidecar.unlink(missing_ok=True)
         return self.path
+
+    def _camera_stats(self, name: str, ds: h5py.Dataset) -> dict[str, Any]:
+        """Per-channel mean/std from a bounded sample; cameras known to be all zero (Bridge RLDS
+        dummies) are not read at all and say so."""
+        c = int(ds.attrs.get("channels", 3))
+        if self._nonzero.get(name, None) is False:
+            return {"count": self.n_frames, "all_zero": True, "mean": [0.0] * c, "std": [0.0] * c}
+        idx = np.unique(np.linspace(0, self.n_frames - 1, min(self.n_frames, _IMG_STATS_FRAMES)).astype(int))
+        h, w = int(ds.attrs["height"]), int(ds.attrs["width"])
+        step = max(1, int(np.ceil(np.sqrt(h * w / _IMG_STATS_PIXELS))))
+        if ds.dtype == np.uint8:
+            frames = np.stack([ds[int(i), ::step, ::step] for i in idx])
+        else:
+            from gevrm_cli.data.codecs import decode_image
+
+            frames = np.stack([decode_image(ds[int(i)])[::step, ::step] for i in idx])
+        out = image_stats(frames, pixel_step=1)
+        out["pixel_step"] = step
+        return out
 
     def close(self) -> None:
         if getattr(self, "f", None) is not None and self.f.id.valid:

@@ -178,3 +178,38 @@ def test_sequence_example_equals_example(tmp_path: Path) -> None:
         ingest_bridge(tmp_path / name, BridgeOptions(out=tmp_path / f"{name}.h5"))
     a, b = h5_contents(tmp_path / "ex.h5"), h5_contents(tmp_path / "seq.h5")
     assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a if k != "attrs")
+
+
+def test_workers_hand_frames_over_in_files_and_read_each_record_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With workers every camera array goes through a mapped file (threshold lowered so these
+    small frames take that path); the result equals the one-process ingest, the transfer folder is
+    gone afterwards, all-zero dummy cameras are recorded in the stats without being read, and the
+    camera-size check reads no record twice."""
+    from gevrm_cli.data.ingest import common, rlds
+
+    root = make_bridge_rlds(tmp_path / "tfds", train=((3, 4, 3), (5, 3)), val=(), size=16)
+    ref, out = tmp_path / "ref.h5", tmp_path / "out.h5"
+    calls: list[tuple[str, int]] = []
+    real = rlds.read_rlds_record
+
+    def counting(item: tuple[str, int, int, int], opts: BridgeOptions) -> object:
+        calls.append((item[0], item[1]))
+        return real(item, opts)
+
+    monkeypatch.setattr(rlds, "read_rlds_record", counting)
+    s = ingest_bridge(root, BridgeOptions(out=ref))
+    assert s.episodes == 5 and len(calls) == len(set(calls)) == 5
+    monkeypatch.setattr(common, "_SPILL_MIN_BYTES", 0)
+    ingest_bridge(root, BridgeOptions(out=out, workers=2))
+    assert_same_h5(ref, out)
+    assert not common.spill_dir(out).exists()
+    with open_dataset(ref) as ds:
+        st = ds.stats
+        assert st["cameras/images2"]["all_zero"] and st["cameras/images2"]["mean"] == [0.0] * 3
+        assert "all_zero" not in st["cameras/images0"] and st["cameras/images0"]["std"][0] > 0
+        frames = ds.read_frames("images0", 0, ds.n_frames)
+        np.testing.assert_allclose(
+            st["cameras/images0"]["mean"], frames.reshape(-1, 3).mean(0) / 255.0, atol=0.03
+        )

@@ -93,3 +93,42 @@ def test_pickles_without_handle_and_works_in_workers(calvin_h5: Path) -> None:
     )
     batch = next(iter(dl))
     assert batch["rgb_static"].shape == (8, 4, 3, 64, 64)
+
+
+@pytest.mark.parametrize("codec", ["lz4", "none", "jpeg"])
+def test_window_reads_match_frames_for_every_codec(calvin_split: Path, tmp_path: Path, codec: str) -> None:
+    """One hyperslab read + channel split gives exactly the transposed frames (stride, resize and
+    goal frames included), and the camera's chunk cache is sized for the window."""
+    from gevrm_cli.data.codecs import resize_frames
+    from gevrm_cli.data.ingest.calvin import CalvinOptions, ingest_calvin
+    from gevrm_cli.data.reader import window_cache_bytes
+
+    out = tmp_path / f"{codec}.h5"
+    ingest_calvin(calvin_split, CalvinOptions(out=out, codec=codec))
+    ds = WindowDataset(out, window=5, stride=3, resize=(24, 40), goal=GoalSpec("fixed", offset=2))
+    with open_dataset(out) as f:
+        for i in (0, 7, len(ds) - 1):
+            s = ds[i]
+            r = s["row"]
+            want = resize_frames(f.read_frames("rgb_static", r, r + 13, 3), (24, 40))
+            assert s["rgb_static"].shape == (5, 3, 24, 40) and s["rgb_static"].is_contiguous()
+            np.testing.assert_array_equal(s["rgb_static"].numpy(), want.transpose(0, 3, 1, 2))
+            g = r + 12 + s["goal_offset"]
+            goal = resize_frames(f.read_frames("rgb_static", g, g + 1), (24, 40))[0]
+            np.testing.assert_array_equal(s["goal.rgb_static"].numpy(), goal.transpose(2, 0, 1))
+    ds._file()
+    cam = ds._cams["rgb_static"]
+    if codec != "jpeg":
+        nslots, nbytes, _ = cam.id.get_access_plist().get_chunk_cache()
+        assert nbytes == window_cache_bytes(cam, 13) < 2**20 and nslots > 13
+
+
+def test_split_channels_and_chunk_choice() -> None:
+    from gevrm_cli.data.codecs import split_channels
+    from gevrm_cli.data.schema import DEFAULT_CHUNK_FRAMES, chunk_frames_for_window
+
+    x = np.random.default_rng(0).integers(0, 255, (4, 6, 5, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(split_channels(x), x.transpose(0, 3, 1, 2))
+    np.testing.assert_array_equal(split_channels(x[..., :1]), x[..., :1].transpose(0, 3, 1, 2))
+    assert split_channels(x[:0]).shape == (0, 3, 6, 5)
+    assert [chunk_frames_for_window(w) for w in (1, 4, 16, 64)] == [1, 2, 4, 8] and DEFAULT_CHUNK_FRAMES == 4

@@ -8,9 +8,13 @@ after each one, so ``--resume`` restarts at the first unfinished item.
 
 from __future__ import annotations
 
+import hashlib
+import itertools
 import logging
 import multiprocessing as mp
 import os
+import shutil
+import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -141,24 +145,75 @@ def prepare_cameras(cams: dict[str, np.ndarray], opts: IngestOptions) -> dict[st
     return out
 
 
+# Worker → writer transfer. Pickling decoded frames through the pool's pipe cost the writer
+# ~10 ms of CPU per MiB (measured: 472 MiB of frames took 3.4-6 s of writer CPU and 40-160 s wall on
+# the shared 2-core machine, against 0.2 s and 3 s through files): with 2 workers the writer became
+# the bottleneck and ingest ran at half the speed of 1 process. Large arrays now go through a file
+# in RAM-backed /dev/shm that the writer maps; only names, shapes and dtypes are pickled.
+_SPILL_MIN_BYTES = 1 << 20
+
+
+@dataclass(frozen=True)
+class _Spilled:
+    path: str
+    shape: tuple[int, ...]
+    dtype: str
+
+
+def spill_dir(out: Path) -> Path:
+    """A per-output folder for worker → writer transfers, in /dev/shm when there is one. Named
+    after the output so a resumed ingest clears what a killed one left behind."""
+    base = Path("/dev/shm") if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+    tag = hashlib.sha256(str(Path(out).resolve()).encode()).hexdigest()[:12]
+    return Path(base or tempfile.gettempdir()) / f"gevrm-ingest-{tag}"
+
+
+_SPILL_COUNT = itertools.count()
+
+
+def _spill(blk: Block, folder: str) -> Block:
+    for piece in blk.pieces:
+        for d in (piece.frames, piece.cameras):
+            for k, v in d.items():
+                if isinstance(v, np.ndarray) and v.nbytes >= _SPILL_MIN_BYTES:
+                    path = os.path.join(folder, f"{os.getpid()}-{next(_SPILL_COUNT)}")
+                    np.ascontiguousarray(v).tofile(path)
+                    d[k] = _Spilled(path, tuple(v.shape), v.dtype.str)
+    return blk
+
+
+def _unspill(blk: Block) -> list[str]:
+    """Map the spilled arrays of a block back in (read-only, no copy); returns their paths."""
+    paths: list[str] = []
+    for piece in blk.pieces:
+        for d in (piece.frames, piece.cameras):
+            for k, v in d.items():
+                if isinstance(v, _Spilled):
+                    d[k] = np.memmap(v.path, dtype=np.dtype(v.dtype), mode="r", shape=v.shape)
+                    paths.append(v.path)
+    return paths
+
+
 _WORKER_READ: Callable[[Any], Block] | None = None
+_WORKER_SPILL: str | None = None
 
 
-def _init_worker(read: Callable[[Any], Block]) -> None:
-    global _WORKER_READ
-    _WORKER_READ = read
+def _init_worker(read: Callable[[Any], Block], folder: str | None = None) -> None:
+    global _WORKER_READ, _WORKER_SPILL
+    _WORKER_READ, _WORKER_SPILL = read, folder
 
 
 def _call(item: Any) -> Block | BaseException:
     assert _WORKER_READ is not None  # set by _init_worker (internal invariant)
     try:
-        return _WORKER_READ(item)
+        blk = _WORKER_READ(item)
+        return _spill(blk, _WORKER_SPILL) if _WORKER_SPILL else blk
     except BaseException as e:  # shipped back and re-raised in the writer, in order
         return e
 
 
 def _blocks(
-    items: Sequence[Any], read: Callable[[Any], Block], workers: int
+    items: Sequence[Any], read: Callable[[Any], Block], workers: int, folder: Path | None = None
 ) -> Iterator[Block | BaseException]:
     if workers <= 0 or len(items) <= 1:
         for it in items:
@@ -168,8 +223,10 @@ def _blocks(
                 yield e
         return
     ctx = mp.get_context("fork" if os.name == "posix" else "spawn")
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(read,)) as pool:
-        # imap keeps order; a bounded look-ahead (chunksize 1) keeps memory flat.
+    with ctx.Pool(
+        workers, initializer=_init_worker, initargs=(read, str(folder) if folder else None)
+    ) as pool:
+        # imap keeps order; chunksize 1 hands items out one at a time.
         yield from pool.imap(_call, items, chunksize=1)
 
 
@@ -184,8 +241,11 @@ def run_ingest(
     frames_of: Callable[[Any], int] | None = None,
     on_block: Callable[[Block], None] | None = None,
     state: dict[str, Any] | None = None,
+    check: Callable[[Block], None] | None = None,
 ) -> dict[str, Any]:
-    """Feed ``items`` through ``read`` into ``writer``; returns the accumulated resume state."""
+    """Feed ``items`` through ``read`` into ``writer``; returns the accumulated resume state.
+    ``check`` runs in this process on each block before it is written; a DatasetFormatError it
+    raises counts as that item's read error (so --skip-bad applies)."""
     progress = ensure(progress)
     t0 = time.perf_counter()
     state = dict(state or {})
@@ -202,10 +262,23 @@ def run_ingest(
         progress.advance(sum(frames_of(it) for it in items[:start]))
     # Test hook: slow every item down so a test can kill the ingest mid-run.
     delay = float(os.environ.get("GEVRM_TEST_ITEM_DELAY", "0") or 0)
+    folder = spill_dir(opts.out) if opts.workers > 0 and len(remaining) > 1 else None
+    if folder is not None:
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir(parents=True)
+    spilled: list[str] = []
     try:
-        for i, blk in enumerate(_blocks(remaining, read, opts.workers), start=start):
+        for i, blk in enumerate(_blocks(remaining, read, opts.workers, folder), start=start):
             if delay:
                 time.sleep(delay)
+            for p in spilled:  # the previous block is written: its mapped files can go
+                os.unlink(p)
+            spilled = _unspill(blk) if isinstance(blk, Block) else []
+            if isinstance(blk, Block) and check is not None:
+                try:
+                    check(blk)
+                except DatasetFormatError as e:
+                    blk = e
             if isinstance(blk, BaseException):
                 if isinstance(blk, DatasetFormatError) and opts.skip_bad:
                     summary.skipped.append((blk.path, blk.problem))
@@ -256,6 +329,9 @@ def run_ingest(
     except BaseException:
         writer.abort()
         raise
+    finally:
+        if folder is not None:
+            shutil.rmtree(folder, ignore_errors=True)
     summary.seconds = time.perf_counter() - t0
     return state
 

@@ -55,40 +55,34 @@ def camera_sizes(blk: Block) -> dict[str, tuple[int, ...]]:
     }
 
 
-def probe_sizes(items: list[Any], read: Any, opts: IngestOptions) -> dict[str, tuple[int, ...]] | None:
-    """Camera sizes of the first readable item (read once more, in this process), so every later
-    item can be checked in its worker and a size change is an error naming that trajectory, not
-    the output file. None with --resize (every frame then has one size) or if nothing reads."""
-    if opts.resize is not None:
-        return None
-    for item in items[:3]:
-        try:
-            sizes = camera_sizes(read(item))
-        except DatasetFormatError:
-            continue
-        if sizes:
-            return sizes
-    return None
+class SizeCheck:
+    """Checks every block's camera sizes against the first written ones, in the writer process as
+    blocks arrive (so no item is read twice to learn the sizes): a size change is an error naming
+    that trajectory, not the output file. Off with --resize (every frame then has one size)."""
 
+    def __init__(self, writer: DatasetWriter, opts: IngestOptions) -> None:
+        self.enabled = opts.resize is None
+        self.sizes: dict[str, tuple[int, ...]] = {}
+        for name, ds in writer.f[S.CAMERAS].items():  # a resumed output already fixes them
+            a = ds.attrs
+            self.sizes[name] = (int(a["height"]), int(a["width"]), int(a.get("channels", 3)))
 
-class SizeCheckedRead:
-    """``read`` followed by a check against the probed camera sizes (picklable for workers)."""
-
-    def __init__(self, read: Any, sizes: dict[str, tuple[int, ...]] | None) -> None:
-        self.read, self.sizes = read, sizes
-
-    def __call__(self, item: Any) -> Block:
-        blk = self.read(item)
-        for piece in blk.pieces if self.sizes else []:
+    def __call__(self, blk: Block) -> None:
+        if not self.enabled:
+            return
+        seen: dict[str, tuple[int, ...]] = {}
+        for piece in blk.pieces:
             for cam, shape in camera_sizes(Block([piece])).items():
-                want = self.sizes.get(cam)
+                want = self.sizes.get(cam) or seen.get(cam)
                 if want is not None and shape != want:
                     raise DatasetFormatError(
                         piece.source,
                         f"camera {cam} frames are {shape[0]}x{shape[1]}x{shape[2]}, the first episode's are "
                         f"{want[0]}x{want[1]}x{want[2]}; one file holds one size per camera (pass --resize HxW)",
                     )
-        return blk
+                seen.setdefault(cam, shape)
+        for cam, shape in seen.items():  # only a block that passed sets the reference
+            self.sizes.setdefault(cam, shape)
 
 
 def run_with_counts(
@@ -112,10 +106,9 @@ def run_with_counts(
             counts[k] = counts.get(k, 0) + int(v)
 
     try:
-        checked = SizeCheckedRead(read, probe_sizes(items, read, opts))
         run_ingest(
             items,
-            checked,
+            read,
             writer,
             opts,
             summary,
@@ -124,6 +117,7 @@ def run_with_counts(
             frames_of=frames_of,
             on_block=on_block,
             state={"counts": counts},
+            check=SizeCheck(writer, opts),
         )
     except BaseException:
         writer.abort()

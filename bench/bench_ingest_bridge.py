@@ -56,8 +56,15 @@ def main() -> None:
             f"raw 640x480 -> 128x128: {fps[0]:.0f} frames/s (1 process), {fps[a.workers]:.0f} frames/s ({a.workers} workers) -> {fps[a.workers] / fps[0]:.2f}x"
         )
         rl = make_bridge_rlds(d / "rlds", train=((a.steps,) * a.trajs,), val=(), size=256)
-        s = ingest_bridge(rl, BridgeOptions(out=d / "rlds.h5", workers=a.workers))
-        print(f"rlds 4x256x256 JPEG: {s.frames_per_s:.0f} frames/s ({a.workers} workers), {s.frames} frames")
+        rfps = {0: 0.0, a.workers: 0.0}
+        for _ in range(2):  # interleaved, best of two: the machine may be shared
+            for w in rfps:
+                s = ingest_bridge(rl, BridgeOptions(out=d / f"rlds{w}.h5", workers=w, overwrite=True))
+                rfps[w] = max(rfps[w], s.frames_per_s)
+        print(
+            f"rlds 4x256x256 JPEG, {s.frames} frames: {rfps[0]:.0f} frames/s (1 process), "
+            f"{rfps[a.workers]:.0f} frames/s ({a.workers} workers) -> {rfps[a.workers] / rfps[0]:.2f}x"
+        )
 
 
 if __name__ == "__main__":

@@ -223,6 +223,7 @@ class GevrmFile:
         """uint8 (T, H, W, 3) for rows start:stop:step, decoded the same way for every codec."""
         ds = self._cam(camera)
         if ds.dtype == np.uint8:
+            start, stop, step = slice(start, stop, step).indices(ds.shape[0])  # numpy slice rules
             out = np.empty((len(range(start, stop, step)), *ds.shape[1:]), np.uint8)
             if len(out):
                 ds.read_direct(out, np.s_[start:stop:step])  # one hyperslab read, no temporaries

@@ -175,7 +175,7 @@ def _spill(blk: Block, folder: str) -> Block:
     for piece in blk.pieces:
         for d in (piece.frames, piece.cameras):
             for k, v in d.items():
-                if isinstance(v, np.ndarray) and v.nbytes >= _SPILL_MIN_BYTES:
+                if isinstance(v, np.ndarray) and v.nbytes >= max(1, _SPILL_MIN_BYTES):
                     path = os.path.join(folder, f"{os.getpid()}-{next(_SPILL_COUNT)}")
                     np.ascontiguousarray(v).tofile(path)
                     d[k] = _Spilled(path, tuple(v.shape), v.dtype.str)

@@ -236,3 +236,20 @@ def test_closed_loop_on_the_embedded_benchmark_with_tiny_planner_and_oracle(tmp_
     assert len(oracle._oracle) == 7
     res = run_chain(env, oracle, chain=0, condition=CONDITION, tasks=TASKS, ep_len=4)
     assert res.error is None, res.error
+
+
+def test_oracle_goals_follow_the_policys_progress_along_the_recorded_rollout():
+    from gevrm_cli.models.gevrm_policy import _small
+
+    model = ScriptedModel(tiny_model_config(horizon=1))
+    pol = GevrmPolicy(model, GevrmPolicyConfig(goals="oracle", replan_every=1, goal_select="offset:2"))
+    frames = [np.full((16, 16, 3), 12 * i, np.uint8) for i in range(20)]  # a distinct frame per step
+    pol._oracle, pol._oracle_small = frames, np.stack([_small(f) for f in frames])
+    for seen in (7, 7, 3, 15):  # the policy's image: where it is along the demonstration
+        pol.step(_obs(12 * seen), "a")
+    # goal = 2 frames past the nearest recorded frame; progress never moves backwards (3 -> stays at 7)
+    assert [round(m * 255 / 12) for m in model.goal_means] == [9, 9, 9, 17]
+    final = GevrmPolicy(ScriptedModel(tiny_model_config(horizon=1)), GevrmPolicyConfig(goals="oracle", goal_select="final"))
+    final._oracle, final._oracle_small = frames, np.stack([_small(f) for f in frames])
+    final.step(_obs(0), "a")
+    assert round(final.model.goal_means[0] * 255 / 12) == 19  # the subtask's final frame

@@ -152,16 +152,16 @@ class DemoConfig:
     """Folder with vae.yaml, planner.yaml, policy.yaml, policy_state.yaml (default: recipes/minicalvin)."""
     train_scenes: str = "A"
     """Scenes the training chains are collected in."""
-    chains_per_scene: int = 100
+    chains_per_scene: int = 60
     """Expert chains (up to 5 subtasks each) collected per training scene."""
     heldout_episodes: int = 2
     """Scene-D play episodes for goal generation and metrics."""
     image_size: int = 64
     """Static camera side (px) for collection, training and evaluation."""
-    vae_steps: int = 150
-    planner_steps: int = 500
-    policy_steps: int = 2000
-    state_steps: int = 3000
+    vae_steps: int = 300
+    planner_steps: int = 600
+    policy_steps: int = 1500
+    state_steps: int = 2000
     chains: int = 20
     """Evaluation chains per arm."""
     eval_scene: str = "A"

@@ -3,6 +3,10 @@
 gevrm metrics runs/generate/goals.h5 --metrics ssim,psnr
 gevrm metrics runs/generate/goals.h5 --metrics fid,fvd,lpips,ssim,psnr --weights-dir ~/weights --splits 10
 gevrm metrics gen_videos/ --reference gt_videos/ --metrics lpips,ssim,psnr --per-timestep --json
+
+Without --out the result goes to GENERATED_metrics.json beside the input and is merged, metric by
+metric, into what an earlier run on the same frames left there (so `-m fid` then `-m ssim` keeps
+both); --out writes exactly this run.
 """
 
 from __future__ import annotations
@@ -16,6 +20,11 @@ from rich.table import Table
 from gevrm_cli.cli.console import err, out, progress
 from gevrm_cli.cli.options import DeviceOpt, JsonOpt, SeedOpt
 from gevrm_cli.errors import ConfigError
+
+
+def _note(message: str) -> None:
+    # soft_wrap: one message = one stderr line, whatever the terminal width (logs are grepped).
+    err.print(message, soft_wrap=True, highlight=False)
 
 
 def metrics(
@@ -62,6 +71,15 @@ def metrics(
             "--short-clips", help="FVD clips under 16 frames: error, or pad (repeat the last frame)."
         ),
     ] = "error",
+    fvd_protocol: Annotated[
+        Optional[str],
+        typer.Option(
+            "--fvd-protocol",
+            help="FVD as its publishers compute it: stylegan-v (squash to 224², biased covariance) or "
+            "videogpt (I3D BatchNorm eps 1e-5, centre crop, unbiased covariance). Default: the protocol "
+            "of the detector file found (i3d_torchscript.pt → stylegan-v, i3d_pretrained_400.pt → videogpt).",
+        ),
+    ] = None,
     splits: Annotated[
         int, typer.Option("--splits", min=1, help="FID/FVD ± std over this many disjoint random subsets.")
     ] = 1,
@@ -71,7 +89,11 @@ def metrics(
     batch_size: Annotated[int, typer.Option("--batch-size", min=1, help="Frames per network forward.")] = 32,
     out_path: Annotated[
         Optional[Path],
-        typer.Option("--out", "-o", help="JSON result (default: GENERATED_metrics.json beside it)."),
+        typer.Option(
+            "--out",
+            "-o",
+            help="JSON result of this run (default: merged into GENERATED_metrics.json beside the input).",
+        ),
     ] = None,
     as_json: JsonOpt = False,
     force: Annotated[
@@ -80,11 +102,14 @@ def metrics(
     device: DeviceOpt = "cpu",
     seed: SeedOpt = 0,
     skip_hashes: Annotated[
-        bool,
+        Optional[str],
         typer.Option(
-            "--unsafe-skip-weight-hashes", hidden=True, help="Tests only: accept weights whose hash is wrong."
+            "--unsafe-skip-weight-hashes",
+            hidden=True,
+            metavar="FILE,...",
+            help="Tests only: accept these weight files (by name) whatever their hash; all others are checked.",
         ),
-    ] = False,
+    ] = None,
 ) -> None:
     """Score generated goal images/videos against the ground truth: FID, FVD, LPIPS, SSIM, PSNR.
 
@@ -96,7 +121,7 @@ def metrics(
         gevrm metrics goals.h5 --weights-dir ~/weights --splits 10 --out runs/metrics.json
         gevrm metrics gen/ --reference gt/ --metrics lpips,ssim,psnr --per-timestep --json
     """
-    from gevrm_cli.metrics.report import LABELS, table_row
+    from gevrm_cli.metrics.report import LABELS, merge_results, table_row
     from gevrm_cli.metrics.run import MetricsConfig, compute_metrics
     from gevrm_cli.utils import run_metadata, to_json_text, write_json
 
@@ -109,7 +134,8 @@ def metrics(
         metrics=names,
         weights_dir=weights_dir,
         download=download,
-        verify_weights=not skip_hashes,
+        skip_hash_files=tuple(f.strip() for f in (skip_hashes or "").split(",") if f.strip()),
+        fvd_protocol=fvd_protocol,
         per_timestep=per_timestep,
         exclude_cond_frames=exclude_cond,
         condition_frames=condition_frames,
@@ -121,18 +147,29 @@ def metrics(
         device=device,
         seed=seed,
     )
-    if skip_hashes:
-        err.print(
-            "[yellow]warning:[/yellow] weight hash checks skipped (--unsafe-skip-weight-hashes); results are marked unverified"
+    if cfg.skip_hash_files:
+        _note(
+            f"[yellow]warning:[/yellow] hash checks skipped for {', '.join(cfg.skip_hash_files)} "
+            "(--unsafe-skip-weight-hashes); results using them are marked unverified"
         )
     with progress("videos", enabled=not as_json) as bar:
         result = compute_metrics(cfg, progress=bar)
     data = result.to_dict()
     data["meta"] = run_metadata()
-    dest = out_path or generated.with_name(generated.stem + "_metrics.json")
-    write_json(dest, data)
+    if out_path is not None:
+        dest, written, wrote = out_path, data, f"wrote {out_path}"
+    else:
+        dest = generated.with_name(generated.stem + "_metrics.json")
+        written, kept, dropped = merge_results(dest, data)
+        wrote = f"wrote {dest}"
+        if kept:
+            wrote += f" (kept {', '.join(kept)} from the earlier run on the same frames)"
+        if dropped:
+            wrote += f" (replaced {', '.join(dropped)} of an earlier run on other inputs/frames)"
+    write_json(dest, written)
     if as_json:
         out.print_json(to_json_text(data))
+        _note(wrote)
         return
 
     header, row = table_row(result.summaries)
@@ -144,7 +181,8 @@ def metrics(
     c = result.counts
     table.caption = (
         f"N = {c['n_videos']} videos × {c['evaluated_frames']} frames scored "
-        f"({c['frames_per_video']} per video, {c['condition_frames']} condition frames "
+        f"({c['frames_per_video']} per video, {c['condition_frames']} condition "
+        f"frame{'' if c['condition_frames'] == 1 else 's'} "
         f"{'excluded' if cfg.exclude_cond_frames else 'included'}), {c['resolution'][0]}×{c['resolution'][1]}"
     )
     table.caption_justify = "left"
@@ -164,11 +202,13 @@ def metrics(
             pt.add_row(str(t + result.settings["first_scored_frame"]), *vals)
         out.print(pt)
     for msg in result.lossy:
-        err.print(f"[yellow]note:[/yellow] lossy input — {msg}; pixel metrics include compression error")
+        _note(f"[yellow]note:[/yellow] lossy input — {msg}; pixel metrics include compression error")
     for msg in result.warnings:
-        err.print(f"[yellow]warning:[/yellow] {msg}")
-    if not cfg.verify_weights:
-        err.print(
-            "[yellow]warning:[/yellow] unverified weights: these numbers are not comparable with published ones"
+        _note(f"[yellow]warning:[/yellow] {msg}")
+    unverified = [w["file"] for ws in result.weights.values() for w in ws if w["file"] in cfg.skip_hash_files]
+    if unverified:
+        _note(
+            f"[yellow]warning:[/yellow] unverified weights ({', '.join(unverified)}): these numbers are not "
+            "comparable with published ones"
         )
-    err.print(f"wrote {dest}")
+    _note(wrote)

@@ -252,6 +252,9 @@ def _open_any(path: Path, role: str) -> tuple[object | None, VideoSource]:
 
 def open_inputs(generated: Path, reference: Path | None = None) -> Inputs:
     """Open the two sides and check they pair up (same count and shape, matching names for folders)."""
+    for p in (generated, reference):
+        if p is not None and not p.exists():
+            raise DatasetFormatError(p, "does not exist")
     handles = []
     try:
         if reference is None:

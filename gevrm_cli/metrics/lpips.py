@@ -22,6 +22,7 @@ from gevrm_cli.metrics.weights import (
     ALEXNET,
     LPIPS_ALEX_LIN,
     ResolvedWeights,
+    Verify,
     find_weights,
     load_strict,
     load_torch_state_dict,
@@ -113,7 +114,7 @@ def lpips_from_state_dicts(
 
 
 def load_lpips_with_weights(
-    weights_dir: str | Path | None = None, *, download: bool = False, verify: bool = True
+    weights_dir: str | Path | None = None, *, download: bool = False, verify: Verify = True
 ) -> tuple[LPIPS, list[ResolvedWeights]]:
     """LPIPS(alex, v0.1) from ``alexnet-owt-7be5be79.pth`` and ``alex.pth`` (see weights.py for the lookup)."""
     ra = find_weights(ALEXNET, weights_dir, download=download, verify=verify)
@@ -125,7 +126,7 @@ def load_lpips_with_weights(
 
 
 def load_lpips(
-    weights_dir: str | Path | None = None, *, download: bool = False, verify: bool = True
+    weights_dir: str | Path | None = None, *, download: bool = False, verify: Verify = True
 ) -> LPIPS:
     """LPIPS in eval mode, e.g. as a perceptual loss (differentiable; inputs in [−1, 1])."""
     return load_lpips_with_weights(weights_dir, download=download, verify=verify)[0]

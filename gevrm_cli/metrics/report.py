@@ -14,7 +14,9 @@ Conventions (stated in every result, metrics.md §4.6 asks for it):
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -115,3 +117,68 @@ def table_row(summaries: dict[str, MetricSummary]) -> tuple[list[str], list[str]
     names = [n for n in TABLE_ORDER if n in summaries]
     header = [f"{LABELS[n]} ({'↑' if HIGHER_IS_BETTER[n] else '↓'})" for n in names]
     return header, [format_value(summaries[n]) for n in names]
+
+
+# What must agree for two runs' results to describe the same scored frames.
+SAME_SCORING = (
+    "n_videos",
+    "frames_per_video",
+    "evaluated_frames",
+    "condition_frames",
+    "resolution",
+    "inputs",
+)
+
+
+def merge_results(path: str | Path, new: dict) -> tuple[dict, list[str], list[str]]:
+    """Merge a run's result into the gevrm-metrics JSON already at ``path``, keyed by metric.
+
+    Returns (merged, kept, dropped): ``kept`` are the earlier file's metrics this run did not compute
+    and that were scored on the same inputs and frames (carried over with their settings, weights,
+    warnings and per-video values); ``dropped`` are earlier metrics of a different scoring, which
+    the new result replaces. A missing or foreign file gives (new, [], []).
+    """
+    path = Path(path)
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return new, [], []
+    if (
+        not isinstance(old, dict)
+        or old.get("format") != "gevrm-metrics"
+        or not isinstance(old.get("metrics"), dict)
+    ):
+        return new, [], []
+    others = [m for m in old["metrics"] if m not in new["metrics"]]
+    if not others:
+        return new, [], []
+    same = all(old.get(k) == new.get(k) for k in SAME_SCORING) and (
+        old.get("settings", {}).get("first_scored_frame") == new["settings"]["first_scored_frame"]
+    )
+    if not same:
+        return new, [], others
+    merged = dict(new)
+    metrics = {**{m: old["metrics"][m] for m in others}, **new["metrics"]}
+    merged["metrics"] = {m: metrics[m] for m in sorted(metrics, key=_table_position)}
+    old_by_metric = old.get("settings_by_metric") or {m: old.get("settings", {}) for m in old["metrics"]}
+    merged["settings_by_metric"] = {
+        m: old_by_metric.get(m, {}) if m in others else new["settings"] for m in merged["metrics"]
+    }
+    merged["settings"] = {**new["settings"], "metrics": list(merged["metrics"])}
+    merged["weights"] = {
+        **{k: v for k, v in old.get("weights", {}).items() if k not in new["weights"]},
+        **new["weights"],
+    }
+    kept_warnings = [w for w in old.get("warnings", []) if w.split(":", 1)[0] in others]
+    merged["warnings"] = list(dict.fromkeys([*kept_warnings, *new["warnings"]]))
+    old_pv, new_pv = old.get("per_video", []), new["per_video"]
+    if len(old_pv) == len(new_pv):
+        merged["per_video"] = [
+            {**{k: v for k, v in o.items() if k.split("_per_frame")[0] in others}, **n}
+            for o, n in zip(old_pv, new_pv)
+        ]
+    return merged, others, []
+
+
+def _table_position(name: str) -> int:
+    return TABLE_ORDER.index(name) if name in TABLE_ORDER else len(TABLE_ORDER)

@@ -27,10 +27,15 @@ from gevrm_cli.metrics.frechet import FeatureStats, frechet_from_stats
 from gevrm_cli.metrics.fvd import (
     FVD_DIM,
     FVD_FRAMES,
+    FVD_PROTOCOL_NAMES,
+    FVD_PROTOCOLS,
     I3D,
     SHORT_CLIP_POLICIES,
+    FVDProtocol,
+    I3DConfig,
     OwnI3DDetector,
     TorchScriptI3D,
+    protocol_for_file,
     select_clip,
 )
 from gevrm_cli.metrics.inputs import Inputs, open_inputs
@@ -40,8 +45,10 @@ from gevrm_cli.metrics.weights import (
     FID_INCEPTION,
     I3D_TORCHSCRIPT,
     I3D_VIDEOGPT,
+    KNOWN_WEIGHTS,
     VIDEOGPT_I3D_SOURCE,
     ResolvedWeights,
+    find_first,
     find_weights,
     load_strict,
     load_torch_state_dict,
@@ -69,6 +76,28 @@ IMPLEMENTATIONS = {
 }
 
 
+def check_device(device: str) -> str:
+    """Resolve ``auto`` and refuse, in one line, a device this torch cannot use (before any work starts)."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise ConfigError("device", device, "not a torch device (cpu, cuda, cuda:1, auto)") from None
+    if dev.type == "cuda":
+        if torch.version.cuda is None:
+            raise ConfigError(
+                "device", device, f"this torch ({torch.__version__}) is a CPU-only build; use --device cpu"
+            )
+        if not torch.cuda.is_available():
+            raise ConfigError("device", device, "no CUDA device is visible; use --device cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ConfigError("device", device, f"only {torch.cuda.device_count()} CUDA device(s) visible")
+    elif dev.type != "cpu":
+        raise ConfigError("device", device, "metrics run on cpu, cuda or cuda:N")
+    return device
+
+
 @dataclass
 class MetricsConfig:
     """Settings of one `gevrm metrics` run."""
@@ -80,11 +109,13 @@ class MetricsConfig:
     metrics: tuple[str, ...] = DEFAULT_METRICS
     """Which of fid, fvd, fvd_pair, lpips, ssim, psnr to compute."""
     weights_dir: Path | None = None
-    """Folder searched first for pretrained weights (then the torch hub cache)."""
+    """Folder searched first for pretrained weights (then the torch hub cache); its files beat any cache's."""
     download: bool = False
     """Download missing weights (sha256-checked) instead of failing."""
-    verify_weights: bool = True
-    """Check weight hashes; False only for tests with random weights (results say so)."""
+    skip_hash_files: tuple[str, ...] = ()
+    """Weight file names whose hash check is skipped (tests with random weights; results say so)."""
+    fvd_protocol: str | None = None
+    """"stylegan-v" or "videogpt" (fvd.py); None = the protocol published with the detector file found."""
     per_timestep: bool = False
     """Also report each metric's curve over the evaluated frames."""
     exclude_cond_frames: bool = True
@@ -123,8 +154,21 @@ class MetricsConfig:
             raise ConfigError("metrics", ",".join(self.metrics), "lists a metric twice")
         if self.short_clips not in SHORT_CLIP_POLICIES:
             raise ConfigError("short_clips", self.short_clips, f"must be one of {SHORT_CLIP_POLICIES}")
-        if self.fid_dims not in FID_DIMS:
+        if "fid" in self.metrics and self.fid_dims not in FID_DIMS:
             raise ConfigError("fid_dims", self.fid_dims, f"must be one of {FID_DIMS}")
+        if self.fvd_protocol is not None and self.fvd_protocol not in FVD_PROTOCOL_NAMES:
+            raise ConfigError(
+                "fvd_protocol", self.fvd_protocol, f"must be one of {', '.join(FVD_PROTOCOL_NAMES)}"
+            )
+        self.skip_hash_files = tuple(self.skip_hash_files)
+        known = [w.filename for w in KNOWN_WEIGHTS]
+        unknown_files = [f for f in self.skip_hash_files if f not in known]
+        if unknown_files:
+            raise ConfigError(
+                "skip_hash_files",
+                ",".join(self.skip_hash_files),
+                f"unknown {unknown_files}; names are {', '.join(known)}",
+            )
         if self.splits < 1:
             raise ConfigError("splits", self.splits, "must be ≥ 1")
         if self.condition_frames is not None and self.condition_frames < 0:
@@ -132,8 +176,12 @@ class MetricsConfig:
         for name in ("batch_videos", "batch_frames"):
             if getattr(self, name) < 1:
                 raise ConfigError(name, getattr(self, name), "must be ≥ 1")
-        if self.device == "auto":
-            self.device = "cuda" if torch.cuda.is_available() else "cpu"
+        self.device = check_device(self.device)
+
+    @property
+    def verify(self) -> bool | frozenset[str]:
+        """``find_weights``' verify argument: every hash but those of ``skip_hash_files``."""
+        return frozenset(self.skip_hash_files) if self.skip_hash_files else True
 
 
 @dataclass
@@ -143,37 +191,47 @@ class Networks:
     fid: FIDInceptionV3 | None = None
     lpips: LPIPS | None = None
     fvd: OwnI3DDetector | TorchScriptI3D | None = None
+    fvd_protocol: FVDProtocol | None = None
+    """The protocol ``fvd`` was built for (None: ``MetricsConfig.fvd_protocol``, else stylegan-v)."""
     weights: dict[str, list[ResolvedWeights]] = field(default_factory=dict)
     notes: dict[str, str] = field(default_factory=dict)
     """Per-metric implementation notes that replace the defaults (e.g. "random weights")."""
 
 
-def _load_fvd_detector(cfg: MetricsConfig) -> tuple[OwnI3DDetector | TorchScriptI3D, ResolvedWeights]:
+def _load_fvd_detector(
+    cfg: MetricsConfig,
+) -> tuple[OwnI3DDetector | TorchScriptI3D, ResolvedWeights, FVDProtocol]:
+    """The detector of ``cfg.fvd_protocol`` (or of the file found: ``--weights-dir`` first, then caches)."""
+    # The TorchScript port has the stylegan-v constants baked in, so videogpt needs VideoGPT's file.
+    specs = (I3D_VIDEOGPT,) if cfg.fvd_protocol == "videogpt" else (I3D_TORCHSCRIPT, I3D_VIDEOGPT)
     try:
-        rw = find_weights(I3D_TORCHSCRIPT, cfg.weights_dir, download=False, verify=cfg.verify_weights)
-        return TorchScriptI3D(rw.path, cfg.device), rw
-    except MissingWeightsError as e_ts:
-        try:
-            rw = find_weights(I3D_VIDEOGPT, cfg.weights_dir, download=False, verify=cfg.verify_weights)
-        except MissingWeightsError as e_vg:
-            if cfg.download:
-                rw = find_weights(I3D_TORCHSCRIPT, cfg.weights_dir, download=True, verify=cfg.verify_weights)
-                return TorchScriptI3D(rw.path, cfg.device), rw
-            searched = list(dict.fromkeys(e_ts.searched + e_vg.searched))
+        rw = find_first(specs, cfg.weights_dir, verify=cfg.verify)
+    except MissingWeightsError as e:
+        if cfg.download and I3D_TORCHSCRIPT in specs:
+            rw = find_weights(I3D_TORCHSCRIPT, cfg.weights_dir, download=True, verify=cfg.verify)
+        elif cfg.fvd_protocol == "videogpt":
+            raise MissingWeightsError(
+                f"{I3D_VIDEOGPT.filename} (from {VIDEOGPT_I3D_SOURCE}; --fvd-protocol videogpt runs VideoGPT's network)",
+                e.searched,
+            ) from e
+        else:
             raise MissingWeightsError(
                 f"{I3D_TORCHSCRIPT.filename} (or {I3D_VIDEOGPT.filename} from {VIDEOGPT_I3D_SOURCE})",
-                searched,
+                e.searched,
                 I3D_TORCHSCRIPT.url,
-            ) from e_vg
-        model = I3D()
-        load_strict(model, load_torch_state_dict(rw.path), rw.path, "I3D (piergiaj/VideoGPT layout)")
-        return OwnI3DDetector(model, cfg.device), rw
+            ) from e
+    proto = FVD_PROTOCOLS[cfg.fvd_protocol] if cfg.fvd_protocol else protocol_for_file(rw.spec.filename)
+    if rw.spec is I3D_TORCHSCRIPT:
+        return TorchScriptI3D(rw.path, cfg.device), rw, proto
+    model = I3D(I3DConfig(bn_eps=proto.bn_eps))
+    load_strict(model, load_torch_state_dict(rw.path), rw.path, "I3D (piergiaj/VideoGPT layout)")
+    return OwnI3DDetector(model, cfg.device, frames=proto.frames), rw, proto
 
 
 def load_networks(cfg: MetricsConfig) -> Networks:
     """Find, check and load the weights the chosen metrics need (SSIM/PSNR need none)."""
     net = Networks()
-    find = {"download": cfg.download, "verify": cfg.verify_weights}
+    find = {"download": cfg.download, "verify": cfg.verify}
     if "fid" in cfg.metrics:
         rw = find_weights(FID_INCEPTION, cfg.weights_dir, **find)
         m = FIDInceptionV3(cfg.fid_dims)
@@ -183,8 +241,8 @@ def load_networks(cfg: MetricsConfig) -> Networks:
         m, rws = load_lpips_with_weights(cfg.weights_dir, **find)
         net.lpips, net.weights["lpips"] = m.to(cfg.device), rws
     if "fvd" in cfg.metrics or "fvd_pair" in cfg.metrics:
-        det, rw = _load_fvd_detector(cfg)
-        net.fvd, net.weights["fvd"] = det, [rw]
+        det, rw, proto = _load_fvd_detector(cfg)
+        net.fvd, net.fvd_protocol, net.weights["fvd"] = det, proto, [rw]
     return net
 
 
@@ -280,20 +338,24 @@ def _compute(
         )
     if want_fvd and te < FVD_FRAMES:
         if cfg.short_clips == "error":
+            # Including the condition frames only helps when that reaches 16 frames.
+            hint = "--include-cond-frames or " if t0 > 0 and t_all >= FVD_FRAMES else ""
             raise GevrmError(
                 f"{gen.path}: FVD needs {FVD_FRAMES}-frame clips but the videos have {te} evaluated frames; use "
-                "--include-cond-frames or --short-clips pad (repeats the last frame, recorded in the output)"
+                f"{hint}--short-clips pad (repeats the last frame, recorded in the output)"
             )
         msg = f"fvd: clips padded from {te} to {FVD_FRAMES} frames by repeating the last frame (--short-clips pad)"
         warnings.append(msg)
         log.info(msg)  # also in result.warnings
+    # Weights first: a missing file needs fetching whatever the sample count, and --force cannot fix it.
+    net = networks if networks is not None else load_networks(cfg)
+    proto = net.fvd_protocol or FVD_PROTOCOLS[cfg.fvd_protocol or "stylegan-v"]
     if "fid" in metrics:
         _check_floor(
             "fid", n * te // cfg.splits, FID_STABLE_SAMPLES, FID_MIN_SAMPLES, cfg.force, "frames", warnings
         )
     if "fvd" in metrics:
         _check_floor("fvd", n // cfg.splits, FVD_STABLE_CLIPS, FVD_MIN_CLIPS, cfg.force, "clips", warnings)
-    net = networks if networks is not None else load_networks(cfg)
     lossy = [f"{role}: {src.lossy}" for role, src in (("generated", gen), ("reference", ref)) if src.lossy]
     for msg in lossy:
         log.info("lossy input — %s; pixel metrics include compression error", msg)
@@ -387,16 +449,16 @@ def _compute(
             summaries["fid"].per_timestep = {"value": curve}
     if "fvd" in metrics:
         total = _merge_all([s for s, _ in fvd_stats]), _merge_all([s for _, s in fvd_stats])
-        # StyleGAN-V's FVD: biased (1/N) covariance.
-        split_vals = (
-            [frechet_from_stats(a, c, unbiased=False) for a, c in fvd_stats] if cfg.splits > 1 else []
-        )
+        # The protocol's covariance: StyleGAN-V biased (1/N), VideoGPT unbiased (N − 1).
+        ub = proto.unbiased
+        split_vals = [frechet_from_stats(a, c, unbiased=ub) for a, c in fvd_stats] if cfg.splits > 1 else []
         impl = (
-            net.notes.get("fvd", net.fvd.implementation)
-            + f"; {FVD_FRAMES}-frame clips (first evaluated frames), biased covariance"
+            f"protocol {proto.name}: "
+            + net.notes.get("fvd", net.fvd.implementation)
+            + f"; {FVD_FRAMES}-frame clips (first evaluated frames), {'unbiased' if ub else 'biased'} covariance"
         )
         summaries["fvd"] = report.summarize_splits(
-            "fvd", frechet_from_stats(*total, unbiased=False), split_vals, n, impl
+            "fvd", frechet_from_stats(*total, unbiased=ub), split_vals, n, impl
         )
         if te < FVD_FRAMES:
             summaries["fvd"].notes.append(
@@ -410,7 +472,7 @@ def _compute(
             n=n,
             std_over=report.STD_OVER["fvd_pair"],
             implementation=net.notes.get("fvd_pair", IMPLEMENTATIONS["fvd_pair"])
-            + f"; detector: {net.fvd.implementation}",
+            + f"; protocol {proto.name}, detector: {net.fvd.implementation}",
         )
     if not cfg.per_timestep:
         for s in summaries.values():
@@ -455,8 +517,22 @@ def _compute(
             "seed": cfg.seed,
             "force": cfg.force,
             "device": cfg.device,
-            "verify_weights": cfg.verify_weights,
+            "skip_hash_files": list(cfg.skip_hash_files),
             "psnr_cap_db": PSNR_CAP_DB,
+            **(
+                {
+                    "fvd_protocol": proto.name,
+                    "fvd_protocol_detail": {
+                        "bn_eps": proto.bn_eps,
+                        "frames": proto.frames,
+                        "covariance": "unbiased" if proto.unbiased else "biased",
+                        "reference": proto.reference,
+                        "detector_file": str(net.weights["fvd"][0].path) if net.weights.get("fvd") else None,
+                    },
+                }
+                if want_fvd
+                else {}
+            ),
         },
         weights={k: [rw.to_dict() for rw in v] for k, v in net.weights.items()},
         warnings=warnings,

@@ -8,10 +8,16 @@ the CLI's ``--download``): the file is fetched with urllib to a temporary name, 
 and only then renamed into place. A missing file raises one ``MissingWeightsError`` naming the
 file, the folders searched and the URL.
 
+Alternatives (the two FVD detectors): ``find_first`` looks for every alternative in
+``--weights-dir`` before any cache, so a file the user points at always wins over one a cache
+happens to hold.
+
 Hashes: where the full SHA-256 is published (the LPIPS linear layers) it is checked in full; where
 only torch-hub's name convention carries a prefix (``…-6726825d.pth``) the prefix is checked.
-``verify=False`` exists for tests that save random weights under the real file names; results
-then record ``verified: false``.
+``verify`` is True (check every file), False (check none: unit tests of the loaders), or a set
+of file names whose check is skipped (the CLI's ``--unsafe-skip-weight-hashes FILE,…``: tests that
+save random weights under real names); every other file keeps its check. Results record
+``verified: false`` for each skipped file.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ import logging
 import os
 import tempfile
 import urllib.request
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -85,6 +92,18 @@ I3D_VIDEOGPT = WeightSpec(
     extra_globs=("~/.cache/videogpt/i3d_pretrained_400.pt",),
 )
 VIDEOGPT_I3D_SOURCE = "Google Drive id 1mQK8KD8G6UWRa5t87SRMm5PVXtlpneJT (VideoGPT/DIGAN)"
+KNOWN_WEIGHTS = (FID_INCEPTION, ALEXNET, LPIPS_ALEX_LIN, I3D_TORCHSCRIPT, I3D_VIDEOGPT)
+"""Every file the metrics can load (names accepted by ``--unsafe-skip-weight-hashes``)."""
+
+Verify = bool | Collection[str]
+"""True: check every hash; False: none; a collection of file names: all but those."""
+
+
+def should_verify(verify: Verify, filename: str) -> bool:
+    """Whether ``filename``'s hash is checked under ``verify``."""
+    if isinstance(verify, bool):
+        return verify
+    return filename not in verify
 
 
 @dataclass(frozen=True)
@@ -155,22 +174,50 @@ def check_hash(spec: WeightSpec, path: Path, digest: str) -> bool:
 
 
 def find_weights(
-    spec: WeightSpec, weights_dir: str | Path | None = None, *, download: bool = False, verify: bool = True
+    spec: WeightSpec, weights_dir: str | Path | None = None, *, download: bool = False, verify: Verify = True
 ) -> ResolvedWeights:
-    """Locate ``spec`` on disk (or download it when ``download``); check its hash unless ``verify`` is False."""
+    """Locate ``spec`` on disk (or download it when ``download``); check its hash unless ``verify`` skips it."""
     paths, searched = _candidates(spec, weights_dir)
     path = next((p for p in paths if p.is_file()), None)
     if path is None:
         if not download or spec.url is None:
             raise MissingWeightsError(spec.filename, searched, spec.url, spec.sha256)
         path = _download(spec, search_dirs(weights_dir)[0])
+    return _resolve(spec, path, verify)
+
+
+def _resolve(spec: WeightSpec, path: Path, verify: Verify) -> ResolvedWeights:
     digest = sha256_file(path)
-    verified = check_hash(spec, path, digest) if verify else False
-    if not verify:
-        log.info("%s: hash check skipped (verify=False); results are marked unverified", path)
+    check = should_verify(verify, spec.filename)
+    verified = check_hash(spec, path, digest) if check else False
+    if not check:
+        log.info("%s: hash check skipped; results are marked unverified", path)
     elif not verified:
         log.warning("%s: no published hash to check; recorded sha256 %s", path, digest)
     return ResolvedWeights(spec, path, digest, verified)
+
+
+def find_first(
+    specs: Sequence[WeightSpec], weights_dir: str | Path | None = None, *, verify: Verify = True
+) -> ResolvedWeights:
+    """The first of several alternative files, any of them in ``weights_dir`` before any cache.
+
+    Raises the ``MissingWeightsError`` of the first spec, with every place searched for any of them.
+    """
+    if weights_dir is not None:
+        folder = Path(weights_dir).expanduser()
+        for spec in specs:
+            if (folder / spec.filename).is_file():
+                return _resolve(spec, folder / spec.filename, verify)
+    errors: list[MissingWeightsError] = []
+    for spec in specs:
+        try:
+            return find_weights(spec, weights_dir, verify=verify)
+        except MissingWeightsError as e:
+            errors.append(e)
+    searched = list(dict.fromkeys(s for e in errors for s in e.searched))
+    first = specs[0]
+    raise MissingWeightsError(first.filename, searched, first.url, first.sha256)
 
 
 def _download(spec: WeightSpec, folder: Path) -> Path:

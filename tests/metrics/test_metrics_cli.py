@@ -88,7 +88,12 @@ def test_fid_lpips_with_random_weights_need_the_explicit_test_switch(tiny_genera
     ]
     assert run(args) == 2  # wrong hashes are refused...
     assert "does not start with 6726825d" in capsys.readouterr().err
-    assert run([*args, "--unsafe-skip-weight-hashes"]) == 0  # ...unless explicitly skipped, and then recorded
+    # ...a file not named keeps its check (alex.pth has a published SHA-256)...
+    named = [FID_INCEPTION.filename, ALEXNET.filename]
+    assert run([*args, "--unsafe-skip-weight-hashes", ",".join(named)]) == 2
+    assert "alex.pth: SHA-256" in capsys.readouterr().err
+    # ...unless it is named too, and then every skipped file is recorded.
+    assert run([*args, "--unsafe-skip-weight-hashes", ",".join([*named, LPIPS_ALEX_LIN.filename])]) == 0
     captured = capsys.readouterr()
     assert "unverified" in captured.err and "FID (↓)" in captured.out
     data = json.loads((tiny_generated.parent / "goals_metrics.json").read_text())

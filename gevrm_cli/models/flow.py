@@ -11,6 +11,13 @@ timestep collapses to 0 (training sees clean inputs, sampling returns the initia
 TRUE latent length ``x.shape[2]``, which equals upstream's value for multiples of 17 (17 -> 5, 51 -> 15)
 and for images (1 -> 1).
 
+Second deliberate deviation: the transformed timestep is clamped to [0, 1000]. Upstream computes
+the same transform in fp32 without a clamp; at t = 1000 rounding can give 1000.0001 (e.g. 17 frames
+at 64 px), and its sampler then treats that step's frames as not yet active: the first update is
+skipped and frames that should be generated are re-noised (final latents about 70 % apart on a
+random model). The clamp keeps t = 1000 exactly pure noise, which is the intended maths. Both
+deviations are listed in ``SAMPLER_DEVIATIONS``, which `gevrm generate` records in its output.
+
     flow = RectifiedFlow(FlowConfig())
     loss = flow.training_losses(model, x0, y, y_mask, fps=fps, x_mask=mask, generator=g).mean()
     z = flow.sample(model, noise, y, y_mask, fps=fps, steps=30, cfg_scale=7.0,
@@ -28,6 +35,11 @@ from torch import nn
 from gevrm_cli.progress import Progress, ensure
 
 PLANNER_NUM_TIMESTEPS = 1000
+SAMPLER_DEVIATIONS = (
+    "timestep transform uses the true latent length x.shape[2] (upstream: num_frames // 17 * 5, 0 for 2-16 frames)",
+    "transformed t clamped to [0, 1000] (upstream fp32 can give 1000.0001, skip the first update and re-noise frames)",
+)
+"""How this sampler departs from Open-Sora v1.2's (module docstring); recorded in generate outputs."""
 
 
 @dataclass
@@ -49,7 +61,9 @@ class FlowConfig:
     input_sq_size: int = 512
     """Reference pixel side of the shift (r_spatial = sqrt(H·W) / 512)."""
     num_sampling_steps: int = 50
-    """Euler steps at inference (GEVRM test table: 50; Open-Sora default: 30)."""
+    """Euler steps at inference. 50, not Open-Sora's 30 (its v1.2 sample config): GEVRM's test-time
+    table lists 50 sampling steps, and the planner defaults reproduce the paper; pass
+    ``--steps 30`` (or ``flow.num_sampling_steps``) for Open-Sora's sampler setting."""
     cfg_scale: float = 7.0
     """Text classifier-free guidance at inference (Open-Sora v1.2: 7)."""
 

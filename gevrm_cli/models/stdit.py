@@ -442,7 +442,7 @@ class STDiT3(nn.Module):
             timestep: (B,) noise level in [0, 1000] (1000 = pure noise).
             y: caption features (B, L, caption_channels) or Open-Sora's (B, 1, L, caption_channels).
             y_mask: (B, L) 1/True = real token. Rows with no real token attend to token 0.
-            fps: (B,) or (1,) frames per second of the clip.
+            fps: (B,), (1,) or (B/k,) frames per second, tiled over the batch as Open-Sora does (CFG batches).
             x_mask: (B, T) bool, True = frame being generated; False = clean conditioning frame (t=0 adaLN).
             pixel_size: (H, W) in pixels for the positional scale; default 8 × latent size.
             y_drop: (B,) bool, replace the caption by the null caption (CFG training / null branch).
@@ -465,7 +465,10 @@ class STDiT3(nn.Module):
             timestep.to(x.device).reshape(-1).expand(b) if timestep.numel() == 1 else timestep.to(x.device)
         )
         fps = torch.as_tensor(fps, device=x.device).reshape(-1)
-        fps = fps.expand(b) if fps.numel() == 1 else fps
+        if fps.numel() == 0 or b % fps.numel():
+            raise ValueError(f"STDiT3: fps has {fps.numel()} entries for a batch of {b} (give 1, B/k or B)")
+        # Open-Sora's SizeEmbedder tiles a short fps over the batch (a CFG batch [cond, null] has 2·B rows).
+        fps = fps.repeat(b // fps.numel())
         fps_emb = self.fps_embedder(fps, dtype)
         t = self.t_embedder(timestep, dtype) + fps_emb  # (B, D)
         t_mlp = self.t_block(t)  # (B, 6D)

@@ -7,12 +7,14 @@ multipliers (1, 2, 2, 4), temporal downsampling after levels 1 and 2), chunking 
 §2.2 (17-frame micro chunks, per-channel ``shift``/``scale``). Module names match the released
 ``OpenSoraVAE_V1_2`` state dict (``temporal_vae.encoder.block_res_blocks.1.0.conv3.conv.weight`` …).
 
-Deliberate deviation (documented, switchable): upstream applies ``nn.GroupNorm`` to the whole
-(B, C, T, H, W) chunk, so normalisation statistics mix all frames of a chunk and frame t's latent
-depends (weakly) on later frames. With ``VideoVAEConfig.causal_norm=True`` (our default) the same
-GroupNorm parameters are applied per frame, which makes the VAE exactly causal: a legal prefix of a
-clip encodes to the same latents as the full clip, which the planner relies on for its condition
-frames. Set ``causal_norm=False`` to reproduce upstream numerics with released weights.
+Normalisation (switchable): upstream applies ``nn.GroupNorm`` to the whole (B, C, T, H, W) chunk, so
+normalisation statistics mix all frames of a chunk and frame t's latent depends (weakly) on later
+frames. ``TemporalVAEConfig.causal_norm=False`` (the default) does the same, so Open-Sora's released
+weights compute what they compute in Open-Sora (with per-frame statistics they load without error
+but encode 75 % and decode 144 % off). ``causal_norm=True`` applies the same GroupNorm parameters per
+frame, which makes the VAE exactly causal: a legal prefix of a clip encodes to the same latents as
+the full clip. The CPU-sized ``VideoVAEConfig.tiny()`` and the mini-CALVIN recipes, trained from
+scratch, use it (their condition frames then encode alone exactly as inside the clip).
 
 Frame arithmetic (opensora.md §2.2): ``latent_frames(T) = 5·(T // 17) + ceil((T % 17) / 4)``:
 51 -> 15, 17 -> 5, 1 -> 1. A pixel count is *legal* when every 17-frame chunk holds 1 + 4k frames
@@ -104,8 +106,9 @@ class TemporalVAEConfig:
     """Stride-2-in-time conv after level i (one entry per level but the last)."""
     num_groups: int = 32
     """GroupNorm groups."""
-    causal_norm: bool = True
-    """GroupNorm per frame (exactly causal). False = upstream (statistics over the whole chunk)."""
+    causal_norm: bool = False
+    """False = upstream Open-Sora (GroupNorm statistics over the whole chunk; released weights need it).
+    True = GroupNorm per frame (exactly causal; for VAEs trained from scratch, e.g. ``tiny()``)."""
 
     def __post_init__(self) -> None:
         self.channel_multipliers = tuple(int(m) for m in self.channel_multipliers)
@@ -128,7 +131,7 @@ class VideoVAEConfig:
     spatial: VAE2DConfig = field(default_factory=VAE2DConfig)
     """Per-frame AutoencoderKL (SDXL architecture by default)."""
     temporal: TemporalVAEConfig = field(default_factory=TemporalVAEConfig)
-    """Causal temporal VAE."""
+    """Causal temporal VAE (Open-Sora's chunk-wide GroupNorm by default)."""
     micro_frame_size: int = MICRO_FRAME_SIZE
     """Pixel frames per independently encoded temporal chunk (17 -> 5 latents)."""
     shift: tuple[float, ...] = OPENSORA_SHIFT
@@ -153,10 +156,10 @@ class VideoVAEConfig:
 
     @classmethod
     def tiny(cls, **overrides: object) -> VideoVAEConfig:
-        """CPU-sized pipeline with the same frame arithmetic and 8× spatial downsampling."""
+        """CPU-sized pipeline with the same frame arithmetic and 8× spatial downsampling (causal GroupNorm)."""
         kw: dict = dict(
             spatial=VAE2DConfig.tiny(),
-            temporal=TemporalVAEConfig(filters=8, num_res_blocks=1, num_groups=4),
+            temporal=TemporalVAEConfig(filters=8, num_res_blocks=1, num_groups=4, causal_norm=True),
             shift=(0.0, 0.0, 0.0, 0.0),
             scale=(1.0, 1.0, 1.0, 1.0),
         )

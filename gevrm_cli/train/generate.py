@@ -6,7 +6,7 @@ samples a clip of ``frames`` frames; the ground truth of the same rows is stored
 File contract (brief, "Generated-goals file"; names in data/schema.py)::
 
     attrs: format="gevrm-generated", format_version=1, fps, condition_frames, planner, steps,
-           cfg_scale, created_by, source
+           cfg_scale, created_by, source, seed, sampler_deviations (models/flow.py)
     generated, reference (N, T, H, W, 3) uint8     instruction, task (N,) str     episode, start (N,) int64
 
 Python API for closed-loop evaluation: ``planner = load_planner(ckpt, device)`` then
@@ -29,6 +29,7 @@ from gevrm_cli import __version__
 from gevrm_cli.config import from_dict
 from gevrm_cli.data import schema as S
 from gevrm_cli.errors import ConfigError, DatasetFormatError, GevrmError
+from gevrm_cli.models.flow import SAMPLER_DEVIATIONS
 from gevrm_cli.models.planner import Planner, PlannerConfig
 from gevrm_cli.models.text import TextEncoder
 from gevrm_cli.models.vae3d import check_frame_count
@@ -126,6 +127,8 @@ class GenerateResult:
     seconds: float
     seconds_per_sample: float
     mse_generated_vs_reference: float
+    sampler_deviations: list[str] = dataclasses.field(default_factory=lambda: list(SAMPLER_DEVIATIONS))
+    """How the sampler departs from Open-Sora v1.2 (models/flow.py)."""
 
     def summary(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -185,6 +188,8 @@ def generate_goals(cfg: GenerateConfig, progress: Progress | None = None) -> Gen
                 "created_by": f"gevrm {__version__} generate",
                 "source": str(Path(cfg.data).resolve()),
                 "seed": int(cfg.seed),
+                # Where the sampler departs from Open-Sora's on purpose (models/flow.py docstring).
+                "sampler_deviations": "; ".join(SAMPLER_DEVIATIONS),
             }
         )
         for b0 in range(0, n, cfg.batch_size):

@@ -10,7 +10,7 @@
 model:
   spatial: {block_out_channels: [8, 8, 16, 16], layers_per_block: 1, norm_num_groups: 4, micro_batch_size: null,
             scaling_factor: 1.0}
-  temporal: {filters: 8, num_res_blocks: 1, num_groups: 4}
+  temporal: {filters: 8, num_res_blocks: 1, num_groups: 4, causal_norm: true}  # exactly causal (trained from scratch)
   shift: [0.0, 0.0, 0.0, 0.0]
   scale: [1.0, 1.0, 1.0, 1.0]
 clips:

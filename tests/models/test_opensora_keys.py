@@ -308,3 +308,38 @@ def test_config_from_hub_json() -> None:
          "caption_channels": 4096, "model_max_length": 300, "enable_flash_attn": True}, depth=2,
     )  # fmt: skip
     assert (cfg.hidden_size, cfg.depth, cfg.patch_size, cfg.pred_sigma) == (1152, 2, (1, 2, 2), True)
+
+
+def test_default_config_is_open_sora_equal() -> None:
+    """Released weights into the *default* config compute Open-Sora's chunk-wide GroupNorm numbers."""
+    from gevrm_cli.models.planner import PlannerConfig
+    from gevrm_cli.models.vae3d import GroupNorm3d
+
+    assert VideoVAEConfig() == VideoVAEConfig.opensora_v1_2() and not PlannerConfig().vae.temporal.causal_norm
+    assert VideoVAEConfig.tiny().temporal.causal_norm  # the from-scratch CPU model stays exactly causal
+    sd = _random(published_vae(**TINY_VAE), seed=2)
+    sd["scale"] = torch.tensor([3.85, 2.32, 2.33, 3.06]).view(1, 4, 1, 1, 1)
+    spatial = VAE2DConfig(block_out_channels=TINY_VAE["ch"], layers_per_block=1, norm_num_groups=4)
+    default = VideoAutoencoder(
+        VideoVAEConfig(spatial=spatial, temporal=TemporalVAEConfig(filters=8, num_res_blocks=1, num_groups=4))
+    ).eval()
+    assert load_opensora_vae(default, sd).loaded == len(sd)
+    # Open-Sora's temporal VAE: plain nn.GroupNorm over the whole (B, C, T, H, W) chunk.
+    upstream = VideoAutoencoder(default.cfg).eval()
+    upstream.load_state_dict(default.state_dict())
+    for name, mod in list(upstream.named_modules()):
+        if isinstance(mod, GroupNorm3d):
+            gn = torch.nn.GroupNorm(mod.num_groups, mod.num_channels)
+            gn.load_state_dict(mod.state_dict())
+            parent, _, leaf = name.rpartition(".")
+            setattr(upstream.get_submodule(parent), leaf, gn)
+    causal = VideoAutoencoder(
+        VideoVAEConfig.tiny(spatial=spatial, shift=default.cfg.shift, scale=default.cfg.scale)
+    ).eval()
+    causal.load_state_dict(default.state_dict())
+    x = torch.rand(1, 3, 9, 16, 16) * 2 - 1
+    with torch.no_grad():
+        z, z_up = default.encode(x, sample=False), upstream.encode(x, sample=False)
+        torch.testing.assert_close(z, z_up, rtol=0, atol=0)
+        torch.testing.assert_close(default.decode(z, 9), upstream.decode(z, 9), rtol=0, atol=0)
+        assert (causal.encode(x, sample=False) - z).abs().max() > 1e-3  # per-frame statistics: other numbers

@@ -191,3 +191,15 @@ def test_grad_checkpoint_gives_same_gradients() -> None:
         m(**_inputs()).square().mean().backward()
         grads.append(m.spatial_blocks[0].attn.qkv.weight.grad.clone())
     torch.testing.assert_close(grads[0], grads[1])
+
+
+def test_fps_of_half_a_cfg_batch_is_tiled_like_open_sora(model: STDiT3) -> None:
+    inp = _inputs(b=4)
+    inp["fps"] = torch.tensor([30.0, 5.0])  # a CFG batch [cond; null] of 2 clips: Open-Sora repeats fps
+    with torch.no_grad():
+        tiled = model(**inp)
+        full = model(**{**inp, "fps": torch.tensor([30.0, 5.0, 30.0, 5.0])})
+        torch.testing.assert_close(tiled, full, rtol=0, atol=0)
+        assert (full - model(**{**inp, "fps": torch.tensor([30.0, 30.0, 5.0, 5.0])})).abs().max() > 0
+    with pytest.raises(ValueError, match="fps has 3 entries for a batch of 4"):
+        model(**{**inp, "fps": torch.tensor([30.0, 5.0, 1.0])})

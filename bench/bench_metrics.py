@@ -2,6 +2,7 @@
 computation, measured in the same run and printed as ratios.
 
     python bench/bench_metrics.py [--images 64] [--size 128] [--videos 4] [--threads 1]
+    python bench/bench_metrics.py --fd-only --fd-samples 32,1000   # just the Fréchet distance
 
 Baselines: per-image scikit-image SSIM and numpy PSNR; per-sample network forwards (batch 1) for
 FID / LPIPS / FVD features; all features kept in memory + np.cov + scipy.linalg.sqrtm for the
@@ -72,17 +73,27 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--videos", type=int, default=4, help="16-frame clips for the full-width I3D")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: the box is shared)")
-    ap.add_argument("--fd-samples", type=int, default=1000)
+    ap.add_argument("--fd-samples", default="1000", help="comma-separated sample counts N per side")
+    ap.add_argument("--fd-only", action="store_true", help="skip the per-image/network rows")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    fd_samples = [int(v) for v in args.fd_samples.split(",")]
     rng = np.random.default_rng(0)
     a = natural(rng, args.images, args.size)
     b = np.clip(a.astype(int) + rng.integers(-20, 21, a.shape), 0, 255).astype(np.uint8)
     ta, tb = torch.from_numpy(a), torch.from_numpy(b)
     n = args.images
     print(
-        f"torch {torch.__version__}, {args.threads} threads, {n} images of {args.size}², {args.videos} clips 16×224²\n"
+        f"torch {torch.__version__}, {args.threads} torch threads (numpy/scipy: their BLAS default), "
+        f"{n} images of {args.size}², {args.videos} clips 16×224²\n"
     )
+    if not args.fd_only:
+        networks_and_pixels(args, rng, a, b, ta, tb)
+    fd_rows(rng, fd_samples)
+
+
+def networks_and_pixels(args, rng, a, b, ta, tb) -> None:
+    n = args.images
 
     t_ours, ours = timed(lambda: ssim_uint8(ta, tb).numpy(), 3)
     t_base, base = timed(
@@ -140,18 +151,25 @@ def main() -> None:
         assert torch.allclose(ours, base, rtol=1e-3, atol=1e-3)
         row("FVD I3D 400-d, full width (batch vs 1)", args.videos, "video", t_ours, t_base)
 
-    for d, label in ((2048, "FID-like"), (400, "FVD-like")):
-        ns = args.fd_samples
-        x = rng.standard_normal((ns, d)) @ rng.standard_normal((d, d)) / np.sqrt(d)
-        y = rng.standard_normal((ns, d)) @ rng.standard_normal((d, d)) / np.sqrt(d) + 0.1
 
-        t_ours, fo = timed(functools.partial(ours_fd, x, y))
-        t_base, fb = timed(functools.partial(scipy_fd, x, y))
-        assert abs(fo - fb) <= 1e-6 * abs(fb), (fo, fb)
-        print(
-            f"{'Fréchet ' + label + f' d={d}, N={ns}':<34} ours {t_ours:>6.2f} s   scipy sqrtm {t_base:>6.2f} s   "
-            f"ratio {t_base / t_ours:>6.1f}x   (rel. diff {abs(fo - fb) / fb:.1e})"
-        )
+def fd_rows(rng: np.random.Generator, fd_samples: list[int]) -> None:
+    for ns in fd_samples:
+        for d, label in ((2048, "FID-like"), (400, "FVD-like")):
+            fd_row(rng, ns, d, label)
+
+
+def fd_row(rng: np.random.Generator, ns: int, d: int, label: str) -> None:
+    x = rng.standard_normal((ns, d)) @ rng.standard_normal((d, d)) / np.sqrt(d)
+    y = rng.standard_normal((ns, d)) @ rng.standard_normal((d, d)) / np.sqrt(d) + 0.1
+    t_ours, fo = timed(functools.partial(ours_fd, x, y))
+    t_base, fb = timed(functools.partial(scipy_fd, x, y))
+    # N <= d: rank-deficient covariances, where sqrtm's round-off grows; a looser check.
+    tol = 1e-6 if ns > d else 1e-3
+    assert abs(fo - fb) <= tol * abs(fb), (fo, fb)
+    print(
+        f"{'Fréchet ' + label + f' d={d}, N={ns}':<34} ours {t_ours:>6.2f} s   scipy sqrtm {t_base:>6.2f} s   "
+        f"ratio {t_base / t_ours:>6.1f}x   (rel. diff {abs(fo - fb) / fb:.1e})"
+    )
 
 
 if __name__ == "__main__":

@@ -523,6 +523,8 @@ def _compute(
                 {
                     "fvd_protocol": proto.name,
                     "fvd_protocol_detail": {
+                        "network": net.notes.get("fvd", net.fvd.implementation),
+                        # our I3D's eps; the TorchScript port carries its own (the tf.hub graph's 1e-3)
                         "bn_eps": proto.bn_eps,
                         "frames": proto.frames,
                         "covariance": "unbiased" if proto.unbiased else "biased",

@@ -11,8 +11,13 @@ The oracle is calvin_env's own ``Tasks`` configured with ``CALVIN_TASKS`` (calvi
 ``new_playtable_tasks.yaml``), and initial states come from `sequences.calvin_scene_state` (CALVIN's
 ``get_env_state_for_initial_condition``, scene D), so the chain protocol is CALVIN's exactly.
 
+Every chain starts from exactly its initial state whatever ran before (`CalvinCore.reset` clears what
+calvin_env's own reset keeps), so paired arms and any ``--workers`` see bit-identical chains. ``--renderer``
+and the camera sizes are applied to calvin_env's config; ``describe`` reports what ran, from the process
+that ran it (calvin_env commit, that Python's numpy/pybullet).
+
     gevrm eval --env calvin --calvin-root ~/calvin/dataset/task_ABC_D/validation --policy mypkg:Policy
-    gevrm eval --env calvin --calvin-root ~/calvin/dataset/task_ABC_D/validation \\
+    gevrm eval --env calvin --calvin-root ~/calvin/dataset/task_D_D \\
         --calvin-python ~/calvin/.venv/bin/python --policy mypkg:Policy
 """
 
@@ -128,55 +133,175 @@ def unflatten_obs(flat: dict[str, np.ndarray]) -> dict[str, Any]:
 
 # ----------------------------------------------------------------------------------------- calvin side
 
+SPLIT_MARKERS = ("scene_info.npy", "ep_start_end_ids.npy", "lang_annotations")
+EVAL_SCENE = "calvin_scene_D"  # CALVIN's initial conditions exist for scene D only (mees/calvin#79)
+CAMERAS = ("static", "gripper")  # GR-1's obs_space: only these two render (no tactile, no depth)
 
-def _find_split(root: Path) -> Path | None:
-    for cand in (root, root / "validation", root / "training"):
+
+def find_split(root: Path) -> tuple[str, Path]:
+    """What ``--calvin-root`` names: ``("hydra", split)``, ``("bare", split)`` (a split without
+    ``.hydra/merged_config.yaml``) or ``("repo", conf)``. A dataset root (``task_D_D``) resolves to its
+    ``validation`` split, like CALVIN's ``evaluate_policy.py --dataset_path``."""
+    root = Path(root).expanduser()
+    cands = (root, root / "validation", root / "training")
+    for cand in cands:
         if (cand / ".hydra" / "merged_config.yaml").is_file():
-            return cand
-    return None
+            return "hydra", cand
+    conf = next((c for c in (root / "conf", root / "calvin_env" / "conf") if c.is_dir()), None)
+    if conf is not None:
+        return "repo", conf
+    for cand in cands:
+        if any((cand / m).exists() for m in SPLIT_MARKERS) or any(cand.glob("episode_*.npz")):
+            return "bare", cand
+    raise FileNotFoundError(
+        f"{root}: neither a CALVIN split or dataset folder (.hydra/merged_config.yaml, scene_info.npy, "
+        "episode_*.npz) nor a calvin_env repo (conf/)"
+    )
+
+
+def _package_conf() -> Path:
+    import calvin_env
+
+    return Path(calvin_env.__file__).resolve().parents[1] / "conf"
+
+
+def _one_line(e: BaseException) -> str:
+    """The innermost cause of ``e`` as one line (hydra wraps constructor errors in multi-line text)."""
+    while e.__cause__ is not None or (e.__context__ is not None and not e.__suppress_context__):
+        e = e.__cause__ or e.__context__  # type: ignore[assignment]
+    first = (str(e).strip().splitlines() or [""])[0]
+    return f"{type(e).__name__}: {first}" if first else type(e).__name__
+
+
+def _git_state(path: Path) -> dict[str, Any]:
+    """The commit of the calvin_env checkout at ``path`` (calvin_env itself reads it at construction)."""
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(path), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10
+        )
+        dirty = subprocess.run(
+            ["git", "-C", str(path), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True, text=True, timeout=10,
+        )  # fmt: skip
+    except (OSError, subprocess.SubprocessError) as e:
+        return {"commit": None, "error": str(e)}
+    if out.returncode != 0:
+        return {"commit": None, "error": (out.stderr.strip().splitlines() or ["not a git checkout"])[-1]}
+    return {"commit": out.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
 
 
 class CalvinCore:
-    """calvin_env + its Tasks oracle behind a small surface (runs wherever calvin_env imports)."""
+    """calvin_env + its Tasks oracle behind a small surface (runs wherever calvin_env imports).
 
-    def __init__(self, root: str | Path) -> None:
-        root = Path(root).expanduser()
-        split = _find_split(root)
-        if split is not None:
-            from calvin_env.envs.play_table_env import get_env
+    ``renderer``, ``static_size`` and ``gripper_size`` are applied to calvin_env's own config (``use_egl``
+    and the cameras' width/height; a size of 0 drops that camera), so what is recorded is what ran.
+    """
 
-            # GR-1's obs_space: only the static and gripper cameras render (no tactile, no depth).
-            obs_space = {"rgb_obs": ["rgb_static", "rgb_gripper"], "depth_obs": [], "state_obs": ["robot_obs"],
-                         "actions": ["rel_actions"], "language": ["language"]}  # fmt: skip
-            self.env = get_env(split, obs_space=obs_space, show_gui=False)
-            self.source = str(split)
-        else:
-            conf = next((c for c in (root / "conf", root / "calvin_env" / "conf") if c.is_dir()), None)
-            if conf is None:
-                raise FileNotFoundError(
-                    f"{root}: neither a CALVIN split folder (.hydra/merged_config.yaml) nor a calvin_env repo (conf/)"
-                )
-            import hydra
-            from hydra import compose, initialize_config_dir
+    def __init__(
+        self,
+        root: str | Path,
+        renderer: str = "tiny",
+        static_size: int = 200,
+        gripper_size: int = 84,
+        conf_repo: str | Path | None = None,
+    ) -> None:
+        if renderer not in ("tiny", "egl"):
+            raise ValueError(f"renderer={renderer!r}: expected tiny or egl")
+        kind, path = find_split(Path(root))
+        cfg, self.source = self._config(kind, path, conf_repo)
+        sizes = {"static": int(static_size), "gripper": int(gripper_size)}
+        for name in list(cfg.cameras.keys()):
+            if name not in CAMERAS or sizes[name] == 0:
+                del cfg.cameras[name]
+            else:
+                cfg.cameras[name].width = cfg.cameras[name].height = sizes[name]
+        cfg.env["use_egl"], cfg.env["show_gui"], cfg.env["use_vr"], cfg.env["use_scene_info"] = (
+            renderer == "egl", False, False, True,
+        )  # fmt: skip
+        import hydra
 
-            with initialize_config_dir(config_dir=str(conf.resolve()), version_base=None):
-                cfg = compose("config_data_collection", overrides=["cameras=static_and_gripper"])
-            cfg.env["use_egl"], cfg.env["show_gui"], cfg.env["use_vr"], cfg.env["use_scene_info"] = (
-                False,
-                False,
-                False,
-                True,
-            )
+        try:
             self.env = hydra.utils.instantiate(cfg.env)
-            self.source = str(conf)
+        except SystemExit:  # calvin_env calls sys.exit() when the EGL plugin does not load
+            raise RuntimeError(
+                "calvin_env could not load pybullet's EGL renderer plugin; use --renderer tiny"
+            ) from None
+        except Exception as e:
+            msg = _one_line(e)
+            if "InvalidGitRepositoryError" in msg or "not a repo" in msg:
+                raise RuntimeError(
+                    f"calvin_env at {_package_conf().parent} is not a git checkout (it reads its own commit "
+                    "when it builds an env): install it from `git clone --recurse-submodules "
+                    "https://github.com/mees/calvin_env`, not from an archive or a copied folder"
+                ) from None
+            raise RuntimeError(f"calvin_env could not build its env: {msg}") from None
+        self.renderer = "egl" if self.env.use_egl else "tiny"
         from calvin_env.envs.tasks import Tasks
 
         self.oracle = Tasks(CALVIN_TASKS)
         self.info: dict[str, Any] | None = None
         self.start_info: dict[str, Any] | None = None
+        self._closed = False
+
+    @staticmethod
+    def _config(kind: str, path: Path, conf_repo: str | Path | None) -> tuple[Any, str]:
+        from omegaconf import OmegaConf
+
+        if kind == "hydra":
+            return OmegaConf.load(path / ".hydra" / "merged_config.yaml"), str(path)
+        conf = path if kind == "repo" else None
+        if conf is None:
+            conf = Path(conf_repo).expanduser() / "conf" if conf_repo is not None else _package_conf()
+            if not conf.is_dir():
+                raise FileNotFoundError(
+                    f"{path} has no .hydra/merged_config.yaml and {conf} does not exist: "
+                    "pass --calvin-env-repo with a calvin_env checkout"
+                )
+        from hydra import compose, initialize_config_dir
+
+        with initialize_config_dir(config_dir=str(conf.resolve()), version_base=None):
+            cfg = compose(
+                "config_data_collection", overrides=["cameras=static_and_gripper", f"scene={EVAL_SCENE}"]
+            )
+        OmegaConf.set_struct(cfg, False)  # compose() returns a read-only structure; cameras are edited
+        if kind == "bare":
+            note = (
+                f"{path} has no .hydra/merged_config.yaml: config composed from {conf} (scene {EVAL_SCENE})"
+            )
+            print(f"calvin_env: {note}", file=sys.stderr)
+            return cfg, note
+        return cfg, str(conf)
+
+    def _clear_history(self) -> None:
+        """Undo what an earlier chain left in the simulator that calvin_env's reset keeps: body velocities
+        (``reset`` only sets poses) and cached contacts, whose impulses warm-start the solver. Moving the
+        robot and the blocks out of each other's and the table's reach drops every contact pair."""
+        p, cid = self.env.p, self.env.cid
+        robot = self.env.robot.robot_uid
+        base = p.getBasePositionAndOrientation(robot, physicsClientId=cid)
+        movers = [robot, *(obj.uid for obj in self.env.scene.movable_objects)]
+        for k, uid in enumerate(movers):
+            p.resetBasePositionAndOrientation(
+                uid, [10.0 + 5 * k, 10.0, 10.0], [0, 0, 0, 1], physicsClientId=cid
+            )
+        p.performCollisionDetection(physicsClientId=cid)
+        p.resetBasePositionAndOrientation(robot, *base, physicsClientId=cid)
+        for b in range(p.getNumBodies(physicsClientId=cid)):
+            uid = p.getBodyUniqueId(b, physicsClientId=cid)
+            p.resetBaseVelocity(uid, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
+            for j in range(p.getNumJoints(uid, physicsClientId=cid)):
+                q = p.getJointState(uid, j, physicsClientId=cid)[0]
+                p.resetJointState(uid, j, q, 0.0, physicsClientId=cid)
 
     def reset(self, robot_obs: np.ndarray, scene_obs: np.ndarray) -> dict[str, Any]:
+        """Bring the simulator to exactly this start state, whatever ran before (paired arms and any
+        ``--workers`` then see bit-identical chains; calvin_env's own reset does not)."""
+        self._clear_history()
+        # calvin_env keeps the previous chain's gripper command (robot_obs[14]); a fresh env has the robot_obs one
+        self.env.robot.gripper_action = 1 if float(robot_obs[14]) > 0 else -1
         obs = self.env.reset(robot_obs=robot_obs, scene_obs=scene_obs)
+        for button in self.env.scene.buttons:  # the press edge is detected against the previous step
+            button.prev_is_pressed = button._is_pressed
         self.info = self.env.get_info()
         return obs
 
@@ -194,32 +319,45 @@ class CalvinCore:
         return bool(self.oracle.get_task_info_for_set(self.start_info, self.info, {task}))
 
     def describe(self) -> dict[str, Any]:
+        """What ran, from the process that ran it: calvin_env's commit, this Python's versions, the
+        renderer and camera sizes actually configured."""
+        import importlib.metadata
+        import platform
+
         import calvin_env
+        import pybullet
 
-        try:
-            import pybullet
-
-            pb_api = pybullet.getAPIVersion()
-        except Exception:
-            pb_api = None
-        cams = {
-            c.name: [getattr(c, "width", None), getattr(c, "height", None)]
-            for c in getattr(self.env, "cameras", [])
-        }
+        pkg = Path(calvin_env.__file__).resolve().parent
+        cams = {c.name: [int(c.width), int(c.height)] for c in getattr(self.env, "cameras", [])}
         return {
             "env": "calvin",
-            "calvin_env": os.path.dirname(calvin_env.__file__),
+            "calvin_env": str(pkg),
+            "calvin_env_git": _git_state(pkg),
             "source": self.source,
-            "renderer": "egl" if getattr(self.env, "use_egl", False) else "tiny",
+            "renderer": self.renderer,
             "cameras": cams,
-            "pybullet_api_version": pb_api,
-            "numpy": np.__version__,
+            "button_reset": "calvin_env's own (1431a46: logical state OFF at reset, whatever the LED shows)",
+            "server": {
+                "python": platform.python_version(),
+                "numpy": np.__version__,
+                "pybullet": importlib.metadata.version("pybullet"),
+                "pybullet_api_version": getattr(pybullet, "getAPIVersion", lambda: None)(),
+            },
         }
 
     def close(self) -> None:
-        close = getattr(self.env, "close", None)
-        if callable(close):
-            close()
+        if self._closed:
+            return
+        self._closed = True
+        env = self.env
+        saved = sys.stdout
+        sys.stdout = sys.stderr  # calvin_env prints "disconnecting id N" on stdout
+        try:
+            env.close()
+        finally:
+            sys.stdout = saved
+        # PlayTableSimEnv.__del__ closes again and pybullet then raises "Not connected to physics server"
+        env.close = lambda: None
 
 
 def serve(core: Any, inp: IO[bytes], out: IO[bytes]) -> None:
@@ -264,7 +402,7 @@ def serve_stdio(core_factory: Any) -> None:
     try:
         core = core_factory()
     except Exception as e:
-        send_message(out, {"ok": False, "error": f"{type(e).__name__}: {e}"})
+        send_message(out, {"ok": False, "error": _one_line(e)})
         return
     serve(core, sys.stdin.buffer, out)
 
@@ -272,7 +410,39 @@ def serve_stdio(core_factory: Any) -> None:
 # ----------------------------------------------------------------------------------------- gevrm side
 
 
-class CalvinSubprocessEnv:
+def render_fingerprint(obs: dict[str, Any]) -> dict[str, Any]:
+    """Hash and mean colour of chain 0's first clean static frame, as the builtin env records it."""
+    import hashlib
+
+    img = obs.get("rgb_obs", {}).get("rgb_static")
+    if img is None:
+        return {"frame": None, "reason": "no static camera (--static-size 0)"}
+    return {
+        "frame": f"chain 0 start, static camera, {img.shape[1]}x{img.shape[0]}",
+        "sha256": hashlib.sha256(np.ascontiguousarray(img).tobytes()).hexdigest()[:16],
+        "mean_rgb": [round(float(v), 3) for v in img.reshape(-1, 3).mean(axis=0)],
+    }
+
+
+class _CalvinEvalEnv:
+    """The EvalEnv half shared by both modes: CALVIN's initial states and the render fingerprint."""
+
+    def _reset_state(self, robot_obs: np.ndarray, scene_obs: np.ndarray) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def reset_to(self, condition: dict[str, Any]) -> dict[str, Any]:
+        from gevrm_cli.evaluation.sequences import calvin_scene_state
+
+        return self._reset_state(*calvin_scene_state(condition))
+
+    def _fingerprint(self) -> dict[str, Any]:
+        # harmless for what follows: every reset starts from a cleared simulator (CalvinCore.reset)
+        from gevrm_cli.evaluation.sequences import get_sequences
+
+        return render_fingerprint(self.reset_to(get_sequences()[0][0]))
+
+
+class CalvinSubprocessEnv(_CalvinEvalEnv):
     """EvalEnv speaking the pipe protocol to a server process (``command``)."""
 
     raw = None  # nothing privileged crosses the process boundary
@@ -286,6 +456,7 @@ class CalvinSubprocessEnv:
         except OSError as e:
             raise GevrmError(f"{command[0]}: cannot start the calvin_env server: {e}") from None
         self._call({"cmd": "hello"})
+        self.render_fingerprint = self._fingerprint()
 
     def _call(self, header: dict[str, Any], arrays: dict[str, np.ndarray] | None = None) -> tuple[dict, dict]:
         from gevrm_cli.errors import GevrmError
@@ -307,10 +478,7 @@ class CalvinSubprocessEnv:
             raise RuntimeError(f"calvin_env server: {reply.get('error')}")
         return reply, out
 
-    def reset_to(self, condition: dict[str, Any]) -> dict[str, Any]:
-        from gevrm_cli.evaluation.sequences import calvin_scene_state
-
-        robot_obs, scene_obs = calvin_scene_state(condition)
+    def _reset_state(self, robot_obs: np.ndarray, scene_obs: np.ndarray) -> dict[str, Any]:
         return unflatten_obs(
             self._call({"cmd": "reset"}, {"robot_obs": robot_obs, "scene_obs": scene_obs})[1]
         )
@@ -325,7 +493,8 @@ class CalvinSubprocessEnv:
         return bool(self._call({"cmd": "solved", "task": task})[0]["solved"])
 
     def describe(self) -> dict[str, Any]:
-        return {**self._call({"cmd": "describe"})[0]["describe"], "mode": "out-of-process"}
+        info = self._call({"cmd": "describe"})[0]["describe"]
+        return {**info, "mode": "out-of-process", "render_fingerprint": self.render_fingerprint}
 
     def close(self) -> None:
         if self.proc.poll() is None:
@@ -339,17 +508,21 @@ class CalvinSubprocessEnv:
                 self.proc.kill()
 
 
-class CalvinInProcessEnv:
+class CalvinInProcessEnv(_CalvinEvalEnv):
     """EvalEnv on calvin_env imported into this process."""
 
-    def __init__(self, root: str | Path) -> None:
-        self.core = CalvinCore(root)
+    def __init__(self, root: str | Path, **options: Any) -> None:
+        from gevrm_cli.errors import GevrmError
+
+        try:
+            self.core = CalvinCore(root, **options)
+        except Exception as e:
+            raise GevrmError(f"{root}: {_one_line(e)}") from None
         self.raw = self.core.env
+        self.render_fingerprint = self._fingerprint()
 
-    def reset_to(self, condition: dict[str, Any]) -> dict[str, Any]:
-        from gevrm_cli.evaluation.sequences import calvin_scene_state
-
-        return self.core.reset(*calvin_scene_state(condition))
+    def _reset_state(self, robot_obs: np.ndarray, scene_obs: np.ndarray) -> dict[str, Any]:
+        return self.core.reset(robot_obs, scene_obs)
 
     def step(self, action: np.ndarray) -> dict[str, Any]:
         return self.core.step(action)
@@ -361,14 +534,49 @@ class CalvinInProcessEnv:
         return self.core.solved(task)
 
     def describe(self) -> dict[str, Any]:
-        return {**self.core.describe(), "mode": "in-process"}
+        return {**self.core.describe(), "mode": "in-process", "render_fingerprint": self.render_fingerprint}
 
     def close(self) -> None:
         self.core.close()
 
 
-def server_command(python: str | Path, root: str | Path) -> list[str]:
-    return [str(python), "-u", str(Path(__file__).resolve()), "serve", "--root", str(root)]
+def server_command(python: str | Path, root: str | Path, **options: Any) -> list[str]:
+    """The server's command line; ``options`` are CalvinCore's keyword arguments (None: its default)."""
+    cmd = [str(python), "-u", str(Path(__file__).resolve()), "serve", "--root", str(root)]
+    for k, v in options.items():
+        if v is not None:
+            cmd += [f"--{k.replace('_', '-')}", str(v)]
+    return cmd
+
+
+def core_options(cfg: Any) -> dict[str, Any]:
+    """CalvinCore's keyword arguments from an EvalConfig: every camera/renderer flag is honoured."""
+    return {
+        "renderer": cfg.renderer,
+        "static_size": cfg.static_size,
+        "gripper_size": cfg.gripper_size,
+        "conf_repo": getattr(cfg, "calvin_env_repo", None),
+    }
+
+
+def check_root(root: str | Path) -> None:
+    """Refuse, here and in one line, a ``--calvin-root`` calvin_env could not evaluate on."""
+    from gevrm_cli.errors import ConfigError
+
+    try:
+        kind, path = find_split(Path(root))
+    except FileNotFoundError as e:
+        raise ConfigError("calvin_root", str(root), str(e).split(": ", 1)[-1]) from None
+    info = path / "scene_info.npy"
+    if kind == "bare" and info.is_file():
+        from gevrm_cli.data.safe_pickle import load_npy
+
+        scenes = load_npy(info)
+        if isinstance(scenes, dict) and scenes and EVAL_SCENE not in scenes:
+            raise ConfigError(
+                "calvin_root", str(path), f"holds {', '.join(map(str, scenes))}; CALVIN evaluates on "
+                f"{EVAL_SCENE} (pass the validation split of task_D_D or task_ABC_D)",
+            )  # fmt: skip
 
 
 def make_calvin_env(cfg: Any) -> Any:
@@ -381,22 +589,81 @@ def make_calvin_env(cfg: Any) -> Any:
         raise ConfigError(
             "scene", cfg.scene, "CALVIN's initial conditions exist for scene D only (mees/calvin#79)"
         )
+    if not cfg.button_bug:
+        raise ConfigError(
+            "button_bug",
+            cfg.button_bug,
+            "applies to the builtin env; calvin_env resets its button its own way",
+        )
+    check_root(cfg.calvin_root)
     if cfg.calvin_python is not None:
-        return CalvinSubprocessEnv(server_command(cfg.calvin_python, cfg.calvin_root))
+        return CalvinSubprocessEnv(server_command(cfg.calvin_python, cfg.calvin_root, **core_options(cfg)))
     if importlib.util.find_spec("calvin_env") is None:
         raise MissingPackageError("calvin_env", INSTALL_HINT)
-    return CalvinInProcessEnv(cfg.calvin_root)
+    return CalvinInProcessEnv(cfg.calvin_root, **core_options(cfg))
+
+
+def probe(python: str | Path, root: str | Path | None = None, timeout: float = 300) -> dict[str, Any]:
+    """Build a calvin_env env in ``python`` (as an evaluation would) and describe it; never raises.
+
+    Importing is not enough: calvin_env fails at construction when, e.g., it is not a git checkout."""
+    cmd = [str(python), "-u", str(Path(__file__).resolve()), "probe"] + (
+        [] if root is None else ["--root", str(root)]
+    )
+    try:
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    except (OSError, subprocess.SubprocessError) as e:
+        return {"ok": False, "error": f"{python}: {e}"}
+    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
+    if p.returncode == 0 and lines:
+        return {"ok": True, "describe": json.loads(lines[-1])}
+    err = next((ln for ln in reversed(p.stdout.splitlines()) if ln.startswith("error: ")), None)
+    if err is None:
+        err = "error: " + ((p.stderr.strip().splitlines() or [f"exit code {p.returncode}"])[-1])
+    return {"ok": False, "error": err[len("error: ") :]}
 
 
 def _main(argv: list[str]) -> int:
     import argparse
 
     ap = argparse.ArgumentParser(description="gevrm's calvin_env server (speaks the pipe protocol on stdio)")
-    ap.add_argument("mode", choices=["serve"])
-    ap.add_argument("--root", required=True, help="CALVIN split folder or calvin_env repo")
+    ap.add_argument("mode", choices=["serve", "probe"])
+    ap.add_argument(
+        "--root", help="CALVIN split or dataset folder, or calvin_env repo (probe: default its own)"
+    )
+    ap.add_argument("--renderer", default="tiny", choices=["tiny", "egl"])
+    ap.add_argument("--static-size", type=int, default=200)
+    ap.add_argument("--gripper-size", type=int, default=84)
+    ap.add_argument("--conf-repo", help="calvin_env checkout whose conf/ is used for a split without .hydra")
     args = ap.parse_args(argv)
-    serve_stdio(lambda: CalvinCore(args.root))
+    options = dict(renderer=args.renderer, static_size=args.static_size, gripper_size=args.gripper_size,
+                   conf_repo=args.conf_repo)  # fmt: skip
+    if args.mode == "probe":
+        out = os.fdopen(os.dup(1), "w")
+        os.dup2(2, 1)
+        sys.stdout = sys.stderr
+        try:
+            core = CalvinCore(args.root or _package_conf().parent, **options)
+            core.reset(*_probe_state(core))
+            desc = core.describe()
+            core.close()
+        except Exception as e:
+            out.write(f"error: {_one_line(e)}\n")
+            out.flush()
+            return 1
+        out.write(json.dumps(desc) + "\n")
+        out.flush()
+        return 0
+    if args.root is None:
+        ap.error("serve needs --root")
+    serve_stdio(lambda: CalvinCore(args.root, **options))
     return 0
+
+
+def _probe_state(core: CalvinCore) -> tuple[np.ndarray, np.ndarray]:
+    """The env's own current state, to exercise reset without gevrm's initial-state code."""
+    st = core.env.get_state_obs()
+    return np.asarray(st["robot_obs"]), np.asarray(st["scene_obs"])
 
 
 if __name__ == "__main__":

@@ -191,7 +191,9 @@ class TabletopEnv:
 
         ``scene_obs`` None: doors closed, lights off, blocks placed at random (non-touching) on the desk
         and shelves with ``self.rng``. ``robot_obs`` None: CALVIN's fixed evaluation pose (calvin.md §2.4).
+        The result depends on the arguments only, never on what ran before (see ``_clear_history``).
         """
+        self._clear_history()
         self._reset_scene(scene_obs)
         self._reset_robot(sc.DEFAULT_ROBOT_OBS if robot_obs is None else np.asarray(robot_obs, dtype=float))
         self.p.stepSimulation()
@@ -200,6 +202,17 @@ class TabletopEnv:
         self.p.performCollisionDetection()
         self._update_scene()
         return self.get_obs()
+
+    def _clear_history(self) -> None:
+        """Drop the contacts an earlier episode left cached: their impulses warm-start the solver, so a
+        reset to the same state would otherwise step differently (paired evaluation arms, --workers).
+        Moving the robot and the blocks out of reach of each other and the desk releases every pair."""
+        p = self.p
+        base = p.getBasePositionAndOrientation(self.robot)
+        for k, uid in enumerate([self.robot, *self.blocks.values()]):
+            p.resetBasePositionAndOrientation(uid, (10.0 + 5 * k, 10.0, 10.0), (0, 0, 0, 1))
+        p.performCollisionDetection()
+        p.resetBasePositionAndOrientation(self.robot, *base)
 
     def _reset_scene(self, scene_obs: np.ndarray | None) -> None:
         p, tj = self.p, self.table_joints

@@ -11,7 +11,7 @@ import importlib
 import importlib.metadata
 import importlib.util
 import os
-import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Annotated, Any, Optional
@@ -147,21 +147,20 @@ def check_weights(weights_dir: Path | None) -> dict[str, Any]:
     return res
 
 
-def check_calvin(calvin_python: Path | None) -> dict[str, Any]:
-    res: dict[str, Any] = {"in_process": importlib.util.find_spec("calvin_env") is not None}
+def check_calvin(calvin_python: Path | None, calvin_root: Path | None = None) -> dict[str, Any]:
+    """Build a calvin_env env (importing is not enough: e.g. a non-git copy fails only at construction)
+    in this Python when it has calvin_env, and in ``calvin_python``; each failure is one line."""
+    from gevrm_cli.evaluation.calvin_env_adapter import probe
+
+    res: dict[str, Any] = {"in_process": False}
+    if importlib.util.find_spec("calvin_env") is not None:
+        r = probe(sys.executable, calvin_root)
+        res["in_process"] = r["ok"]
+        res.update({"describe": r["describe"]} if r["ok"] else {"error": r["error"]})
     if calvin_python is not None:
-        try:
-            p = subprocess.run(
-                [str(calvin_python), "-c", "import calvin_env, numpy; print(calvin_env.__file__)"],
-                capture_output=True,
-                text=True,
-                timeout=60,
-            )
-            res["out_of_process"] = p.returncode == 0
-            if p.returncode != 0:
-                res["error"] = (p.stderr.strip().splitlines() or ["failed"])[-1]
-        except (OSError, subprocess.SubprocessError) as e:
-            res["out_of_process"], res["error"] = False, str(e)
+        r = probe(calvin_python, calvin_root)
+        res["out_of_process"] = r["ok"]
+        res.update({"describe": r["describe"]} if r["ok"] else {"error": f"{calvin_python}: {r['error']}"})
     res["ok"] = res["in_process"] or bool(res.get("out_of_process"))
     return res
 
@@ -186,7 +185,9 @@ def _fixes(report: dict[str, Any]) -> list[str]:
             fixes.append(
                 f"{metric} weights: fetch {first['file']} from {first['url']} and pass --weights-dir DIR"
             )
-    if not report["calvin"]["ok"]:
+    if report["calvin"].get("error"):
+        fixes.append(f"calvin_env: {report['calvin']['error']}")
+    elif not report["calvin"]["ok"]:
         fixes.append(
             "calvin_env: git clone --recurse-submodules https://github.com/mees/calvin_env && pip install -e calvin_env "
             "(or pass --calvin-python /path/to/calvin/venv/bin/python)"
@@ -204,6 +205,10 @@ def doctor(
     ] = None,
     calvin_python: Annotated[
         Optional[Path], typer.Option("--calvin-python", help="Python to test for calvin_env.")
+    ] = None,
+    calvin_root: Annotated[
+        Optional[Path],
+        typer.Option("--calvin-root", help="Build calvin_env on this split (default: its own conf)."),
     ] = None,
     as_json: JsonOpt = False,
 ) -> None:
@@ -229,7 +234,7 @@ def doctor(
             "render": {r: check_render(r) for r in ("tiny", "egl")},
             "torch": check_torch(),
             "weights": check_weights(weights_dir),
-            "calvin": check_calvin(calvin_python),
+            "calvin": check_calvin(calvin_python, calvin_root),
         }
     status = {
         "tiny": report["render"]["tiny"]["ok"],
@@ -281,7 +286,12 @@ def _render(report: dict[str, Any]) -> None:
     t.add_row(
         "calvin_env",
         ok[c["ok"]],
-        f"in process: {c['in_process']}, out of process: {c.get('out_of_process', '-')}",
+        f"env builds in process: {c['in_process']}, out of process: {c.get('out_of_process', '-')}"
+        + (
+            f", calvin_env {(c['describe'].get('calvin_env_git') or {}).get('commit', '?')}"
+            if c.get("describe")
+            else ""
+        ),
     )
     out.print(t)
     for fix in report["fixes"]:

@@ -29,6 +29,12 @@ def eval_cmd(
     chains: Annotated[
         Optional[int], typer.Option("--chains", "-n", min=1, help="Chains of 5 instructions (CALVIN: 1000).")
     ] = None,
+    chain_ids: Annotated[
+        Optional[str],
+        typer.Option(
+            "--chain-ids", help="These of CALVIN's 1000 chains instead of the first N, e.g. 13,40-59."
+        ),
+    ] = None,
     perturb: Annotated[
         Optional[str],
         typer.Option(
@@ -39,11 +45,25 @@ def eval_cmd(
         bool, typer.Option("--paired", help="Run a clean control arm on the same chains and seeds.")
     ] = False,
     env: Annotated[
-        Optional[str], typer.Option("--env", help="builtin (pybullet mimic) or calvin (real calvin_env).")
+        Optional[str],
+        typer.Option(
+            "--env",
+            help="builtin (pybullet mimic), calvin (real calvin_env), or module:factory for another simulator "
+            "(factory(EvalConfig) returns an object with reset_to/step/start_subtask/solved/describe/close).",
+        ),
     ] = None,
     calvin_root: Annotated[
         Optional[Path],
-        typer.Option("--calvin-root", help="CALVIN split folder or calvin_env repo (--env calvin)."),
+        typer.Option(
+            "--calvin-root",
+            help="CALVIN split (validation/) or dataset folder (task_D_D), or calvin_env repo.",
+        ),
+    ] = None,
+    calvin_env_repo: Annotated[
+        Optional[Path],
+        typer.Option(
+            "--calvin-env-repo", help="calvin_env checkout whose conf/ builds a split without .hydra."
+        ),
     ] = None,
     calvin_python: Annotated[
         Optional[Path],
@@ -99,9 +119,14 @@ def eval_cmd(
       gevrm eval --policy random --chains 20 --perturb rotation --paired --workers 2
       gevrm eval --policy gevrm --checkpoint runs/policy/checkpoints/last --perturb all --resume
       gevrm eval --policy expert --chains 2 --perturb rotation --rerun       # writes OUT/rollouts.rrd
+      gevrm eval --env calvin --calvin-root task_D_D --calvin-python ~/calvin/.venv/bin/python --chain-ids 13,40-59
     """
     from gevrm_cli.config import load_config
+    from gevrm_cli.errors import ConfigError
     from gevrm_cli.evaluation.runner import EvalConfig, run_eval
+
+    if chain_ids is not None and chains is not None:
+        raise ConfigError("--chain-ids", chain_ids, "names the chains itself: drop --chains")
     from gevrm_cli.utils import to_json_text
 
     cfg = load_config(
@@ -111,11 +136,13 @@ def eval_cmd(
         policy=policy,
         checkpoint=checkpoint,
         chains=chains,
+        chain_ids=chain_ids,
         perturb=perturb,
         paired=paired or None,
         env=env,
         calvin_root=calvin_root,
         calvin_python=calvin_python,
+        calvin_env_repo=calvin_env_repo,
         scene=scene,
         renderer=renderer,
         static_size=static_size,

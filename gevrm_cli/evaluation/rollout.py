@@ -56,7 +56,7 @@ class BuiltinEvalEnv:
         gripper_size: int = 84,
         renderer: str = "tiny",
         seed: int = 0,
-        button_bug: bool = False,
+        button_bug: bool = True,
     ) -> None:
         from gevrm_cli.sim.env import TabletopEnv
         from gevrm_cli.sim.tasks import Tasks
@@ -153,6 +153,7 @@ class ChainResult:
     perturb_seed: int | None = None
     perturb_params: list[Any] = field(default_factory=list)  # drawn at the first step of each subtask
     elapsed_s: float = 0.0
+    start_hash: str | None = None  # `start_state_hash` of the first observation: equal across paired arms
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -169,6 +170,22 @@ def _plain(v: Any) -> Any:
     if isinstance(v, np.ndarray):
         return v.tolist()
     return v
+
+
+def start_state_hash(obs: dict[str, Any]) -> str:
+    """sha256 (16 hex) of an observation's images (by camera name), ``robot_obs`` and ``scene_obs`` bytes."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in sorted(obs.get("rgb_obs", {})):
+        img = np.ascontiguousarray(obs["rgb_obs"][name])
+        h.update(f"{name}{img.shape}{img.dtype}".encode())
+        h.update(img.tobytes())
+    for key in ("robot_obs", "scene_obs"):
+        if key in obs:
+            h.update(key.encode())
+            h.update(np.ascontiguousarray(obs[key], dtype=np.float64).tobytes())
+    return h.hexdigest()[:16]
 
 
 def instruction_for(task: str) -> str:
@@ -271,6 +288,7 @@ def run_chain(
         if callable(seed_fn):
             seed_fn(policy_seed)
         obs = env.reset_to(condition)  # once per chain: subtasks continue from the previous end state
+        res.start_hash = start_state_hash(obs)
         if observer is not None:
             observer.start_chain(chain, [instruction_for(t) for t in tasks], arm=arm)
         if perturber is not None:

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from gevrm_cli.config import to_dict
-from gevrm_cli.errors import ConfigError
+from gevrm_cli.errors import ConfigError, GevrmError
 from gevrm_cli.evaluation import report as rep
 from gevrm_cli.evaluation.rollout import ChainResult, run_chain
 from gevrm_cli.evaluation.sequences import EP_LEN, NUM_SEQUENCES, eval_chains, sequences_sha256
@@ -41,7 +41,7 @@ PERTURB_CHOICES = ("none", *PERTURBATION_KINDS, "all")
 # Fields that change what a chain does; a --resume must match them (chains/workers/out/video may change).
 RESULT_FIELDS = (
     "policy", "checkpoint", "seed", "resample", "cameras", "env", "scene", "renderer", "static_size",
-    "gripper_size", "button_bug", "ep_len", "calvin_root", "device",
+    "gripper_size", "button_bug", "ep_len", "calvin_root", "calvin_env_repo", "device",
 )  # fmt: skip
 
 
@@ -55,6 +55,8 @@ class EvalConfig:
     """Checkpoint file/folder handed to the policy factory."""
     chains: int = NUM_SEQUENCES
     """Chains of 5 instructions: the first N of CALVIN's 1000 (the protocol uses 1000)."""
+    chain_ids: str | None = None
+    """Evaluate these chains of CALVIN's 1000 instead of the first N, e.g. "13,40-59" (rerun failures)."""
     seed: int = 0
     """Seeds the policy and the perturbations per chain (initial states are CALVIN's own)."""
     workers: int = 0
@@ -68,7 +70,8 @@ class EvalConfig:
     cameras: tuple[str, ...] = ("rgb_static",)
     """Observation images the perturbation applies to."""
     env: str = "builtin"
-    """builtin (gevrm's pybullet mimic), calvin (the real calvin_env), or module:factory (factory(cfg) -> EvalEnv)."""
+    """builtin (gevrm's pybullet mimic), calvin (the real calvin_env), or module:factory (factory(cfg) -> EvalEnv,
+    see rollout.EvalEnv)."""
     scene: str = "D"
     """Evaluation scene (CALVIN evaluates on D)."""
     renderer: str = "tiny"
@@ -77,8 +80,9 @@ class EvalConfig:
     """Static camera image side (CALVIN: 200)."""
     gripper_size: int = 84
     """Gripper camera image side (CALVIN: 84); 0 renders none."""
-    button_bug: bool = False
-    """Replicate the pinned calvin_env button bug (calvin.md §3.9)."""
+    button_bug: bool = True
+    """Builtin env: reset the button's logical state to OFF whatever the LED shows, as the pinned calvin_env
+    does, so turn_off_led from a lit LED takes two presses (calvin.md §3.9); false: HEAD's fixed logic."""
     ep_len: int = EP_LEN
     """Step budget per subtask (CALVIN: 360)."""
     out: Path = Path("runs/eval")
@@ -92,7 +96,10 @@ class EvalConfig:
     video_count: int = 3
     """How many chains per arm get a video when video_dir is set."""
     calvin_root: Path | None = None
-    """--env calvin: a CALVIN dataset split folder (with .hydra/merged_config.yaml) or the calvin_env repo."""
+    """--env calvin: a CALVIN split (validation/) or dataset folder (task_D_D), or the calvin_env repo."""
+    calvin_env_repo: Path | None = None
+    """--env calvin: calvin_env checkout whose conf/ builds the env for a split without .hydra (default:
+    the one calvin_env is imported from)."""
     calvin_python: Path | None = None
     """--env calvin: a Python that can import calvin_env, to run it out of process."""
     device: str = "cpu"
@@ -121,6 +128,29 @@ class EvalConfig:
             raise ConfigError("static_size", self.static_size, "image sizes must be >= 0")
         self.cameras = tuple(self.cameras)
         self.arms()  # validates perturb
+        self.chain_list()  # validates chain_ids
+
+    def chain_list(self) -> list[int]:
+        """The chain indices evaluated: ``chain_ids`` ("13,40-59"), else the first ``chains``."""
+        if self.chain_ids is None:
+            return list(range(self.chains))
+        ids: list[int] = []
+        for part in str(self.chain_ids).replace(" ", "").split(","):
+            lo, sep, hi = part.partition("-")
+            try:
+                a, b = int(lo), int(hi) if sep else int(lo)
+            except ValueError:
+                raise ConfigError("chain_ids", self.chain_ids, f"{part!r} is not N or N-M") from None
+            if not 0 <= a <= b < NUM_SEQUENCES:
+                raise ConfigError(
+                    "chain_ids", self.chain_ids, f"{part!r}: ids are 0-{NUM_SEQUENCES - 1}, low-high"
+                )
+            ids += [i for i in range(a, b + 1) if i not in ids]
+        return sorted(ids)
+
+    def chain_pool(self) -> int:
+        """How many of CALVIN's chains the indices refer to (``eval_chains(n)``)."""
+        return NUM_SEQUENCES if self.chain_ids is not None else self.chains
 
     def arms(self) -> list[str]:
         """Arms in report order: clean first when it runs, then the perturbations."""
@@ -159,6 +189,15 @@ def seed_for(seed: int, chain: int, kind: str | None = None) -> int:
     """A 32-bit seed for (seed, chain[, perturbation]) via numpy's SeedSequence (stable across versions)."""
     key = (chain,) if kind is None else (chain, 1 + PERTURBATION_KINDS.index(kind))
     return int(np.random.SeedSequence(entropy=seed, spawn_key=key).generate_state(1)[0])
+
+
+def start_state_mismatches(recs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Chains whose arms saw different first observations (records without a hash are not compared)."""
+    by_chain: dict[int, dict[str, str]] = {}
+    for r in recs:
+        if r.get("start_hash"):
+            by_chain.setdefault(int(r["chain"]), {})[r["arm"]] = r["start_hash"]
+    return [{"chain": c, "hashes": h} for c, h in sorted(by_chain.items()) if len(set(h.values())) > 1]
 
 
 def config_key(cfg: EvalConfig) -> str:
@@ -226,7 +265,7 @@ def _close_worker() -> None:
 
 def run_unit(cfg: EvalConfig, arm: str, chain: int, observer: Any = None) -> dict[str, Any]:
     """Run (arm, chain) in this process and return its JSONL record."""
-    condition, tasks = eval_chains(cfg.chains)[chain]
+    condition, tasks = eval_chains(cfg.chain_pool())[chain]
     st = _state(cfg)
     policy_seed = seed_for(cfg.seed, chain)
     if "torch" in sys.modules:  # learned policies sample with torch's global generator
@@ -236,7 +275,7 @@ def run_unit(cfg: EvalConfig, arm: str, chain: int, observer: Any = None) -> dic
         perturb_seed = seed_for(cfg.seed, chain, arm)
         perturber = _make_perturber(cfg, arm, perturb_seed)
     video = None
-    if cfg.video_dir is not None and chain < cfg.video_count:
+    if cfg.video_dir is not None and cfg.chain_list().index(chain) < cfg.video_count:
         video = Path(cfg.video_dir) / f"{arm}_chain{chain:04d}.mp4"
     res: ChainResult = run_chain(
         st["env"], st["policy"], chain, condition, tasks, arm=arm, perturber=perturber,
@@ -352,9 +391,17 @@ def _meta(cfg: EvalConfig, chains: list[int], recs: list[dict[str, Any]]) -> dic
         "chains": len(chains),
         "chain_indices": chains,
         "sequences_sha256": sequences_sha256(eval_chains(NUM_SEQUENCES)),
-        "chain_source": "first N of CALVIN get_sequences(1000)"
+        "chain_ids": cfg.chain_ids,
+        "chain_source": "--chain-ids of CALVIN get_sequences(1000)"
+        if cfg.chain_ids is not None
+        else "first N of CALVIN get_sequences(1000)"
         if cfg.chains <= NUM_SEQUENCES
         else "get_sequences(N)",
+        "start_state_sha256": [
+            next((r.get("start_hash") for r in recs if r["chain"] == c), None) for c in chains
+        ],
+        "start_state_check": "sha256 of each chain's first observation (images, robot_obs, scene_obs), "
+        "equal across arms",
         "ep_len": cfg.ep_len,
         "instruction_rule": "CALVIN validation annotation [0] per task",
         "perturbed_cameras": list(cfg.cameras),
@@ -414,8 +461,8 @@ def run_eval(cfg: EvalConfig, progress: Progress | None = None, observer: Any = 
         write_json(out / "eval_config.json", to_dict(cfg))
     arms = cfg.arms()
     key = config_key(cfg)
-    all_chains = list(range(cfg.chains))
-    mine = [c for c in all_chains if c % world == rank]
+    all_chains = cfg.chain_list()
+    mine = [c for i, c in enumerate(all_chains) if i % world == rank]
     units = [(a, c) for c in mine for a in arms]  # chain-major: a killed run leaves paired arms together
     done = _load_done(out, key)
     todo = [u for u in units if u not in done]
@@ -468,7 +515,16 @@ def run_eval(cfg: EvalConfig, progress: Progress | None = None, observer: Any = 
         records = _load_done(out, key)
     recs = [records[u] for u in sorted(expected, key=lambda u: (u[1], arms.index(u[0])))]
     report = rep.build_report(recs, arms, _meta(cfg, all_chains, recs))
+    mismatched = start_state_mismatches(recs)
+    if mismatched:
+        report["start_state_mismatch"] = mismatched
     results_json = write_json(out / "results.json", report)
+    if mismatched:
+        c = mismatched[0]
+        raise GevrmError(
+            f"{results_json}: the arms of {len(mismatched)} chain(s) started from different states (chain "
+            f"{c['chain']}: {c['hashes']}); the paired comparison is invalid (env_info in chains.jsonl says what ran)"
+        )
     results_md = out / "results.md"
     with atomic_path(results_md) as tmp:
         tmp.write_text(rep.markdown(report))

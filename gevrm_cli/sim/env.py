@@ -23,7 +23,8 @@ target pose, the gripper is ±1; absolute actions are ``((x, y, z), (ex, ey, ez)
 Deviations: our own primitive geometry (not CALVIN's meshes), standard Panda fingers with added
 fingertips (TCP 0.14 m below the flange as in ``panda_longer_finger``), no tactile or depth cameras,
 the switch slides sideways on the desk instead of up a post, and the button bug of the pinned
-calvin_env (calvin.md §3.9) is off by default (``button_bug=True`` turns it on).
+calvin_env (calvin.md §3.9) is off by default here (``button_bug=True`` turns it on; the evaluation env
+turns it on by default to match calvin_env).
 """
 
 from __future__ import annotations

@@ -105,7 +105,9 @@ def test_subprocess_env_speaks_to_a_fake_server(fake_server: Path) -> None:
         with pytest.raises(RuntimeError, match="action out of range"):
             env.step(np.array([9.0, 0, 0, 0, 0, 0, 1]))
         env.step(np.zeros(7))  # the server survives a failed request
-        assert env.describe() == {"env": "calvin", "renderer": "tiny", "fake": True, "mode": "out-of-process"}
+        desc = env.describe()
+        assert desc["fake"] and desc["mode"] == "out-of-process"
+        assert desc["render_fingerprint"]["frame"] == "chain 0 start, static camera, 8x8"
     finally:
         env.close()
     assert env.proc.returncode == 0
@@ -124,6 +126,7 @@ def test_run_eval_with_env_calvin_out_of_process(fake_server: Path, tmp_path: Pa
     python = tmp_path / "calvin_python"
     python.write_text(f'#!/bin/sh\nexec "{sys.executable}" "{fake_server}"\n')
     python.chmod(python.stat().st_mode | stat.S_IEXEC)
+    (tmp_path / "conf").mkdir()  # --calvin-root must look like a calvin_env repo or a split
     cfg = EvalConfig(policy="random", env="calvin", calvin_root=tmp_path, calvin_python=python, chains=3,
                      ep_len=8, out=tmp_path / "eval")  # fmt: skip
     result = run_eval(cfg)
@@ -136,6 +139,7 @@ def test_run_eval_with_env_calvin_out_of_process(fake_server: Path, tmp_path: Pa
 def test_make_calvin_env_errors(tmp_path: Path) -> None:
     import importlib.util
 
+    (tmp_path / "conf").mkdir()
     with pytest.raises(ConfigError, match="scene D only"):
         ad.make_calvin_env(EvalConfig(env="calvin", calvin_root=tmp_path, scene="A", out=tmp_path))
     with pytest.raises(ConfigError, match="calvin-root"):
@@ -144,3 +148,25 @@ def test_make_calvin_env_errors(tmp_path: Path) -> None:
         with pytest.raises(MissingPackageError, match="calvin-python"):
             ad.make_calvin_env(EvalConfig(env="calvin", calvin_root=tmp_path, out=tmp_path))
     assert ad.server_command("py", tmp_path)[2] == os.path.abspath(ad.__file__)
+
+
+def test_calvin_root_forms_and_scene_check(tmp_path: Path) -> None:
+    ds = tmp_path / "task_D_D"
+    (ds / "validation" / ".hydra").mkdir(parents=True)
+    (ds / "validation" / ".hydra" / "merged_config.yaml").write_text("env: {}\n")
+    assert ad.find_split(ds) == ("hydra", ds / "validation")  # dataset root -> its validation split
+    bare = tmp_path / "repacked" / "validation"
+    bare.mkdir(parents=True)
+    np.save(bare / "scene_info.npy", {"calvin_scene_A": [0, 9]}, allow_pickle=True)
+    assert ad.find_split(bare.parent) == ("bare", bare)
+    with pytest.raises(ConfigError, match="calvin_scene_A; CALVIN evaluates on calvin_scene_D"):
+        ad.check_root(bare.parent)
+    np.save(bare / "scene_info.npy", {"calvin_scene_D": [0, 9]}, allow_pickle=True)
+    ad.check_root(bare)
+    with pytest.raises(ConfigError, match="neither a CALVIN split"):
+        ad.check_root(tmp_path / "nothing")
+    cmd = ad.server_command("py", bare, renderer="egl", static_size=0, gripper_size=84, conf_repo=None)
+    assert cmd[-6:] == ["--renderer", "egl", "--static-size", "0", "--gripper-size", "84"]
+    cfg = EvalConfig(env="calvin", calvin_root=bare, button_bug=False, out=tmp_path)
+    with pytest.raises(ConfigError, match="button_bug"):
+        ad.make_calvin_env(cfg)

@@ -23,7 +23,8 @@ target pose, the gripper is ±1; absolute actions are ``((x, y, z), (ex, ey, ez)
 Deviations: our own primitive geometry (not CALVIN's meshes), standard Panda fingers with added
 fingertips (TCP 0.14 m below the flange as in ``panda_longer_finger``), no tactile or depth cameras,
 the switch slides sideways on the desk instead of up a post, and the button bug of the pinned
-calvin_env (calvin.md §3.9) is off by default (``button_bug=True`` turns it on).
+calvin_env (calvin.md §3.9) is off by default here (``button_bug=True`` turns it on; the evaluation env
+turns it on by default to match calvin_env).
 """
 
 from __future__ import annotations
@@ -194,7 +195,9 @@ class TabletopEnv:
 
         ``scene_obs`` None: doors closed, lights off, blocks placed at random (non-touching) on the desk
         and shelves with ``self.rng``. ``robot_obs`` None: CALVIN's fixed evaluation pose (calvin.md §2.4).
+        The result depends on the arguments only, never on what ran before (see ``_clear_history``).
         """
+        self._clear_history()
         self._reset_scene(scene_obs)
         self._reset_robot(sc.DEFAULT_ROBOT_OBS if robot_obs is None else np.asarray(robot_obs, dtype=float))
         self.p.stepSimulation()
@@ -203,6 +206,17 @@ class TabletopEnv:
         self.p.performCollisionDetection()
         self._update_scene()
         return self.get_obs()
+
+    def _clear_history(self) -> None:
+        """Drop the contacts an earlier episode left cached: their impulses warm-start the solver, so a
+        reset to the same state would otherwise step differently (paired evaluation arms, --workers).
+        Moving the robot and the blocks out of reach of each other and the desk releases every pair."""
+        p = self.p
+        base = p.getBasePositionAndOrientation(self.robot)
+        for k, uid in enumerate([self.robot, *self.blocks.values()]):
+            p.resetBasePositionAndOrientation(uid, (10.0 + 5 * k, 10.0, 10.0), (0, 0, 0, 1))
+        p.performCollisionDetection()
+        p.resetBasePositionAndOrientation(self.robot, *base)
 
     def _reset_scene(self, scene_obs: np.ndarray | None) -> None:
         p, tj = self.p, self.table_joints

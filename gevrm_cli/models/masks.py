@@ -12,15 +12,27 @@ Fixes over upstream (house style §10): ``Tq = max(1, T // 4)`` so the quarter t
 (head_tail types on T = 2 fall back to the head frame); randomness comes from an explicit
 ``torch.Generator``; the caller's ratio dict is copied, never mutated.
 
+Inference conditions on a fixed prefix: Algorithm 1 gives the planner 5 pixel frames = 2 latent
+frames. ``quarter_head`` conditions 1..max(1, T//4) latents, so at 17-frame clips (T = 5) that
+pattern is never drawn by it (0.1 % of all masks, from ``random``) and at 51 frames (T = 15) in a
+quarter of them. The extra type ``condition_prefix`` conditions exactly the first C latents, C drawn
+uniformly from ``condition_latents`` (LATENT frames), so the test-time pattern has a rate that does
+not depend on the clip length. :meth:`MaskGenerator.prefix_rate` is the exact probability of the
+pattern "first C latents given, the rest generated"; a planner *trains on* C at length T when that
+rate is at least :data:`MIN_CONDITION_RATE` (checked by :func:`check_condition_latents` when a
+planner is trained and before goals are generated).
+
     gen = MaskGenerator(MaskConfig())                     # GEVRM ratios
     mask = gen.get_masks(batch=8, num_frames=15, generator=g)    # (8, 15) bool
+    gen.prefix_rate(num_frames=15, cond=2)                # 0.25...: P(mask == [F, F, T, ..., T])
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
+import numpy as np
 import torch
 
 from gevrm_cli.errors import ConfigError
@@ -37,7 +49,12 @@ MASK_TYPES: tuple[str, ...] = (
     "image_head",
     "image_tail",
     "image_head_tail",
+    "condition_prefix",
 )
+
+MIN_CONDITION_RATE = 0.10
+"""A planner trains on "first C latents given" at length T when at least this fraction of its
+training masks is exactly that pattern (``MaskGenerator.prefix_rate``)."""
 
 
 @dataclass
@@ -64,12 +81,26 @@ class MaskConfig:
     """The last frame."""
     image_head_tail: float = 0.05
     """First and last frame."""
+    condition_prefix: float = 0.0
+    """Exactly the first C latent frames, C uniform over ``condition_latents`` (values < T): the
+    test-time conditioning pattern. Not in the paper's table (0 keeps its ratios); the embedded
+    recipe moves 0.25 of quarter_head here, so "first h frames" keeps its 75 %."""
+    condition_latents: list[int] = field(default_factory=lambda: [2])
+    """Condition lengths in LATENT frames that condition_prefix draws (2 = Algorithm 1's 5 pixel
+    frames with the Open-Sora VAE: 1 + 4k pixel frames -> 1 + k latents)."""
 
     def __post_init__(self) -> None:
         validate_ratios(self.as_dict())
+        lat = list(self.condition_latents)
+        if not lat or any(int(c) != c or c < 1 for c in lat):
+            raise ConfigError(
+                "masks.condition_latents", lat, "must be a non-empty list of latent counts >= 1"
+            )
+        self.condition_latents = sorted({int(c) for c in lat})
 
     def as_dict(self) -> dict[str, float]:
-        return {f.name: float(getattr(self, f.name)) for f in fields(self)}
+        """The type -> probability table (without ``condition_latents``)."""
+        return {f.name: float(getattr(self, f.name)) for f in fields(self) if f.name in MASK_TYPES}
 
 
 def validate_ratios(ratios: Mapping[str, float]) -> dict[str, float]:
@@ -98,6 +129,36 @@ def _randint(lo: int, hi: int, g: torch.Generator | None) -> int:
     return int(torch.randint(lo, hi + 1, (1,), generator=g, device=_dev(g)).item())
 
 
+def _random_prefix_prob(T: int, C: int) -> float:
+    """``random`` type: each frame is clean with rate r ~ U(0.1, 0.9); an all-clean draw gets its
+    last frame generated. P(prefix C) = E[r^C (1-r)^(T-C)] (+ E[r^T] when C = T - 1)."""
+    r = np.polynomial.Polynomial([0.0, 1.0])
+    f = r**C * (1 - r) ** (T - C)
+    if C == T - 1:
+        f = f + r**T
+    F = f.integ()
+    return float((F(0.9) - F(0.1)) / 0.8)
+
+
+def check_condition_latents(masks: MaskConfig, num_latents: int, what: str = "planner.masks") -> None:
+    """Raise a one-line ConfigError unless every ``masks.condition_latents`` C is trained on at
+    clips of ``num_latents`` latent frames (C < T and prefix rate >= MIN_CONDITION_RATE)."""
+    gen = MaskGenerator(masks)
+    for c in masks.condition_latents:
+        if c >= num_latents:
+            raise ConfigError(
+                f"{what}.condition_latents", masks.condition_latents,
+                f"{c} condition latent frames leave nothing to generate in clips of {num_latents} latent frames",
+            )  # fmt: skip
+        rate = gen.prefix_rate(num_latents, c)
+        if rate < MIN_CONDITION_RATE:
+            raise ConfigError(
+                f"{what}.condition_prefix", masks.condition_prefix,
+                f"the first {c} latent frames are the whole conditioning in {rate:.2%} of training masks at "
+                f"{num_latents} latent frames (need >= {MIN_CONDITION_RATE:.0%}); raise condition_prefix",
+            )  # fmt: skip
+
+
 def _dev(g: torch.Generator | None) -> torch.device | None:
     """Draw on the generator's device (a CUDA generator cannot fill a CPU tensor)."""
     return g.device if g is not None else None
@@ -106,10 +167,17 @@ def _dev(g: torch.Generator | None) -> torch.device | None:
 class MaskGenerator:
     """Draws (B, T) bool masks; True = generated frame, False = clean conditioning frame."""
 
-    def __init__(self, ratios: MaskConfig | Mapping[str, float] | None = None) -> None:
+    def __init__(
+        self,
+        ratios: MaskConfig | Mapping[str, float] | None = None,
+        condition_latents: list[int] | None = None,
+    ) -> None:
         if ratios is None:
             ratios = MaskConfig()
         raw = ratios.as_dict() if isinstance(ratios, MaskConfig) else dict(ratios)
+        if condition_latents is None:
+            condition_latents = ratios.condition_latents if isinstance(ratios, MaskConfig) else [2]
+        self.condition_latents = tuple(sorted({int(c) for c in condition_latents}))
         self.ratios = validate_ratios(raw)
         names = [n for n in (*MASK_TYPES, "identity") if n in self.ratios]
         self.names = tuple(names)
@@ -160,6 +228,10 @@ class MaskGenerator:
             mask[0] = False
             if T > 2:
                 mask[-1] = False
+        elif kind == "condition_prefix":
+            choices = self._prefix_choices(T)
+            c = choices[_randint(0, len(choices) - 1, g)] if choices else 1  # none fits: the first frame
+            mask[:c] = False
         elif kind == "intepolate":
             mask[_randint(0, 1, g) :: 2] = False
         elif kind == "random":
@@ -170,6 +242,34 @@ class MaskGenerator:
         else:
             raise ValueError(f"unknown mask type {kind!r}")
         return mask
+
+    def _prefix_choices(self, T: int) -> list[int]:
+        return [c for c in self.condition_latents if c < T]
+
+    def prefix_rate(self, num_frames: int, cond: int) -> float:
+        """Exact P(mask == first ``cond`` latents clean, the other ``num_frames - cond`` generated).
+
+        Sums, over the mask types, the type's probability times the chance that its draw is exactly
+        that prefix (derived from :meth:`make_mask`; ``tests/models/test_masks.py`` checks it
+        against sampled masks for every type).
+        """
+        T, C = int(num_frames), int(cond)
+        if T <= 1 or not 1 <= C < T:
+            return 0.0
+        tq = max(1, T // 4)
+        p: dict[str, float] = {
+            "quarter_head": 1.0 / tq if tq >= C else 0.0,
+            "quarter_random": 1.0 / tq / (T - C + 1) if tq >= C else 0.0,
+            "quarter_head_tail": 1.0 if T == 2 else 0.0,  # T = 2 falls back to the head frame
+            "image_random": 1.0 / T if C == 1 else 0.0,
+            "image_head": 1.0 if C == 1 else 0.0,
+            "image_head_tail": 1.0 if T == 2 else 0.0,
+            "intepolate": 0.5 if T == 2 else 0.0,  # offset 0 of every-other-frame, T = 2: frame 0 only
+            "random": _random_prefix_prob(T, C),
+        }
+        choices = self._prefix_choices(T)
+        p["condition_prefix"] = 1.0 / len(choices) if C in choices else float(not choices and C == 1)
+        return float(sum(self.ratios.get(name, 0.0) * q for name, q in p.items()))
 
     def get_masks(
         self,

@@ -118,6 +118,8 @@ class PlannerConfig:
             vae=VideoVAEConfig.tiny(),
             stdit=STDiTConfig.from_preset("tiny"),
             text=TextConfig(kind="hash", hash=HashTextConfig(dim=32, max_length=16)),
+            # Short clips: quarter_head alone never conditions 2 latents at T < 8 (masks.py).
+            masks=MaskConfig(quarter_head=0.5, condition_prefix=0.25),
         )
         kw.update(overrides)
         return cls(**kw)

@@ -29,6 +29,7 @@ from gevrm_cli import __version__
 from gevrm_cli.config import from_dict
 from gevrm_cli.data import schema as S
 from gevrm_cli.errors import ConfigError, DatasetFormatError, GevrmError
+from gevrm_cli.models.algorithm1 import check_planner_condition
 from gevrm_cli.models.planner import Planner, PlannerConfig
 from gevrm_cli.models.text import TextEncoder
 from gevrm_cli.models.vae3d import check_frame_count
@@ -83,9 +84,10 @@ class GenerateConfig:
     out: str = "gen.h5"
     """Generated-goals HDF5 to write."""
     condition_frames: int = 5
-    """Given context frames at the start of each clip (GEVRM test table: 5)."""
+    """Given context PIXEL frames at the start of each clip (GEVRM test table: 5 = 2 latent frames);
+    must be a conditioning the planner's training masks cover (models/algorithm1.py)."""
     frames: int | None = None
-    """Total frames per clip, context included (default: the planner's training length)."""
+    """Total PIXEL frames per clip, context included (default: the planner's training length)."""
     steps: int | None = None
     """Euler steps (default: the planner's flow.num_sampling_steps; GEVRM: 50)."""
     cfg_scale: float | None = None
@@ -120,6 +122,8 @@ class GenerateResult:
     samples: int
     frames: int
     condition_frames: int
+    conditioning: dict[str, Any]
+    """Condition and clip lengths in pixel and latent frames, and the training-mask rate of the pattern."""
     size: int
     steps: int
     cfg_scale: float
@@ -147,6 +151,7 @@ def generate_goals(cfg: GenerateConfig, progress: Progress | None = None) -> Gen
         raise ConfigError(
             "--condition-frames", cfg.condition_frames, f"must be smaller than --frames ({frames})"
         )
+    conditioning = check_planner_condition(planner.cfg, cfg.condition_frames, frames, "--condition-frames")
     steps = cfg.steps or planner.cfg.flow.num_sampling_steps
     cfg_scale = planner.cfg.flow.cfg_scale if cfg.cfg_scale is None else cfg.cfg_scale
 
@@ -179,6 +184,7 @@ def generate_goals(cfg: GenerateConfig, progress: Progress | None = None) -> Gen
                 "format_version": S.GENERATED_VERSION,
                 "fps": float(planner.cfg.fps),
                 "condition_frames": int(cfg.condition_frames),
+                "condition_latents": int(conditioning["condition_latents"]),
                 "planner": planner_id,
                 "steps": int(steps),
                 "cfg_scale": float(cfg_scale),
@@ -211,6 +217,7 @@ def generate_goals(cfg: GenerateConfig, progress: Progress | None = None) -> Gen
         samples=n,
         frames=frames,
         condition_frames=cfg.condition_frames,
+        conditioning=conditioning,
         size=size,
         steps=steps,
         cfg_scale=cfg_scale,

@@ -22,6 +22,7 @@ import torch
 from gevrm_cli.config import from_dict, to_dict
 from gevrm_cli.data.reader import open_dataset
 from gevrm_cli.errors import ConfigError
+from gevrm_cli.models.masks import MaskGenerator, check_condition_latents
 from gevrm_cli.models.planner import Planner, PlannerConfig, build_text_encoder
 from gevrm_cli.models.text import CachedTextEncoder, TextEmbeddingCache
 from gevrm_cli.models.vae3d import VideoVAEConfig, check_frame_count
@@ -52,9 +53,23 @@ class PlannerTrainConfig:
     """Optimizer, schedule, checkpoints (GEVRM: lr 1e-4, EMA 0.99, eps 1e-15, warm-up 1000, batch 6)."""
 
     def __post_init__(self) -> None:
-        check_frame_count(self.clips.frames, "clips.frames", self.planner.vae.micro_frame_size)
+        t_lat = check_frame_count(self.clips.frames, "clips.frames", self.planner.vae.micro_frame_size)
         if self.clips.frames < 2:
             raise ConfigError("clips.frames", self.clips.frames, "the planner needs clips of >= 2 frames")
+        if not self.init:  # with --init the checkpoint's masks train (checked in build_planner)
+            check_condition_latents(self.planner.masks, t_lat)
+
+
+def mask_conditioning(pcfg: PlannerConfig, clips: ClipsConfig) -> dict[str, Any]:
+    """What the training masks give the test-time conditioning (stored in the run's config)."""
+    t_lat = check_frame_count(clips.frames, "clips.frames", pcfg.vae.micro_frame_size)
+    gen = MaskGenerator(pcfg.masks)
+    return {
+        "unit": "latent frames",
+        "clip_latents": t_lat,
+        "condition_latents": list(pcfg.masks.condition_latents),
+        "prefix_rate": {str(c): round(gen.prefix_rate(t_lat, c), 6) for c in pcfg.masks.condition_latents},
+    }
 
 
 class TrainablePlanner(Planner):
@@ -91,6 +106,8 @@ def _planner_config(
 
 def build_planner(cfg: PlannerTrainConfig, fps: float) -> TrainablePlanner:
     pcfg, state = _planner_config(cfg, fps)
+    mf = pcfg.vae.micro_frame_size
+    check_condition_latents(pcfg.masks, check_frame_count(cfg.clips.frames, "clips.frames", mf))
     text = CachedTextEncoder(
         TextEmbeddingCache(), fallback=build_text_encoder(pcfg.text)
     )  # per-instruction cache
@@ -141,6 +158,7 @@ def train_planner(cfg: PlannerTrainConfig, progress: Progress | None = None) -> 
         "kind": "planner",
         "planner": to_dict(planner.cfg),
         "clips": to_dict(cfg.clips),
+        "mask_conditioning": mask_conditioning(planner.cfg, cfg.clips),
         "data": cfg.data,
         "vae": cfg.vae,
         "init": cfg.init,

@@ -24,6 +24,10 @@ planner:
     image_head: 0.025
     image_tail: 0.025
     image_head_tail: 0.05
+    # Not in the paper's table: at 51 frames (15 latents) quarter_head alone gives the test-time pattern
+    # (first 2 latents = 5 condition pixel frames) in 25 % of masks, above the checked 10 %.
+    condition_prefix: 0.0
+    condition_latents: [2]  # latent frames
   fps: 30.0
 clips:
   camera: rgb_static

@@ -18,7 +18,12 @@ planner:
     kind: hash
     hash: {dim: 32, max_length: 16}
   flow: {num_sampling_steps: 20, cfg_scale: 2.0}
-  # masks: GEVRM ratios (the dataclass defaults: quarter_head 0.75, ...)
+  # GEVRM ratios, except that 0.25 of quarter_head goes to condition_prefix (exactly the first 2 latent
+  # frames = Algorithm 1's 5 condition pixel frames): at 17-frame clips (5 latents) quarter_head only ever
+  # conditions 1 latent, so the test-time pattern would appear in 0.1 % of masks instead of 25 %.
+  masks: {random: 0.025, intepolate: 0.025, quarter_random: 0.025, quarter_head: 0.5, quarter_tail: 0.025,
+          quarter_head_tail: 0.05, image_random: 0.0, image_head: 0.025, image_tail: 0.025, image_head_tail: 0.05,
+          condition_prefix: 0.25, condition_latents: [2]}
 clips:
   camera: rgb_static
   frames: 17

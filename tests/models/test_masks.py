@@ -103,3 +103,53 @@ def test_bad_ratios_raise() -> None:
         MaskGenerator({"quarter_head": 0.8, "image_head": 0.3})
     with pytest.raises(ConfigError, match=r"\[0, 1\]"):
         MaskConfig(quarter_head=1.5)
+
+
+# ------------------------------------------------------------------ the test-time conditioning pattern
+
+
+def _prefix_freq(gen: MaskGenerator, T: int, C: int, n: int, seed: int) -> float:
+    want = torch.ones(T, dtype=torch.bool)
+    want[:C] = False
+    masks = gen.get_masks(n, T, generator=_g(seed))
+    return float((masks == want).all(dim=1).float().mean())
+
+
+@pytest.mark.parametrize("T", [2, 3, 5, 15])
+def test_prefix_rate_matches_sampled_masks_for_every_type(T: int) -> None:
+    # Each type alone (probability 1), so every branch of prefix_rate is checked against make_mask.
+    for kind in (*MASK_TYPES, "identity"):
+        gen = MaskGenerator({kind: 1.0}, condition_latents=[1, 2])
+        for C in range(1, T):
+            p, n = gen.prefix_rate(T, C), 3000
+            freq = _prefix_freq(gen, T, C, n, seed=T * 100 + C)
+            sd = math.sqrt(max(p * (1 - p), 1e-4) / n)
+            assert abs(freq - p) <= 4 * sd + 1e-3, (kind, T, C, freq, p)
+
+
+def test_condition_prefix_gives_the_stated_rate_at_every_clip_length() -> None:
+    from gevrm_cli.models.masks import MIN_CONDITION_RATE
+    from gevrm_cli.models.planner import PlannerConfig
+
+    gen = MaskGenerator(PlannerConfig.tiny().masks)  # the embedded recipe's split: condition_prefix 0.25
+    for T in (3, 5, 9, 15, 30):
+        assert gen.prefix_rate(T, 2) >= 0.25 >= MIN_CONDITION_RATE
+    assert _prefix_freq(gen, 5, 2, 4000, seed=7) == pytest.approx(gen.prefix_rate(5, 2), abs=0.03)
+    paper = MaskGenerator(MaskConfig())  # the paper's table: 2 of 5 latents (17 frames) almost never
+    assert paper.prefix_rate(5, 2) < 0.002 and paper.prefix_rate(15, 2) == pytest.approx(0.25, abs=0.005)
+    # condition_latents that do not fit a clip: the first frame instead, never a full mask
+    short = MaskGenerator({"condition_prefix": 1.0}, condition_latents=[4])
+    assert _cond(short.make_mask("condition_prefix", 3, _g())) == [0]
+
+
+def test_check_condition_latents_refuses_untrained_conditioning() -> None:
+    from gevrm_cli.models.masks import check_condition_latents
+
+    check_condition_latents(MaskConfig(), 15)  # paper ratios at 51 frames: 25 %
+    with pytest.raises(ConfigError, match="0.0[0-9]% of training masks at 5 latent frames"):
+        check_condition_latents(MaskConfig(), 5)
+    check_condition_latents(MaskConfig(quarter_head=0.5, condition_prefix=0.25), 5)
+    with pytest.raises(ConfigError, match="leave nothing to generate"):
+        check_condition_latents(MaskConfig(quarter_head=0.5, condition_prefix=0.25), 2)
+    with pytest.raises(ConfigError, match="condition_latents"):
+        MaskConfig(condition_latents=[0])

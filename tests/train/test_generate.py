@@ -58,8 +58,13 @@ def test_generate_writes_contract_file(tiny_h5: Path, tiny_planner, tmp_path: Pa
         assert ctx_err < 60, ctx_err
     summary = json.loads(out.with_suffix(".json").read_text())
     assert summary["samples"] == 2 and summary["frames"] == 9
+    cond = summary["conditioning"]  # 5 of 9 pixel frames = 2 of 3 latents, trained at the recipe's >= 25 %
+    assert (cond["condition_latents"], cond["goal_latents"], cond["frames_unit"]) == (2, 3, "pixel frames")
+    assert cond["train_mask_rate"] >= 0.25
     assert run(argv) == 2  # refuses to overwrite
     assert run([*argv, "--overwrite", "--frames", "8"]) == 2  # illegal frame count: one-line error
+    # 9 condition frames = 3 latents: never a training mask of this planner (condition_latents [2])
+    assert run([*argv, "--overwrite", "--frames", "17", "--condition-frames", "9"]) == 2
 
 
 def test_load_planner_api(tiny_planner) -> None:

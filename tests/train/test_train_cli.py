@@ -41,6 +41,7 @@ def test_train_vae_then_planner_cli(tiny_h5: Path, tmp_path: Path, capsys) -> No
     planner = tmp_path / "planner"
     pbase = ["train", "planner", "--recipe", "recipes/minicalvin/planner.yaml", "--data", str(tiny_h5)]
     pbase += ["--vae", str(vae), "--out", str(planner), *SMALL]
+    pbase += ["--set", "planner.masks.condition_latents=[1]"]  # 5-frame clips are 2 latents: condition 1
     assert run([*pbase, "--steps", "2", "--json"]) == 0
     capsys.readouterr()
     assert run([*pbase, "--steps", "3", "--resume", "--json"]) == 0

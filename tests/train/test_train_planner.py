@@ -7,11 +7,13 @@ from pathlib import Path
 import pytest
 import torch
 
+from gevrm_cli.config import load_config
 from gevrm_cli.errors import ConfigError
+from gevrm_cli.models.masks import MaskConfig
 from gevrm_cli.train import checkpoint as ckpt
-from gevrm_cli.train.planner import train_planner
+from gevrm_cli.train.planner import PlannerTrainConfig, train_planner
 
-from .conftest import one_thread, planner_cfg
+from .conftest import RECIPE, one_thread, planner_cfg
 
 
 def test_planner_loss_drops(tiny_planner) -> None:
@@ -27,9 +29,19 @@ def test_planner_checkpoint_is_self_contained(tiny_planner, tiny_vae: Path) -> N
     state, config = ckpt.load_weights(out)
     assert config["kind"] == "planner" and config["planner"]["fps"] == 30.0
     assert any(k.startswith("vae.") for k in state) and any(k.startswith("stdit.") for k in state)
+    cond = config["mask_conditioning"]  # 9-frame clips = 3 latents; the test-time 2 given in >= 25 %
+    assert cond["unit"] == "latent frames" and cond["clip_latents"] == 3 and cond["prefix_rate"]["2"] >= 0.25
     vae_state, _ = ckpt.load_weights(tiny_vae)
     key = next(k for k in vae_state if k.endswith("weight"))
     assert torch.equal(state["vae." + key], vae_state[key])  # the frozen VAE travelled unchanged
+
+
+def test_planner_config_refuses_untrained_conditioning(tiny_h5: Path, tmp_path: Path) -> None:
+    paper_masks = [f"planner.masks.{k}={v}" for k, v in MaskConfig().as_dict().items()]
+    with pytest.raises(ConfigError, match="0.0[0-9]% of training masks at 5 latent frames"):
+        load_config(PlannerTrainConfig, RECIPE, ["clips.frames=17", *paper_masks], data=str(tiny_h5))
+    with pytest.raises(ConfigError, match="leave nothing to generate"):
+        load_config(PlannerTrainConfig, RECIPE, ["clips.frames=5"], data=str(tiny_h5))
 
 
 def test_planner_refuses_a_planner_as_vae(tiny_h5: Path, tiny_planner, tmp_path: Path) -> None:

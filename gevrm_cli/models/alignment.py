@@ -10,6 +10,13 @@ Details follow SwAV's ``main_swav.py`` (bridge_policy.md C.1, C.4): prototypes r
 no grad at every training forward, temperature 0.1, ε 0.05, 3 Sinkhorn iterations, prototypes
 frozen for the first iterations, and an optional FIFO queue of past embeddings that enlarges the
 Sinkhorn batch (only the current rows are kept as targets).
+
+Under DDP/FSDP the targets are those of the global batch, as SwAV's ``distributed_sinkhorn``: with
+K = 3000 prototypes a per-rank batch of 32 can only spread its mass near uniformly (mean max q ≈ 0.01).
+Each rank all-gathers the detached embeddings of every rank, runs Sinkhorn on [queue; all ranks'
+rows] and keeps its own rows, so 2 ranks with batches a, b get exactly the targets one process gets
+on the batch [a; b]. The queue holds gathered rows (identical on every rank, ``queue_length`` in
+total = SwAV's ``queue_length`` summed over its per-rank queues).
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.distributed as dist
 import torch.nn.functional as F
 from torch import nn
 
@@ -40,6 +48,8 @@ class AlignmentConfig:
     """Past embeddings per side kept for Sinkhorn (0 = no queue; SwAV small-batch recipe 3840)."""
     queue_start_step: int = 0
     """Use the queue only from this training forward on (SwAV starts it at epoch 15)."""
+    gather: bool = True
+    """Under torch.distributed, compute the Sinkhorn targets on the batch of all ranks (SwAV)."""
 
     def __post_init__(self) -> None:
         if self.num_prototypes < 2:
@@ -96,21 +106,43 @@ class StateAlignment(nn.Module):
         w = F.normalize(self.prototypes.weight, dim=1)
         return (z @ w.t()).argmax(dim=1)
 
-    def _targets(self, scores: torch.Tensor, side: int, z: torch.Tensor) -> torch.Tensor:
+    def _gathered(self, z: torch.Tensor) -> tuple[torch.Tensor, int]:
+        """(rows of every rank in rank order, offset of this rank's rows); (z, 0) outside DDP."""
+        if not (self.config.gather and self.training and dist.is_available() and dist.is_initialized()):
+            return z, 0
+        world = dist.get_world_size()
+        if world == 1:
+            return z, 0
+        z = z.detach().contiguous()
+        n = torch.tensor([z.shape[0]], device=z.device)
+        sizes = [torch.zeros_like(n) for _ in range(world)]
+        dist.all_gather(sizes, n)
+        counts = [int(c) for c in sizes]
+        pad = z.new_zeros(
+            (max(counts), z.shape[1])
+        )  # all_gather needs equal shapes (last batch may be short)
+        pad[: z.shape[0]] = z
+        rows = [torch.empty_like(pad) for _ in range(world)]
+        dist.all_gather(rows, pad)
+        rank = dist.get_rank()
+        return torch.cat([r[:c] for r, c in zip(rows, counts)]), sum(counts[:rank])
+
+    @torch.no_grad()
+    def _targets(self, side: int, z: torch.Tensor, use_queue: bool) -> tuple[torch.Tensor, int]:
+        """Sinkhorn targets (B, K) of this rank's rows, computed on [queue; all ranks' rows]; rows seen."""
         cfg = self.config
-        b = scores.shape[0]
-        use_queue = cfg.queue_length > 0 and int(self.num_updates) >= cfg.queue_start_step
-        if use_queue and int(self.queue_filled) > 0:
-            past = self.queue[side, : int(self.queue_filled)]  # (Q, D), scored by the *current* prototypes
-            scores = torch.cat([past @ self.prototypes.weight.detach().t(), scores.detach()], dim=0)
-        q = sinkhorn(scores.detach(), cfg.sinkhorn_eps, cfg.sinkhorn_iters)[-b:]
-        if use_queue and self.training:
-            with torch.no_grad():  # FIFO: newest embeddings at the front
-                keep = cfg.queue_length - min(b, cfg.queue_length)
-                self.queue[side] = torch.cat(
-                    [z.detach()[: cfg.queue_length], self.queue[side, :keep]], dim=0
-                )[: cfg.queue_length]
-        return q
+        b = z.shape[0]
+        w = self.prototypes.weight.detach()
+        rows, offset = self._gathered(z.detach())
+        past = self.queue[side, : int(self.queue_filled)] if use_queue else rows[:0]  # scored by current E
+        q = sinkhorn(torch.cat([past, rows]) @ w.t(), cfg.sinkhorn_eps, cfg.sinkhorn_iters)
+        q = q[past.shape[0] + offset : past.shape[0] + offset + b]
+        if use_queue and self.training:  # FIFO: newest embeddings at the front
+            keep = cfg.queue_length - min(rows.shape[0], cfg.queue_length)
+            self.queue[side] = torch.cat([rows[: cfg.queue_length], self.queue[side, :keep]], dim=0)[
+                : cfg.queue_length
+            ]
+        return q, rows.shape[0]
 
     def forward(self, z: torch.Tensor, z_hat: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """J_ψ = −E[q^source · ln p^target + q^target · ln p^source] (Eq. 3) and diagnostics.
@@ -134,10 +166,15 @@ class StateAlignment(nn.Module):
             w = torch.where(frozen, w.detach(), w)
         s_src = z @ w.t()  # (B, K) cosine similarities
         s_tgt = z_hat @ w.t()
-        q_src = self._targets(s_src, 0, z)
-        q_tgt = self._targets(s_tgt, 1, z_hat)
-        if self.training and cfg.queue_length:
-            self.queue_filled.fill_(min(int(self.queue_filled) + z.shape[0], cfg.queue_length))
+        # The queue fills only once it is in use (SwAV creates it at epoch_queue_starts), so it never
+        # feeds zeros to Sinkhorn.
+        use_queue = cfg.queue_length > 0 and int(self.num_updates) >= cfg.queue_start_step
+        q_src, n_rows = self._targets(0, z, use_queue)
+        q_tgt, _ = self._targets(1, z_hat, use_queue)
+        # Kept (detached) for diagnostics and the DDP test: the targets this rank trained against.
+        self.last_targets = (q_src, q_tgt)
+        if self.training and use_queue:
+            self.queue_filled.fill_(min(int(self.queue_filled) + n_rows, cfg.queue_length))
         logp_src = F.log_softmax(s_src / cfg.temperature, dim=1)  # Eq. 2
         logp_tgt = F.log_softmax(s_tgt / cfg.temperature, dim=1)
         # Eq. 3 (the paper sums both directions; SwAV averages them with a factor 1/2).
@@ -146,7 +183,8 @@ class StateAlignment(nn.Module):
             self.num_updates.add_(1)
         with torch.no_grad():
             agree = (s_src.argmax(1) == s_tgt.argmax(1)).float().mean()
-        return loss, {"sa_loss": loss.detach(), "sa_agreement": agree}
+            sharp = q_src.max(1).values.mean()  # 1/K: uniform targets that teach nothing
+        return loss, {"sa_loss": loss.detach(), "sa_agreement": agree, "sa_target_max": sharp}
 
 
 __all__ = ["AlignmentConfig", "StateAlignment", "sinkhorn"]

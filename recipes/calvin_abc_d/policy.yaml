@@ -10,7 +10,11 @@ model:
   kind: diffusion
   encoder: {depths: [3, 4, 6, 3], base_width: 64, groups: 4, act: swish, add_spatial_coordinates: true, input_norm: bridge}
   shared_encoder: false
-  alignment: {num_prototypes: 3000, temperature: 0.1, sinkhorn_eps: 0.05, sinkhorn_iters: 3, freeze_prototypes_steps: 313, queue_length: 0}
+  # Sinkhorn on the global batch (all ranks gathered) plus SwAV's small-batch queue of 3840 embeddings
+  # (15 x 256), used from SwAV's epoch 15 (15 x 313 steps): with 3000 prototypes a batch of 256 alone
+  # gives near-uniform targets.
+  alignment: {num_prototypes: 3000, temperature: 0.1, sinkhorn_eps: 0.05, sinkhorn_iters: 3, freeze_prototypes_steps: 313,
+              queue_length: 3840, queue_start_step: 4695, gather: true}
   sa_lambda: 1.0
   score: {diffusion_steps: 20, beta_schedule: cosine, time_dim: 32, num_blocks: 3, hidden_dim: 256, dropout: 0.1, use_layer_norm: true, clip_sample: 2.0}
   action_dim: 7

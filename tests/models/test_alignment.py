@@ -140,3 +140,14 @@ def test_sa_learns_to_cluster_current_and_goal_of_the_same_trajectory():
     # Measured over seeds 0-5: same-trajectory agreement 0.56-0.81, different 0.00-0.03 after training.
     same, diff = _agreement(enc, genc, sa.eval(), frames)
     assert same >= 0.5 and same - diff > (same0 - diff0) + 0.3, (same0, diff0, same, diff)
+
+
+def test_queue_waits_for_its_start_step_and_target_sharpness_is_reported():
+    cfg = AlignmentConfig(num_prototypes=6, queue_length=6, queue_start_step=2, freeze_prototypes_steps=0)
+    sa = StateAlignment(4, cfg).train()
+    a, b = _unit(3, 4, 11), _unit(3, 4, 12)
+    sa(a, b)
+    sa(a, b)
+    assert int(sa.queue_filled) == 0 and float(sa.queue.abs().sum()) == 0.0  # no zeros fed to Sinkhorn later
+    _, info = sa(a, b)
+    assert int(sa.queue_filled) == 3 and 1 / 6 <= float(info["sa_target_max"]) <= 1.0

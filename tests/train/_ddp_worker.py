@@ -48,3 +48,50 @@ def run(rank: int, world: int, port: int, out: str, batch_size: int, set_env: bo
         if dist.is_initialized():
             dist.destroy_process_group()
         torch.set_num_threads(threads)
+
+
+def sa_forwards(rank: int, world: int, gather: bool = True) -> dict[str, torch.Tensor]:
+    """Two training forwards of the embedded recipe's real policy model on this rank's share of a fixed
+    batch of 8; the SA targets (source/target side) of each. The second forward uses the queue."""
+    import dataclasses
+
+    from gevrm_cli.config import load_config
+    from gevrm_cli.models.policy_base import build_policy_model
+    from gevrm_cli.train.policy import PolicyTrainConfig
+
+    model_cfg = load_config(PolicyTrainConfig, "recipes/minicalvin/policy.yaml", data="x.h5").model
+    align = dataclasses.replace(
+        model_cfg.alignment, queue_length=12, freeze_prototypes_steps=0, gather=gather
+    )
+    model_cfg = dataclasses.replace(model_cfg, alignment=align)
+    torch.manual_seed(0)
+    model = build_policy_model(model_cfg).train()
+    g = torch.Generator().manual_seed(1)
+    s = model_cfg.image_size
+    obs, goal = torch.rand(8, 3, s, s, generator=g), torch.rand(8, 3, s, s, generator=g)
+    actions = torch.rand(8, model_cfg.horizon, model_cfg.action_dim, generator=g) * 2 - 1
+    b = 8 // world
+    rows = slice(rank * b, (rank + 1) * b)
+    out = {}
+    for step in range(2):
+        model(obs[rows], goal[rows], actions[rows])
+        q_src, q_tgt = model.alignment.last_targets
+        out[f"src{step}"], out[f"tgt{step}"] = q_src.contiguous(), q_tgt.contiguous()
+    return out
+
+
+def run_sa(rank: int, world: int, port: int, out: str, set_env: bool = True) -> None:
+    """One rank of the 2-process SA test: init gloo, run :func:`sa_forwards`, save the targets."""
+    import torch.distributed as dist
+    from safetensors.torch import save_file
+
+    if set_env:
+        os.environ.update(torchrun_env(rank, world, port))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    try:
+        save_file(sa_forwards(rank, world), os.path.join(out, f"rank{rank}.safetensors"))
+    finally:
+        dist.destroy_process_group()
+        torch.set_num_threads(threads)

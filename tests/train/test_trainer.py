@@ -182,3 +182,30 @@ def test_two_process_ddp_matches_doubled_batch(tmp_path: Path, monkeypatch: pyte
     torch.manual_seed(0)  # the update really moved the weights
     start = torch.nn.Linear(3, 1)
     assert not torch.allclose(start.weight, a["weight"])
+
+
+def test_two_process_sa_targets_equal_single_process_on_the_concatenated_batch(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import multiprocessing as mp
+
+    from safetensors.torch import load_file
+
+    from . import _ddp_worker
+
+    port = _free_port()
+    child = mp.get_context("spawn").Process(target=_ddp_worker.run_sa, args=(1, 2, port, str(tmp_path)))
+    child.start()
+    with monkeypatch.context() as m:
+        for k, v in _ddp_worker.torchrun_env(0, 2, port).items():
+            m.setenv(k, v)
+        _ddp_worker.run_sa(0, 2, port, str(tmp_path), set_env=False)
+    child.join(timeout=120)
+    assert child.exitcode == 0
+    ranks = [load_file(tmp_path / f"rank{r}.safetensors") for r in (0, 1)]
+    single = _ddp_worker.sa_forwards(0, 1)  # one process, the whole batch of 8
+    local = _ddp_worker.sa_forwards(0, 2, gather=False)  # rank 0's rows alone: what per-rank Sinkhorn gave
+    for key, q in single.items():  # step 0: the batch; step 1: queue of both ranks' rows + the batch
+        assert q.shape[0] == 8
+        torch.testing.assert_close(torch.cat([ranks[0][key], ranks[1][key]]), q, rtol=1e-5, atol=1e-7)
+        assert not torch.allclose(local[key], q[:4], atol=1e-4), key

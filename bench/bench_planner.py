@@ -133,7 +133,14 @@ def bench_training(planner: Planner, size: int, frames: int, batch: int, steps: 
     with tempfile.TemporaryDirectory() as d:
         n = 2 * steps  # the second log row times the second half (after warm-up), without the final save
         cfg = TrainConfig(
-            steps=n, batch_size=batch, lr=1e-4, ema_decay=0.99, device=str(dev), out=d, log_every=steps
+            steps=n,
+            batch_size=batch,
+            lr=1e-4,
+            ema_decay=0.99,
+            warmup_steps=0,
+            device=str(dev),
+            out=d,
+            log_every=steps,
         )
         res = train(planner, loss_fn, Latents(), cfg)
     sps = res.history[-1]["samples_per_s"]

@@ -49,8 +49,18 @@ class PlannerTrainConfig:
     """Planner architecture (VAE, STDiT3, flow, masks, text encoder)."""
     clips: ClipsConfig = dataclasses.field(default_factory=ClipsConfig)
     """Which clips to train on (source=lang: each clip carries its instruction)."""
-    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
-    """Optimizer, schedule, checkpoints (GEVRM: lr 1e-4, EMA 0.99, eps 1e-15, warm-up 1000, batch 6)."""
+    train: TrainConfig = dataclasses.field(
+        default_factory=lambda: TrainConfig(
+            lr=1e-4,
+            eps=1e-15,
+            warmup_steps=1000,
+            schedule="constant",
+            grad_clip=1.0,
+            ema_decay=0.99,
+            batch_size=6,
+        )
+    )
+    """Optimizer, schedule, checkpoints (GEVRM: lr 1e-4, EMA 0.99, eps 1e-15, warm-up 1000, grad clip 1, batch 6)."""
 
     def __post_init__(self) -> None:
         t_lat = check_frame_count(self.clips.frames, "clips.frames", self.planner.vae.micro_frame_size)

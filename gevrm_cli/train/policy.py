@@ -114,10 +114,16 @@ class PolicyTrainConfig:
     """Samples, goal relabelling, augmentation."""
     train: TrainConfig = dataclasses.field(
         default_factory=lambda: TrainConfig(
-            lr=3e-4, warmup_steps=2000, schedule="cosine", grad_clip=None, ema_decay=0.998, batch_size=256
+            lr=3e-4,
+            eps=1e-8,
+            warmup_steps=2000,
+            schedule="cosine",
+            grad_clip=None,
+            ema_decay=0.998,
+            batch_size=256,
         )
     )
-    """Optimizer and schedule (jaxrl_m gc_ddpm_bc: Adam 3e-4, warm-up 2000, cosine, no clipping, EMA 0.998)."""
+    """Optimizer and schedule (jaxrl_m gc_ddpm_bc: Adam 3e-4 eps 1e-8, warm-up 2000, cosine, no clipping, EMA 0.998)."""
 
 
 # --------------------------------------------------------------------------------------------------

@@ -11,6 +11,7 @@ metrics, atomic safetensors checkpoints and bit-for-bit ``resume`` on CPU.
 The defaults follow Open-Sora v1.2's trainer as used by the GEVRM planner (opensora.md §7; GEVRM
 paper, planner hyperparameter table): AdamW, weight decay 0, betas (0.9, 0.999), a warm-up of
 ``lr·(step+1)/(warmup+1)`` and then a constant rate, grad-norm clip 1.0, an fp32 EMA updated every step.
+Numbers (TrainConfig's defaults): lr 1e-4, eps 1e-15, warm-up 1000, EMA 0.99, batch 6 per process.
 """
 
 from __future__ import annotations
@@ -61,8 +62,8 @@ class TrainConfig:
 
     steps: int = 1000
     """Optimizer steps to run (in total, counting the steps of a resumed run)."""
-    batch_size: int = 8
-    """Samples per step per process (the global batch is batch_size · world_size · grad_accum)."""
+    batch_size: int = 6
+    """Samples per step per process (the global batch is batch_size · world_size · grad_accum; GEVRM planner: 6)."""
     grad_accum: int = 1
     """Micro-batches accumulated per optimizer step."""
     lr: float = 1e-4
@@ -71,17 +72,17 @@ class TrainConfig:
     """AdamW weight decay (Open-Sora: 0)."""
     betas: tuple[float, float] = (0.9, 0.999)
     """AdamW betas."""
-    eps: float = 1e-8
-    """AdamW epsilon (GEVRM planner: 1e-15)."""
-    warmup_steps: int = 0
-    """Linear warm-up length: lr·(step+1)/(warmup+1) (Open-Sora's LinearWarmupLR)."""
+    eps: float = 1e-15
+    """AdamW epsilon (GEVRM planner / Open-Sora: 1e-15; Adam's usual 1e-8 for the policy)."""
+    warmup_steps: int = 1000
+    """Linear warm-up length: lr·(step+1)/(warmup+1) (Open-Sora's LinearWarmupLR; GEVRM planner: 1000)."""
     schedule: Literal["constant", "cosine"] = "constant"
     """After warm-up: keep lr (Open-Sora) or cosine-decay it to min_lr at the last step."""
     min_lr: float = 0.0
     """Final learning rate of the cosine schedule."""
     grad_clip: float | None = 1.0
     """Max global gradient norm (None = no clipping)."""
-    ema_decay: float | None = None
+    ema_decay: float | None = 0.99
     """EMA decay per step (GEVRM planner: 0.99); None turns EMA off."""
     stop_after: int | None = None
     """Stop (with a checkpoint) at this step although the schedule spans `steps`; resume later."""

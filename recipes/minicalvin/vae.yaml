@@ -31,5 +31,7 @@ train:
   lr: 3.0e-3
   warmup_steps: 50
   grad_clip: 1.0
+  eps: 1.0e-8
+  ema_decay: null  # the VAE is used from its raw weights
   log_every: 25
   ckpt_every: 200

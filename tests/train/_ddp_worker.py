@@ -39,7 +39,10 @@ def run(rank: int, world: int, port: int, out: str, batch_size: int, set_env: bo
     torch.set_num_threads(1)
     torch.manual_seed(0)
     model = torch.nn.Linear(3, 1)
-    cfg = TrainConfig(steps=3, batch_size=batch_size, lr=0.05, grad_clip=None, device="cpu", out=out, seed=1)
+    cfg = TrainConfig(
+        steps=3, batch_size=batch_size, lr=0.05, eps=1e-8, warmup_steps=0, ema_decay=None, grad_clip=None,
+        device="cpu", out=out, seed=1,
+    )  # fmt: skip
     try:
         train(model, mse, toy_data(), cfg)
     finally:

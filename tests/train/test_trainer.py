@@ -30,8 +30,9 @@ class Noisy(torch.nn.Module):
 
 def _cfg(tmp: Path, **kw) -> TrainConfig:
     base = dict(
-        steps=8, batch_size=3, lr=0.02, warmup_steps=2, ema_decay=0.9, device="cpu", out=str(tmp), seed=3
-    )
+        steps=8, batch_size=3, lr=0.02, eps=1e-8, warmup_steps=2, ema_decay=0.9, device="cpu", out=str(tmp),
+        seed=3,
+    )  # fmt: skip
     base.update(kw)
     return TrainConfig(**base)
 
@@ -43,7 +44,16 @@ def test_loss_goes_down_on_toy_regression(tmp_path: Path) -> None:
         model,
         mse,
         toy_data(64),
-        TrainConfig(steps=150, batch_size=16, lr=0.05, device="cpu", out=str(tmp_path)),
+        TrainConfig(
+            steps=150,
+            batch_size=16,
+            lr=0.05,
+            eps=1e-8,
+            warmup_steps=0,
+            ema_decay=None,
+            device="cpu",
+            out=str(tmp_path),
+        ),
     )
     assert res.final_loss < res.first_loss / 20
     rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
@@ -139,6 +149,41 @@ def test_refuses_empty_data_and_existing_output(tmp_path: Path) -> None:
         train(torch.nn.Linear(3, 1), mse, toy_data(), _cfg(tmp_path / "f", sharding="fsdp"))
     with pytest.raises(ConfigError, match="ema_decay"):
         TrainConfig(ema_decay=1.5)
+
+
+def test_defaults_are_the_documented_gevrm_values() -> None:
+    from gevrm_cli.train.planner import PlannerTrainConfig
+    from gevrm_cli.train.policy import PolicyTrainConfig
+
+    t = TrainConfig()  # module docstring: Open-Sora v1.2 / GEVRM planner
+    assert (t.lr, t.eps, t.warmup_steps, t.ema_decay, t.batch_size, t.grad_clip) == (
+        1e-4,
+        1e-15,
+        1000,
+        0.99,
+        6,
+        1.0,
+    )
+    assert (t.weight_decay, t.betas, t.schedule) == (0.0, (0.9, 0.999), "constant")
+    p = PlannerTrainConfig().train
+    assert (p.lr, p.eps, p.warmup_steps, p.ema_decay, p.batch_size, p.grad_clip) == (
+        1e-4,
+        1e-15,
+        1000,
+        0.99,
+        6,
+        1.0,
+    )
+    q = PolicyTrainConfig().train  # jaxrl_m gc_ddpm_bc
+    assert (q.lr, q.eps, q.warmup_steps, q.ema_decay, q.batch_size, q.grad_clip) == (
+        3e-4,
+        1e-8,
+        2000,
+        0.998,
+        256,
+        None,
+    )
+    assert q.schedule == "cosine"
 
 
 def test_schedule_warmup_then_cosine() -> None:

@@ -39,6 +39,21 @@ LANG = "lang"
 META = "meta"
 
 # Per-frame low-dim keys with their meaning (for `gevrm info` and the README).
+GRIPPER_CONVENTION = "gripper"
+"""``action_space`` key: ``{action_key: {"index", "open", "closed", "threshold"}}``, the values a
+gripper column takes and where binarisation splits them (absent: unknown, so never binarised)."""
+
+
+def gripper_convention(index: int, open_value: float, closed_value: float) -> dict[str, float | int]:
+    """One action key's gripper convention; the threshold is the midpoint."""
+    return {
+        "index": int(index),
+        "open": float(open_value),
+        "closed": float(closed_value),
+        "threshold": (float(open_value) + float(closed_value)) / 2,
+    }
+
+
 ACTIONS = "actions"  # absolute action (CALVIN: TCP target xyz, euler xyz, gripper ±1)
 REL_ACTIONS = "rel_actions"  # CALVIN relative action in [-1, 1]: Δpos/0.02 m, Δeuler/0.05 rad, gripper
 ROBOT_OBS = "robot_obs"

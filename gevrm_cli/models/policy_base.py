@@ -96,7 +96,16 @@ class PolicyModelConfig:
     gripper_index: int | None = 6
     """Which action dimension is the gripper (None: no gripper)."""
     gripper_binarize: bool = True
-    """At execution, gripper = -1 if value < 0 else +1 (CALVIN: -1 close, +1 open)."""
+    """At execution, snap the gripper to ``gripper_open`` / ``gripper_closed`` at ``gripper_threshold``."""
+    gripper_from_dataset: bool = True
+    """Training takes open/closed/threshold from the dataset's ``action_space`` gripper convention and
+    refuses binarisation when the dataset states none; false: use the three values below as given."""
+    gripper_open: float = 1.0
+    """Gripper value meaning open (CALVIN +1; Bridge 1; UR5 teleop 0). Stored in the checkpoint."""
+    gripper_closed: float = -1.0
+    """Gripper value meaning closed (CALVIN -1; Bridge 0; UR5 teleop 1)."""
+    gripper_threshold: float = 0.0
+    """Values on the open side of this (inclusive) become ``gripper_open`` (CALVIN: >= 0 is open)."""
 
     def __post_init__(self) -> None:
         if self.horizon < 1 or self.action_dim < 1 or self.image_size < 8:
@@ -116,6 +125,12 @@ class PolicyModelConfig:
             raise ValueError(f"action_std={self.action_std!r}: must be > 0")
         if self.gripper_index is not None and not 0 <= self.gripper_index < self.action_dim:
             raise ValueError(f"gripper_index={self.gripper_index}: outside 0..{self.action_dim - 1}")
+        lo, hi = sorted((self.gripper_open, self.gripper_closed))
+        if self.gripper_binarize and not lo < self.gripper_threshold < hi:
+            raise ValueError(
+                f"gripper_threshold={self.gripper_threshold}: must lie strictly between gripper_open "
+                f"{self.gripper_open} and gripper_closed {self.gripper_closed}"
+            )
 
 
 class ActionNormalizer(nn.Module):
@@ -222,12 +237,16 @@ class GoalConditionedPolicy(nn.Module):
         return self.alignment(z, z_hat)
 
     def postprocess(self, actions: torch.Tensor) -> torch.Tensor:
-        """Execution-time action rule: binarise the gripper to ±1 (CALVIN; calvin_agent's sign rule)."""
-        gi = self.config.gripper_index
-        if gi is None or not self.config.gripper_binarize:
+        """Execution-time action rule: snap the gripper to the dataset's open/closed values
+        (CALVIN: calvin_agent's sign rule, < 0 -> -1 else +1)."""
+        c = self.config
+        gi = c.gripper_index
+        if gi is None or not c.gripper_binarize:
             return actions
         out = actions.clone()
-        out[..., gi] = torch.where(actions[..., gi] < 0, -1.0, 1.0).to(actions.dtype)
+        g = actions[..., gi]
+        is_open = g >= c.gripper_threshold if c.gripper_open > c.gripper_closed else g <= c.gripper_threshold
+        out[..., gi] = torch.where(is_open, c.gripper_open, c.gripper_closed).to(actions.dtype)
         return out
 
     @torch.no_grad()

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -22,6 +23,7 @@ import torch
 from gevrm_cli.config import from_dict, to_dict
 from gevrm_cli.data.reader import open_dataset
 from gevrm_cli.errors import ConfigError
+from gevrm_cli.models.checkpoints_opensora import load_opensora_stdit3, load_opensora_vae
 from gevrm_cli.models.masks import MaskGenerator, check_condition_latents
 from gevrm_cli.models.planner import Planner, PlannerConfig, build_text_encoder
 from gevrm_cli.models.text import CachedTextEncoder, TextEmbeddingCache
@@ -31,8 +33,22 @@ from gevrm_cli.train import checkpoint as ckpt
 from gevrm_cli.train.clips import ClipsConfig, VideoClips
 from gevrm_cli.train.trainer import TrainConfig, TrainResult, train
 from gevrm_cli.train.vae import collate_clips
+from gevrm_cli.utils import sha256_file
 
 log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class PretrainedConfig:
+    """Released weights to start from (GEVRM fine-tunes Open-Sora v1.2; loaded strictly)."""
+
+    stdit_init: str | None = None
+    """hpcai-tech/OpenSora-STDiT-v3 ``model.safetensors`` (file or folder) for the STDiT3."""
+    vae_init: str | None = None
+    """hpcai-tech/OpenSora-VAE-v1.2 ``model.safetensors`` (file or folder) for the frozen VAE."""
+    stdit_allow_fresh: list[str] = dataclasses.field(default_factory=list)
+    """STDiT key prefixes that may stay freshly initialised, e.g. ``y_embedder.`` for a caption
+    projection of another width than T5's 4096; every other key must match in name and shape."""
 
 
 @dataclasses.dataclass
@@ -46,7 +62,9 @@ class PlannerTrainConfig:
     init: str | None = None
     """Start from a planner checkpoint (its architecture wins over `planner`)."""
     planner: PlannerConfig = dataclasses.field(default_factory=PlannerConfig.tiny)
-    """Planner architecture (VAE, STDiT3, flow, masks, text encoder)."""
+    """Planner architecture (VAE, STDiT3, flow, masks, text encoder; T5 from ``planner.text.t5_path``)."""
+    model: PretrainedConfig = dataclasses.field(default_factory=PretrainedConfig)
+    """Released Open-Sora weights to start the STDiT3 / VAE from."""
     clips: ClipsConfig = dataclasses.field(default_factory=ClipsConfig)
     """Which clips to train on (source=lang: each clip carries its instruction)."""
     train: TrainConfig = dataclasses.field(
@@ -68,6 +86,12 @@ class PlannerTrainConfig:
             raise ConfigError("clips.frames", self.clips.frames, "the planner needs clips of >= 2 frames")
         if not self.init:  # with --init the checkpoint's masks train (checked in build_planner)
             check_condition_latents(self.planner.masks, t_lat)
+        if self.init and self.model.stdit_init:
+            raise ConfigError("model.stdit_init", self.model.stdit_init, "cannot be combined with --init")
+        if self.model.vae_init and (self.init or self.vae):
+            raise ConfigError(
+                "model.vae_init", self.model.vae_init, "cannot be combined with --vae or --init"
+            )
 
 
 def mask_conditioning(pcfg: PlannerConfig, clips: ClipsConfig) -> dict[str, Any]:
@@ -122,15 +146,50 @@ def build_planner(cfg: PlannerTrainConfig, fps: float) -> TrainablePlanner:
         TextEmbeddingCache(), fallback=build_text_encoder(pcfg.text)
     )  # per-instruction cache
     planner = TrainablePlanner(pcfg, text_encoder=text)
+    planner.loaded = loaded = {"init": cfg.init, "vae": cfg.vae}
     if state is not None:
         planner.load_state_dict(state)
     elif cfg.vae:
         vae_state, _ = ckpt.load_weights(cfg.vae, ema=True)
         planner.vae.load_state_dict(vae_state)
+    elif cfg.model.vae_init:
+        loaded["vae_init"] = _load_released(load_opensora_vae, planner.vae, cfg.model.vae_init, [])
     else:
         log.warning("training the planner on a randomly initialised VAE (pass --vae from `gevrm train vae`)")
+    if cfg.model.stdit_init:
+        allow = cfg.model.stdit_allow_fresh
+        loaded["stdit_init"] = _load_released(
+            load_opensora_stdit3, planner.stdit, cfg.model.stdit_init, allow
+        )
+    elif state is None:
+        log.info("STDiT3 from scratch (set model.stdit_init to fine-tune the released OpenSora-STDiT-v3)")
+    if pcfg.text.kind == "t5":
+        loaded["t5"] = str(Path(pcfg.text.t5_path or "").resolve())
+        log.info("text encoder: T5 from %s", loaded["t5"])
     planner.vae.requires_grad_(False).eval()
     return planner
+
+
+def _load_released(loader: Any, module: torch.nn.Module, path: str, allow: list[str]) -> dict[str, Any]:
+    """Strict load of released weights (only ``allow`` prefixes may stay fresh); what was loaded."""
+    file = Path(path) / "model.safetensors" if Path(path).is_dir() else Path(path)
+    report = loader(module, path, allow_partial=tuple(allow))
+    rec = {
+        "path": str(file.resolve()),
+        "sha256": sha256_file(file) if file.is_file() else None,
+        "tensors": report.loaded,
+        "fresh": report.fresh,
+        "ignored": report.ignored,
+    }
+    log.info(
+        "loaded %s: %d tensors (sha256 %s), %d left fresh %s",
+        rec["path"], report.loaded, (rec["sha256"] or "?")[:16], len(report.fresh), _short(report.fresh),
+    )  # fmt: skip
+    return rec
+
+
+def _short(keys: list[str]) -> str:
+    return "(" + ", ".join(keys[:4]) + (", …" if len(keys) > 4 else "") + ")" if keys else ""
 
 
 def _loss(model: torch.nn.Module, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
@@ -172,5 +231,6 @@ def train_planner(cfg: PlannerTrainConfig, progress: Progress | None = None) -> 
         "data": cfg.data,
         "vae": cfg.vae,
         "init": cfg.init,
+        "pretrained": planner.loaded,
     }
     return train(planner, _loss, data, cfg.train, config=stage, collate_fn=collate, progress=progress)

@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from gevrm_cli.config import from_dict, load_config, to_dict
+from gevrm_cli.data import schema as S
 from gevrm_cli.data.loader import GoalSpec, WindowDataset
 from gevrm_cli.data.reader import GevrmFile
 from gevrm_cli.errors import ConfigError, DatasetFormatError
@@ -283,9 +284,41 @@ def _with_action_stats(model: PolicyModelConfig, stats: dict[str, Any], key: str
     return dataclasses.replace(model, action_mean=list(stats["mean"]), action_std=std)
 
 
-def build_policy(cfg: PolicyTrainConfig, stats: dict[str, Any]) -> GoalConditionedPolicy:
+def _with_gripper_convention(
+    model: PolicyModelConfig, action_space: dict[str, Any], key: str, data: str
+) -> PolicyModelConfig:
+    """Binarisation values from the dataset's gripper convention (Bridge {0, 1} with 1 open is not
+    CALVIN's ±1); refuse to binarise a gripper whose convention the dataset does not state."""
+    if model.gripper_index is None or not model.gripper_binarize or not model.gripper_from_dataset:
+        return model
+    conv = (action_space.get(S.GRIPPER_CONVENTION) or {}).get(key)
+    if conv is None:
+        raise ConfigError(
+            "model.gripper_binarize", True,
+            f"{data}: its action_space states no gripper convention for {key!r}; set model.gripper_binarize=false, "
+            "or model.gripper_from_dataset=false with model.gripper_open/gripper_closed/gripper_threshold",
+        )  # fmt: skip
+    if int(conv["index"]) != model.gripper_index:
+        raise ConfigError(
+            "model.gripper_index",
+            model.gripper_index,
+            f"{data}: the gripper of {key!r} is column {conv['index']}",
+        )
+    return dataclasses.replace(
+        model,
+        gripper_open=float(conv["open"]),
+        gripper_closed=float(conv["closed"]),
+        gripper_threshold=float(conv["threshold"]),
+    )
+
+
+def build_policy(
+    cfg: PolicyTrainConfig, stats: dict[str, Any], action_space: dict[str, Any] | None = None
+) -> GoalConditionedPolicy:
     """Fresh (or `init`) model; ImageNet encoder weights when `encoder_weights` is set."""
     model_cfg = _with_action_stats(cfg.model, stats, cfg.dataset.action_key)
+    if action_space is not None:
+        model_cfg = _with_gripper_convention(model_cfg, action_space, cfg.dataset.action_key, cfg.data)
     state = None
     if cfg.init:
         state, stored = ckpt.load_weights(cfg.init, ema=True)
@@ -318,7 +351,9 @@ def train_policy(cfg: PolicyTrainConfig, progress: Progress | None = None) -> Tr
         raise ConfigError("--data", cfg.data, "a gevrm HDF5 dataset is required")
     torch.manual_seed(cfg.train.seed)  # model init is part of the run's seed
     data = PolicyDataset(cfg.data, cfg.dataset, cfg.model.horizon, cfg.model.image_size, seed=cfg.train.seed)
-    model = build_policy(cfg, data.stats)
+    with GevrmFile(cfg.data) as f:
+        action_space = f.attrs.get("action_space") or {}
+    model = build_policy(cfg, data.stats, action_space)
     stage = {**to_dict(dataclasses.replace(cfg, model=model.config)), "kind": "policy"}
     return train(model, make_loss(cfg.dataset.augment), data, cfg.train, config=stage, progress=progress)
 

@@ -5,6 +5,13 @@
 #       --data calvin_abc.h5 --vae runs/calvin/vae --set planner.text.t5_path=/weights/t5-v1_1-xxl \
 #       --set train.sharding=fsdp --out runs/calvin/planner
 # (the paper trains the real-robot DiT for 12,000 iterations; set train.steps for your budget)
+# Start from the released Open-Sora v1.2 weights (as GEVRM does), loaded strictly; the run's config.json
+# ("pretrained") and log say what was loaded, with each file's sha256:
+#   --set model.stdit_init=/weights/OpenSora-STDiT-v3 --set model.vae_init=/weights/OpenSora-VAE-v1.2  (instead of --vae)
+model:
+  stdit_init: null
+  vae_init: null
+  stdit_allow_fresh: []  # e.g. [y_embedder.] for a text encoder of another width than T5-XXL's 4096
 planner:
   vae:  # replaced by the --vae checkpoint's architecture
     temporal: {causal_norm: false}

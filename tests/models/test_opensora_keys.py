@@ -308,3 +308,46 @@ def test_config_from_hub_json() -> None:
          "caption_channels": 4096, "model_max_length": 300, "enable_flash_attn": True}, depth=2,
     )  # fmt: skip
     assert (cfg.hidden_size, cfg.depth, cfg.patch_size, cfg.pred_sigma) == (1152, 2, (1, 2, 2), True)
+
+
+# ------------------------------------------------------------------------------------------ train planner
+
+
+def test_train_planner_starts_from_released_weights_strictly(tmp_path: Path, caplog) -> None:
+    import logging
+
+    from gevrm_cli.config import load_config
+    from gevrm_cli.errors import ConfigError
+    from gevrm_cli.train.planner import PlannerTrainConfig, build_planner
+
+    stdit, vae = tmp_path / "stdit", tmp_path / "vae.safetensors"
+    stdit.mkdir()
+    sd_stdit = _random(published_stdit3(2, 64, 4, 32, 16), seed=2)  # the embedded recipe's STDiT3, caption 32
+    save_file(sd_stdit, str(stdit / "model.safetensors"))
+    sd_vae = _random(published_vae(**TINY_VAE), seed=3)
+    save_file(sd_vae, str(vae))
+    recipe = "recipes/minicalvin/planner.yaml"
+    sets = [f"model.stdit_init={stdit}", f"model.vae_init={vae}", "planner.vae.temporal.causal_norm=false"]
+    cfg = load_config(PlannerTrainConfig, recipe, sets, data="x.h5")
+    with caplog.at_level(logging.INFO, logger="gevrm_cli.train.planner"):
+        planner = build_planner(cfg, fps=30.0)
+    ours = planner.stdit.state_dict()
+    assert all(torch.equal(ours[k], v) for k, v in map_opensora_stdit3_keys(sd_stdit).items())
+    assert all(torch.equal(planner.vae.state_dict()[k], v) for k, v in sd_vae.items())
+    rec = planner.loaded["stdit_init"]
+    assert rec["path"].endswith("stdit/model.safetensors") and len(rec["sha256"]) == 64 and rec["fresh"] == []
+    assert planner.loaded["vae_init"]["tensors"] == len(sd_vae)
+    assert "loaded" in caplog.text and str(vae) in caplog.text
+
+    # another caption width (T5 is 4096, here 48): refused, unless y_embedder is listed as allowed fresh
+    wide = _random(published_stdit3(2, 64, 4, 48, 16), seed=4)
+    save_file(wide, str(stdit / "model.safetensors"))
+    with pytest.raises(CheckpointMismatchError, match="y_embedder.y_proj.fc1.weight"):
+        build_planner(cfg, fps=30.0)
+    cfg2 = load_config(
+        PlannerTrainConfig, recipe, [*sets, "model.stdit_allow_fresh=[y_embedder.]"], data="x.h5"
+    )
+    rec = build_planner(cfg2, fps=30.0).loaded["stdit_init"]
+    assert rec["fresh"] == ["y_embedder.y_embedding", "y_embedder.y_proj.fc1.weight"]
+    with pytest.raises(ConfigError, match="cannot be combined with --vae"):
+        load_config(PlannerTrainConfig, recipe, sets, data="x.h5", vae="runs/vae")

@@ -22,7 +22,9 @@ TASKS = [
 
 def make_tiny_h5(path: Path, size: int = 32, length: int = 30) -> Path:
     rng = np.random.default_rng(0)
-    w = DatasetWriter(path, source_format="calvin", fps=30, codec="none")
+    from gevrm_cli.data.ingest.calvin import ACTION_SPACE
+
+    w = DatasetWriter(path, source_format="calvin", fps=30, codec="none", action_space=ACTION_SPACE)
     row = 0
     for e, (task, ann) in enumerate(TASKS):
         frames = synthetic_frames(length, size, size, rng, phase=2.0 * e)

@@ -12,6 +12,7 @@ import torch
 from gevrm_cli.cli.app import run
 from gevrm_cli.config import load_config
 from gevrm_cli.data.reader import GevrmFile
+from gevrm_cli.errors import ConfigError
 from gevrm_cli.train.policy import (
     AugmentConfig,
     GoalRelabelConfig,
@@ -191,3 +192,38 @@ def test_cli_rejects_a_bad_recipe_value(tiny_h5, tmp_path):
         ]
     )
     assert code == 2 and not (tmp_path / "r" / "checkpoints").exists()
+
+
+@pytest.mark.parametrize(
+    ("conv", "values", "expected"),
+    [
+        ((6, 1.0, -1.0), [-0.01, 0.0, 0.4], [-1.0, 1.0, 1.0]),  # CALVIN: sign rule, 0 is open
+        ((6, 1.0, 0.0), [0.2, 0.49, 0.7], [0.0, 0.0, 1.0]),  # Bridge {0, 1}, 1 = open
+        ((6, 0.0, 1.0), [0.2, 0.7, 1.3], [0.0, 1.0, 1.0]),  # UR5 teleop, 1 = closed
+    ],
+)
+def test_gripper_binarisation_follows_the_dataset_convention(conv, values, expected) -> None:
+    from gevrm_cli.data.schema import GRIPPER_CONVENTION, gripper_convention
+
+    cfg = load_config(PolicyTrainConfig, RECIPE, TINY, data="x.h5")
+    space = {GRIPPER_CONVENTION: {"rel_actions": gripper_convention(*conv)}}
+    model = build_policy(cfg, {}, space)
+    assert (model.config.gripper_open, model.config.gripper_closed) == conv[
+        1:
+    ]  # stored in the checkpoint config
+    a = torch.zeros(1, len(values), 7)
+    a[0, :, 6] = torch.tensor(values)
+    assert model.postprocess(a)[0, :, 6].tolist() == expected
+
+
+def test_gripper_binarisation_refused_when_the_dataset_states_no_convention() -> None:
+    cfg = load_config(PolicyTrainConfig, RECIPE, TINY, data="lerobot.h5")
+    with pytest.raises(ConfigError, match="lerobot.h5: its action_space states no gripper convention"):
+        build_policy(cfg, {}, {"actions": "LeRobot 'action'"})
+    off = load_config(PolicyTrainConfig, RECIPE, [*TINY, "model.gripper_binarize=false"], data="lerobot.h5")
+    a = torch.full((1, 1, 7), 0.3)
+    assert torch.equal(build_policy(off, {}, {}).postprocess(a), a)
+    explicit = [*TINY, "model.gripper_from_dataset=false", "model.gripper_open=0", "model.gripper_closed=1"]
+    explicit.append("model.gripper_threshold=0.5")
+    m = build_policy(load_config(PolicyTrainConfig, RECIPE, explicit, data="lerobot.h5"), {}, {})
+    assert m.postprocess(a)[0, 0, 6].item() == 0.0

@@ -61,6 +61,7 @@ ACTION_SPACE = {
     "actions": "relabelled (jaxrl_m bridge_dataset.py): state[t+1,:6] - state[t,:6] (m, rad, no wrapping), gripper binarised 1 open / 0 closed; last row of an episode: zero motion, gripper held",
     "raw_actions": "commanded policy_out actions: dx, dy, dz, droll, dpitch, dyaw (EE frame, world axes), gripper in [0, 1] (1 open); last row of a raw/numpy episode: zero motion, gripper held",
     "state": "full_state: x, y, z (m), roll, pitch, yaw (rad, relative to the default EE rotation), gripper (1 open)",
+    S.GRIPPER_CONVENTION: {k: S.gripper_convention(6, 1.0, 0.0) for k in ("actions", "raw_actions")},
     "dim": 7,
     "normalization_reference": {
         "ACT_MEAN": [

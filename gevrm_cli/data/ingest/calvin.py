@@ -43,6 +43,7 @@ LOWDIM_SHAPES = {"actions": (7,), "rel_actions": (7,), "robot_obs": (15,), "scen
 ACTION_SPACE = {
     "actions": "absolute TCP target: x, y, z (world, m), euler x, y, z (rad, world), gripper -1 close / 1 open",
     "rel_actions": "relative: clip(dpos, ±0.02 m)/0.02, clip(wrapped deuler, ±0.05 rad)/0.05, gripper ±1",
+    S.GRIPPER_CONVENTION: {k: S.gripper_convention(6, 1.0, -1.0) for k in ("actions", "rel_actions")},
     "rel_scale": {"pos_m": 0.02, "orn_rad": 0.05},
     "dim": 7,
 }

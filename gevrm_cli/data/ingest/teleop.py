@@ -303,6 +303,13 @@ def ingest_teleop(src: str | Path, opts: TeleopOptions, progress: Progress | Non
         "actions": (meta0.get("action") or {}).get("description", "as recorded (see meta.json)"),
         **{k: v for k, v in meta0.items() if k in ("action", "state", "robot")},
     }
+    act = meta0.get("action") or {}
+    if all(act.get(k) is not None for k in ("gripper_dim", "gripper_open", "gripper_closed")):
+        action_space[S.GRIPPER_CONVENTION] = {
+            S.ACTIONS: S.gripper_convention(
+                int(act["gripper_dim"]), act["gripper_open"], act["gripper_closed"]
+            )
+        }
     writer = DatasetWriter(
         opts.out,
         source_format="teleop",

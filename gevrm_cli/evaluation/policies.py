@@ -167,6 +167,65 @@ def checkpoint_sha256(checkpoint: str | None) -> str | None:
     return None
 
 
+def _weights_file(path: Path) -> Path | None:
+    from gevrm_cli.errors import GevrmError
+    from gevrm_cli.train.checkpoint import MODEL_FILE, resolve_checkpoint
+
+    if path.is_file() and path.suffix == ".safetensors":
+        return path
+    try:
+        return resolve_checkpoint(path) / MODEL_FILE
+    except GevrmError:
+        return None
+
+
+_SHA_CACHE: dict[tuple[str, int, int], str] = {}
+
+
+def _sha256_cached(file: Path) -> str:
+    """sha256 of a file, computed once per (path, size, mtime) in this process (config_key runs per chain)."""
+    from gevrm_cli.utils import sha256_file
+
+    st = file.stat()
+    key = (str(file.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _SHA_CACHE:
+        _SHA_CACHE[key] = sha256_file(file)
+    return _SHA_CACHE[key]
+
+
+def checkpoint_weights(checkpoint: str | None) -> dict[str, dict[str, str]] | None:
+    """The ``model.safetensors`` a checkpoint runs, each with its sha256: for a gevrm YAML the policy
+    (``checkpoint:``) and, with goals=planner, the planner it names (paths relative to the YAML as
+    load_gevrm_policy reads them); for a checkpoint folder its own weights. None when there are none."""
+    if not checkpoint:
+        return None
+    path = Path(checkpoint)
+    roles: dict[str, Path] = {}
+    if path.suffix in (".yaml", ".yml") and path.is_file():
+        import yaml
+
+        body = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(body, dict):
+            return None
+
+        def near(p: str) -> Path:
+            q = Path(p)
+            return path.parent / q if not q.is_absolute() and not q.exists() else q
+
+        if body.get("checkpoint"):
+            roles["policy"] = near(str(body["checkpoint"]))
+        if body.get("planner") and body.get("goals", "planner") == "planner":
+            roles["planner"] = near(str(body["planner"]))
+    elif path.exists():
+        roles["policy"] = path
+    out = {}
+    for role, p in roles.items():
+        file = _weights_file(p)
+        if file is not None and file.is_file():
+            out[role] = {"path": str(file.resolve()), "sha256": _sha256_cached(file)}
+    return out or None
+
+
 def policy_identity(policy: Any, name: str, checkpoint: str | None) -> dict[str, Any]:
     """What ran: the name, the class, the checkpoint path and its hash, plus the policy's own describe()."""
     ident: dict[str, Any] = {"name": name, "class": f"{type(policy).__module__}.{type(policy).__qualname__}"}
@@ -176,4 +235,5 @@ def policy_identity(policy: Any, name: str, checkpoint: str | None) -> dict[str,
         ident["name"] = name
     ident["checkpoint"] = checkpoint
     ident["checkpoint_sha256"] = checkpoint_sha256(checkpoint)
+    ident["weights"] = checkpoint_weights(checkpoint)  # a YAML's hash alone misses retrained weights
     return ident

@@ -163,9 +163,16 @@ def seed_for(seed: int, chain: int, kind: str | None = None) -> int:
 
 def config_key(cfg: EvalConfig) -> str:
     d = to_dict(cfg)
-    return hashlib.sha256(json.dumps({k: d[k] for k in RESULT_FIELDS}, sort_keys=True).encode()).hexdigest()[
-        :16
-    ]
+    key = {k: d[k] for k in RESULT_FIELDS} | {"weights": weights_sha256(cfg)}
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def weights_sha256(cfg: EvalConfig) -> dict[str, str] | None:
+    """{role: sha256} of the weights the checkpoint runs (policy, planner): resume is keyed on them."""
+    from gevrm_cli.evaluation.policies import checkpoint_weights
+
+    w = checkpoint_weights(cfg.checkpoint)
+    return {role: v["sha256"] for role, v in w.items()} if w else None
 
 
 # ----------------------------------------------------------------------------------------- one unit
@@ -321,6 +328,12 @@ def _prepare_out(cfg: EvalConfig, own: Path, rank: int, world: int) -> None:
         old = json.loads(saved.read_text())
         new = to_dict(cfg)
         diff = [k for k in RESULT_FIELDS if old.get(k) != new.get(k)]
+        if "weights_sha256" in old and old["weights_sha256"] != weights_sha256(cfg):
+            raise ConfigError(
+                "--checkpoint", cfg.checkpoint,
+                f"its weights differ from those of the run in {out} (sha256 {old['weights_sha256']} now "
+                f"{weights_sha256(cfg)}): retrained? use another --out",
+            )  # fmt: skip
         if diff:
             k = diff[0]
             raise ConfigError(
@@ -333,7 +346,7 @@ def _prepare_out(cfg: EvalConfig, own: Path, rank: int, world: int) -> None:
 
 
 def _meta(cfg: EvalConfig, chains: list[int], recs: list[dict[str, Any]]) -> dict[str, Any]:
-    from gevrm_cli.evaluation.policies import checkpoint_sha256
+    from gevrm_cli.evaluation.policies import checkpoint_sha256, checkpoint_weights
 
     env_infos = [r.get("env_info", {}) for r in recs]
     infos = {json.dumps(e, sort_keys=True) for e in env_infos}
@@ -342,6 +355,7 @@ def _meta(cfg: EvalConfig, chains: list[int], recs: list[dict[str, Any]]) -> dic
         "name": cfg.policy,
         "checkpoint": cfg.checkpoint,
         "checkpoint_sha256": checkpoint_sha256(cfg.checkpoint),
+        "weights": checkpoint_weights(cfg.checkpoint),
     }
     return {
         **run_metadata(),
@@ -411,7 +425,7 @@ def run_eval(cfg: EvalConfig, progress: Progress | None = None, observer: Any = 
     own = out / ("chains.jsonl" if world == 1 else f"chains.rank{rank}.jsonl")
     _prepare_out(cfg, own, rank, world)
     if rank == 0:
-        write_json(out / "eval_config.json", to_dict(cfg))
+        write_json(out / "eval_config.json", {**to_dict(cfg), "weights_sha256": weights_sha256(cfg)})
     arms = cfg.arms()
     key = config_key(cfg)
     all_chains = list(range(cfg.chains))

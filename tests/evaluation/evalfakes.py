@@ -116,3 +116,10 @@ class RecordingPolicy:
         a[0] = 0.1 if self.k % 3 else -0.05  # deterministic small motions
         a[6] = 1.0
         return a
+
+
+class CheckpointRandomPolicy(SlowRandomPolicy):
+    """SlowRandomPolicy that accepts --checkpoint (and ignores it): for the weights bookkeeping."""
+
+    def __init__(self, checkpoint: str | None = None, device: str = "cpu") -> None:
+        super().__init__()

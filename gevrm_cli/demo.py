@@ -425,6 +425,7 @@ TABLE_POLICIES = {
 }
 TABLE6_STEPS = (50, 40, 30, 20, 10)
 TABLE7_CHUNKS = (1, 2, 3, 4)
+SWEEP_ARM = "noise"  # the paper's Tables 6/7 are measured under random noise blocks, not on clean images
 
 
 def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
@@ -458,9 +459,9 @@ def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
     for name in ("no-sa", "mlp"):
         stages.append(ev(name, name, arms))
     for steps in TABLE6_STEPS:
-        stages.append(ev(f"steps-{steps}", f"steps-{steps}", "none"))
+        stages.append(ev(f"steps-{steps}", f"steps-{steps}", SWEEP_ARM))
     for k in TABLE7_CHUNKS:
-        stages.append(ev(f"chunk-{k}", f"chunk-{k}", "none"))
+        stages.append(ev(f"chunk-{k}", f"chunk-{k}", SWEEP_ARM))
     return stages
 
 
@@ -619,11 +620,11 @@ def report_markdown(rep: dict[str, Any]) -> str:
             "",
             f"## {title}",
             "",
-            f"| {col} | chains | avg. len | 95% CI | s / control step |",
+            f"| {col} | chains | avg. len ({SWEEP_ARM} arm) | 95% CI | s / control step |",
             "| --- | --- | --- | --- | --- |",
         ]
         for n, e in rows:
-            a = e["arms"].get("clean", {})
+            a = e["arms"].get(SWEEP_ARM) or e["arms"].get("clean", {})
             t = e.get("seconds_per_step")
             lines.append(
                 f"| {n} | {a.get('n', '')} | {a.get('avg_len', 0.0):.2f} | {_fmt_ci(a.get('avg_len_ci95'))} | {t:.3f} |"
@@ -632,7 +633,7 @@ def report_markdown(rep: dict[str, Any]) -> str:
             )
         if prefix == "chunk-" and "mlp" in ev:
             t = ev["mlp"].get("seconds_per_step")
-            a = ev["mlp"]["arms"].get("clean", {})
+            a = ev["mlp"]["arms"].get(SWEEP_ARM) or ev["mlp"]["arms"].get("clean", {})
             lines.append(
                 f"| MLP | {a.get('n', '')} | {a.get('avg_len', 0.0):.2f} | {_fmt_ci(a.get('avg_len_ci95'))} | {t:.3f} |"
                 if t

@@ -236,4 +236,33 @@ def policy_identity(policy: Any, name: str, checkpoint: str | None) -> dict[str,
     ident["checkpoint"] = checkpoint
     ident["checkpoint_sha256"] = checkpoint_sha256(checkpoint)
     ident["weights"] = checkpoint_weights(checkpoint)  # a YAML's hash alone misses retrained weights
+    plan = algorithm1_record(policy)
+    if plan is not None:
+        ident["algorithm1"] = plan
     return ident
+
+
+def algorithm1_record(policy: Any) -> dict[str, Any] | None:
+    """GEVRM's plan geometry with units (pixel frames, latent frames, control steps) for results.json,
+    and how often the planner's training masks gave its conditioning; None for other policies."""
+    from gevrm_cli.errors import GevrmError
+    from gevrm_cli.models.algorithm1 import FRAME_UNIT, check_planner_condition
+
+    c = getattr(policy, "config", None)
+    if c is None or not all(hasattr(c, k) for k in ("goal_frames", "condition_frames", "replan_every")):
+        return None
+    rec: dict[str, Any] = {
+        "goal_frames": int(c.goal_frames),
+        "condition_frames": int(c.condition_frames),
+        "frames_unit": FRAME_UNIT,
+        "replan_every": int(c.replan_every),
+        "replan_unit": "control steps",
+        "goal_offset": int(getattr(c, "goal_offset", 0)),
+    }
+    pcfg = getattr(getattr(policy, "planner", None), "cfg", None)
+    if pcfg is not None and getattr(c, "goals", "planner") == "planner":
+        try:
+            rec |= check_planner_condition(pcfg, int(c.condition_frames), int(c.goal_frames))
+        except GevrmError as e:  # recorded; refusing is the job of the config-time check
+            rec["planner_condition_error"] = str(e)
+    return rec

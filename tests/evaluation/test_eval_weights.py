@@ -67,3 +67,25 @@ def test_records_of_other_weights_are_never_reused(tmp_path: Path) -> None:
     assert config_key(_cfg(tmp_path / "e", yaml)) == before
     _save(tmp_path / "policy", 4.0)
     assert config_key(_cfg(tmp_path / "e", yaml)) != before
+
+
+def test_results_state_the_plan_in_pixel_and_latent_frames() -> None:
+    from types import SimpleNamespace
+
+    from gevrm_cli.evaluation.policies import policy_identity
+    from gevrm_cli.models.planner import PlannerConfig
+
+    cfg = SimpleNamespace(goal_frames=34, condition_frames=5, replan_every=20, goal_offset=0, goals="planner")
+    policy = SimpleNamespace(config=cfg, planner=SimpleNamespace(cfg=PlannerConfig.tiny()))
+    rec = policy_identity(policy, "gevrm", None)["algorithm1"]
+    assert (rec["frames_unit"], rec["latents_unit"], rec["replan_unit"]) == (
+        "pixel frames",
+        "latent frames",
+        "control steps",
+    )
+    assert (rec["condition_latents"], rec["goal_latents"]) == (2, 10) and rec["train_mask_rate"] >= 0.25
+    cfg.condition_frames = 9  # 3 latents: never a training mask of the tiny planner
+    assert (
+        "3 latent frames" in policy_identity(policy, "gevrm", None)["algorithm1"]["planner_condition_error"]
+    )
+    assert "algorithm1" not in policy_identity(SimpleNamespace(), "random", None)

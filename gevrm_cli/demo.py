@@ -401,6 +401,7 @@ TABLE_POLICIES = {
 }
 TABLE6_STEPS = (50, 40, 30, 20, 10)
 TABLE7_CHUNKS = (1, 2, 3, 4)
+SWEEP_ARM = "noise"  # the paper's Tables 6/7 are measured under random noise blocks, not on clean images
 
 
 def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
@@ -429,7 +430,7 @@ def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
                 cfg, name, ["--policy", "gevrm", "--checkpoint", f"{name}.yaml"], cfg.eval_scene, arms
             )
         )
-    sweep_arm = "none" if cfg.quick else "noise"
+    sweep_arm = "none" if cfg.quick else SWEEP_ARM
     for steps in TABLE6_STEPS:
         stages.append(_eval_stage(cfg, f"steps-{steps}", ["--policy", "gevrm", "--checkpoint", f"steps-{steps}.yaml"],
                                   cfg.eval_scene, sweep_arm))  # fmt: skip
@@ -599,11 +600,11 @@ def report_markdown(rep: dict[str, Any]) -> str:
             "",
             f"## {title}",
             "",
-            f"| {col} | chains | avg. len (noise arm) | 95% CI | s / control step |",
+            f"| {col} | chains | avg. len ({SWEEP_ARM} arm) | 95% CI | s / control step |",
             "| --- | --- | --- | --- | --- |",
         ]
         for n, e in rows:
-            a = e["arms"].get("noise") or e["arms"].get("clean", {})  # the paper sweeps on the noise arm
+            a = e["arms"].get(SWEEP_ARM) or e["arms"].get("clean", {})  # the paper sweeps on the noise arm
             t = e.get("seconds_per_step")
             lines.append(
                 f"| {n} | {a.get('n', '')} | {a.get('avg_len', 0.0):.2f} | {_fmt_ci(a.get('avg_len_ci95'))} | {t:.3f} |"
@@ -612,7 +613,7 @@ def report_markdown(rep: dict[str, Any]) -> str:
             )
         if prefix == "chunk-" and "mlp" in ev:
             t = ev["mlp"].get("seconds_per_step")
-            a = ev["mlp"]["arms"].get("clean", {})
+            a = ev["mlp"]["arms"].get(SWEEP_ARM) or ev["mlp"]["arms"].get("clean", {})
             lines.append(
                 f"| MLP | {a.get('n', '')} | {a.get('avg_len', 0.0):.2f} | {_fmt_ci(a.get('avg_len_ci95'))} | {t:.3f} |"
                 if t

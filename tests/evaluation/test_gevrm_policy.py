@@ -249,7 +249,9 @@ def test_oracle_goals_follow_the_policys_progress_along_the_recorded_rollout():
         pol.step(_obs(12 * seen), "a")
     # goal = 2 frames past the nearest recorded frame; progress never moves backwards (3 -> stays at 7)
     assert [round(m * 255 / 12) for m in model.goal_means] == [9, 9, 9, 17]
-    final = GevrmPolicy(ScriptedModel(tiny_model_config(horizon=1)), GevrmPolicyConfig(goals="oracle", goal_select="final"))
+    final = GevrmPolicy(
+        ScriptedModel(tiny_model_config(horizon=1)), GevrmPolicyConfig(goals="oracle", goal_select="final")
+    )
     final._oracle, final._oracle_small = frames, np.stack([_small(f) for f in frames])
     final.step(_obs(0), "a")
     assert round(final.model.goal_means[0] * 255 / 12) == 19  # the subtask's final frame

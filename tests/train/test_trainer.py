@@ -30,8 +30,9 @@ class Noisy(torch.nn.Module):
 
 def _cfg(tmp: Path, **kw) -> TrainConfig:
     base = dict(
-        steps=8, batch_size=3, lr=0.02, warmup_steps=2, ema_decay=0.9, device="cpu", out=str(tmp), seed=3
-    )
+        steps=8, batch_size=3, lr=0.02, eps=1e-8, warmup_steps=2, ema_decay=0.9, device="cpu", out=str(tmp),
+        seed=3,
+    )  # fmt: skip
     base.update(kw)
     return TrainConfig(**base)
 
@@ -43,7 +44,16 @@ def test_loss_goes_down_on_toy_regression(tmp_path: Path) -> None:
         model,
         mse,
         toy_data(64),
-        TrainConfig(steps=150, batch_size=16, lr=0.05, device="cpu", out=str(tmp_path)),
+        TrainConfig(
+            steps=150,
+            batch_size=16,
+            lr=0.05,
+            eps=1e-8,
+            warmup_steps=0,
+            ema_decay=None,
+            device="cpu",
+            out=str(tmp_path),
+        ),
     )
     assert res.final_loss < res.first_loss / 20
     rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
@@ -141,6 +151,41 @@ def test_refuses_empty_data_and_existing_output(tmp_path: Path) -> None:
         TrainConfig(ema_decay=1.5)
 
 
+def test_defaults_are_the_documented_gevrm_values() -> None:
+    from gevrm_cli.train.planner import PlannerTrainConfig
+    from gevrm_cli.train.policy import PolicyTrainConfig
+
+    t = TrainConfig()  # module docstring: Open-Sora v1.2 / GEVRM planner
+    assert (t.lr, t.eps, t.warmup_steps, t.ema_decay, t.batch_size, t.grad_clip) == (
+        1e-4,
+        1e-15,
+        1000,
+        0.99,
+        6,
+        1.0,
+    )
+    assert (t.weight_decay, t.betas, t.schedule) == (0.0, (0.9, 0.999), "constant")
+    p = PlannerTrainConfig().train
+    assert (p.lr, p.eps, p.warmup_steps, p.ema_decay, p.batch_size, p.grad_clip) == (
+        1e-4,
+        1e-15,
+        1000,
+        0.99,
+        6,
+        1.0,
+    )
+    q = PolicyTrainConfig().train  # jaxrl_m gc_ddpm_bc
+    assert (q.lr, q.eps, q.warmup_steps, q.ema_decay, q.batch_size, q.grad_clip) == (
+        3e-4,
+        1e-8,
+        2000,
+        0.998,
+        256,
+        None,
+    )
+    assert q.schedule == "cosine"
+
+
 def test_schedule_warmup_then_cosine() -> None:
     f = lr_lambda(TrainConfig(steps=10, lr=1.0, warmup_steps=4, schedule="cosine", min_lr=0.1))
     assert f(0) == pytest.approx(0.2) and f(3) == pytest.approx(0.8)
@@ -182,3 +227,30 @@ def test_two_process_ddp_matches_doubled_batch(tmp_path: Path, monkeypatch: pyte
     torch.manual_seed(0)  # the update really moved the weights
     start = torch.nn.Linear(3, 1)
     assert not torch.allclose(start.weight, a["weight"])
+
+
+def test_two_process_sa_targets_equal_single_process_on_the_concatenated_batch(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import multiprocessing as mp
+
+    from safetensors.torch import load_file
+
+    from . import _ddp_worker
+
+    port = _free_port()
+    child = mp.get_context("spawn").Process(target=_ddp_worker.run_sa, args=(1, 2, port, str(tmp_path)))
+    child.start()
+    with monkeypatch.context() as m:
+        for k, v in _ddp_worker.torchrun_env(0, 2, port).items():
+            m.setenv(k, v)
+        _ddp_worker.run_sa(0, 2, port, str(tmp_path), set_env=False)
+    child.join(timeout=120)
+    assert child.exitcode == 0
+    ranks = [load_file(tmp_path / f"rank{r}.safetensors") for r in (0, 1)]
+    single = _ddp_worker.sa_forwards(0, 1)  # one process, the whole batch of 8
+    local = _ddp_worker.sa_forwards(0, 2, gather=False)  # rank 0's rows alone: what per-rank Sinkhorn gave
+    for key, q in single.items():  # step 0: the batch; step 1: queue of both ranks' rows + the batch
+        assert q.shape[0] == 8
+        torch.testing.assert_close(torch.cat([ranks[0][key], ranks[1][key]]), q, rtol=1e-5, atol=1e-7)
+        assert not torch.allclose(local[key], q[:4], atol=1e-4), key

@@ -14,8 +14,11 @@ import traceback
 import typer
 
 from gevrm_cli import __version__
+from gevrm_cli.cli import help_format
 from gevrm_cli.cli.console import err
 from gevrm_cli.errors import GevrmError
+
+help_format.install()
 
 app = typer.Typer(
     name="gevrm",

@@ -3,21 +3,75 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
+import numpy as np
 import typer
+from rich import box
 from rich.table import Table
 
 from gevrm_cli.cli.console import err, human_bytes, kv_table, out, progress
 from gevrm_cli.cli.options import JsonOpt
-from gevrm_cli.errors import DatasetFormatError
+from gevrm_cli.errors import ConfigError, DatasetFormatError
+
+STATS_MODES = ("summary", "full", "none")
 
 
-def _fmt(v: list[float] | None, n: int = 7) -> str:
+def _num(x: float | None, digits: int = 3) -> str:
+    if x is None:
+        return ""
+    if x != 0 and abs(x) < 1e-6:  # float noise in a constant column's std, not a value to read
+        return "0"
+    return f"{x:.{digits}g}"
+
+
+def _span(v: list[float] | None) -> str:
+    """One number, or the range over a key's dimensions."""
     if not v:
         return ""
-    s = ", ".join(f"{x:.3g}" for x in v[:n])
-    return f"[{s}{', …' if len(v) > n else ''}]"
+    lo, hi = min(v), max(v)
+    return _num(lo) if _num(lo, 2) == _num(hi, 2) else f"{_num(lo, 2)}…{_num(hi, 2)}"
+
+
+def _table(title: str) -> Table:
+    # no outer frame, one space between columns: 8 numeric columns still fit 80 characters
+    return Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, show_edge=False, padding=(0, 1))
+
+
+def _flat(v: Any) -> list[float]:
+    return [float(x) for x in np.asarray(v, dtype=np.float64).reshape(-1)] if v is not None else []
+
+
+def stats_table(stats: dict[str, Any], shapes: dict[str, Any], full: bool = False) -> Table:
+    """Per-key statistics that fit 80 columns: a summary row per key (ranges over its dimensions),
+    or with ``full`` one row per dimension."""
+    if not full:
+        t = _table("per-key statistics (ranges over dimensions; each dimension: --stats full)")
+        for col in ("key", "shape", "min", "max", "mean", "std"):
+            t.add_column(col, justify="left" if col in ("key", "shape") else "right", no_wrap=col != "key")
+        for k, st in stats.items():
+            mins, maxs = _flat(st.get("min")), _flat(st.get("max"))
+            t.add_row(
+                k,
+                "×".join(str(d) for d in shapes.get(k, [])) or ("" if k.startswith("cameras/") else "1"),
+                _num(min(mins)) if mins else "",
+                _num(max(maxs)) if maxs else "",
+                _span(_flat(st.get("mean"))),
+                _span(_flat(st.get("std"))),
+            )
+        return t
+    t = _table("per-dimension statistics")
+    for col in ("key", "mean", "std", "min", "max", "q01", "q99"):
+        t.add_column(col, justify="left" if col == "key" else "right", no_wrap=col != "key")
+    for k, st in stats.items():
+        cols = {c: _flat(st.get(c)) for c in ("mean", "std", "min", "max", "q01", "q99")}
+        dims = max(len(v) for v in cols.values())
+        for d in range(dims):
+            t.add_row(
+                f"{k}[{d}]" if dims > 1 else k,
+                *(_num(v[d]) if d < len(v) else "" for v in cols.values()),
+            )
+    return t
 
 
 def info(
@@ -25,15 +79,27 @@ def info(
     validate: Annotated[
         bool, typer.Option("--validate", help="Decode every chunk and check all indices.")
     ] = False,
-    stats: Annotated[bool, typer.Option("--stats/--no-stats", help="Show per-key statistics.")] = True,
+    stats: Annotated[
+        str,
+        typer.Option(
+            "--stats",
+            help="summary: one row per key (ranges over its dimensions); full: one row per dimension; none.",
+        ),
+    ] = "summary",
+    no_stats: Annotated[bool, typer.Option("--no-stats", hidden=True, help="Same as --stats none.")] = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Summarise a gevrm HDF5 dataset: episodes, frames, cameras, language windows, statistics.
 
     Examples:
         gevrm info calvin_d.h5
+        gevrm info calvin_d.h5 --stats full
         gevrm info calvin_d.h5 --validate --json
     """
+    if stats not in STATS_MODES:
+        raise ConfigError("--stats", stats, f"must be one of {', '.join(STATS_MODES)}")
+    if no_stats:
+        stats = "none"
     from gevrm_cli.data.filters import describe as describe_filters
     from gevrm_cli.data.reader import open_dataset
     from gevrm_cli.data.summary import summarize
@@ -67,23 +133,8 @@ def info(
             "created by": s["created_by"],
         }
         out.print(kv_table("dataset", rows))
-        if stats and s["stats"]:
-            t = Table(title="per-key statistics", title_justify="left")
-            for col in ("key", "shape", "mean", "std", "min", "max", "q01", "q99"):
-                t.add_column(col)
-            for k, st in s["stats"].items():
-                shape = s["keys"].get(k, "")
-                t.add_row(
-                    k,
-                    str(shape),
-                    _fmt(st.get("mean")),
-                    _fmt(st.get("std")),
-                    _fmt(st.get("min")),
-                    _fmt(st.get("max")),
-                    _fmt(st.get("q01")),
-                    _fmt(st.get("q99")),
-                )
-            out.print(t)
+        if stats != "none" and s["stats"]:
+            out.print(stats_table(s["stats"], s["keys"], full=stats == "full"))
         if s["windows_per_task"]:
             t = Table(title="language windows per task", title_justify="left")
             t.add_column("task")

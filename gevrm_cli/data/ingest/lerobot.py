@@ -12,8 +12,8 @@ v3: ``meta/episodes/*/*.parquet`` with data/video file indices and timestamps), 
 * video/image features ``observation.images.<cam>`` → camera ``<cam>``.
 * one language window per run of equal ``task_index`` (normally one per episode), ann = the task.
 
-Needs pyarrow (installed with rerun-sdk). Videos must be decodable by OpenCV's FFmpeg (AV1 often
-is not: re-encode with ``ffmpeg -c:v libx264`` and the error says so).
+Needs pyarrow (installed with rerun-sdk). Videos are decoded by OpenCV's FFmpeg (its wheel decodes
+AV1, LeRobot's default, with dav1d); a codec it cannot decode is an error suggesting a re-encode.
 """
 
 from __future__ import annotations
@@ -169,11 +169,13 @@ def _column(table: Any, key: str, n: int, source: str) -> np.ndarray:
 
 def read_video_range(path: Path, start: int, count: int) -> np.ndarray:
     """RGB frames [start, start + count) of a video (accurate frame seek of OpenCV's FFmpeg)."""
+    if not path.is_file():
+        raise DatasetFormatError(path, "missing video file")
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise DatasetFormatError(
             path,
-            "cannot open video (missing, corrupt, or a codec OpenCV cannot decode such as AV1: re-encode with ffmpeg -c:v libx264)",
+            "cannot open video (corrupt, or a codec this OpenCV build cannot decode: re-encode with ffmpeg -c:v libx264)",
         )
     if start:
         cap.set(cv2.CAP_PROP_POS_FRAMES, start)

@@ -434,7 +434,9 @@ def read_rlds_record(item: tuple[str, int, int, int], opts: BridgeOptions) -> Bl
     for cam, blobs in ep["images"].items():
         if opts.cameras is not None and cam not in opts.cameras:
             continue
-        images[cam] = stack_frames([decode_jpeg_bytes(b, f"{src} {cam}") for b in blobs], src)
+        images[cam] = stack_frames(
+            [decode_jpeg_bytes(b, f"{src} {cam} step {j}") for j, b in enumerate(blobs)], src
+        )
         if not images[cam].any():  # builder bug: has_image_* is always False; dummies are all-zero
             counts[f"dummy_{cam}"] = 1
     n = len(ep["state"])

@@ -134,15 +134,35 @@ def embed_2d(emb: Embeddings, cfg: TSNEConfig | None = None, progress: Progress 
     return Layout(xy[:n], None if emb.z_goal is None else xy[n:], emb)
 
 
+def nearest_neighbours(x: np.ndarray, k: int, block: int = 1024) -> np.ndarray:
+    """(N, k) indices of each row's k nearest other rows, nearest first; in row blocks, so 20 000
+    points need 20 000 × block distances at a time rather than N²."""
+    x = np.asarray(x, np.float64)
+    sq = (x * x).sum(1)
+    out = np.empty((len(x), k), np.int64)
+    for a in range(0, len(x), block):
+        d = sq[a : a + block, None] + sq[None, :] - 2.0 * (x[a : a + block] @ x.T)
+        d[np.arange(len(d)), np.arange(a, a + len(d))] = np.inf
+        part = np.argpartition(d, k - 1, axis=1)[:, :k] if k < len(x) - 1 else np.argsort(d, axis=1)[:, :k]
+        order = np.argsort(np.take_along_axis(d, part, 1), axis=1)
+        out[a : a + block] = np.take_along_axis(part, order, 1)
+    return out
+
+
+def neighbourhood_preservation(x: np.ndarray, xy: np.ndarray, k: int = 10) -> float:
+    """Mean fraction of each point's k nearest neighbours in ``x`` that are also among its k
+    nearest in the layout ``xy`` (1 = every neighbourhood kept)."""
+    a, b = nearest_neighbours(x, k), nearest_neighbours(xy, k)
+    return float(np.mean([len(set(p) & set(q)) / k for p, q in zip(a.tolist(), b.tolist())]))
+
+
 def knn_accuracy(xy: np.ndarray, labels: list[str], k: int = 5) -> float:
     """Leave-one-out k-NN task accuracy in the 2-D layout: a number for 'better clusters' (SA vs no SA)."""
     n = len(xy)
     if n < 2:
         return float("nan")
     k = min(k, n - 1)
-    d = ((xy[:, None, :] - xy[None, :, :]) ** 2).sum(-1)
-    np.fill_diagonal(d, np.inf)
-    nbr = np.argsort(d, axis=1)[:, :k]
+    nbr = nearest_neighbours(xy, k)
     lab = np.asarray(labels)
     hits = 0
     for i in range(n):
@@ -227,6 +247,8 @@ __all__ = [
     "knn_accuracy",
     "load_embeddings",
     "log_tsne",
+    "nearest_neighbours",
+    "neighbourhood_preservation",
     "subsample",
     "time_in_trajectory",
     "tsne_png",

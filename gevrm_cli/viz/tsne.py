@@ -1,12 +1,22 @@
-"""Exact t-SNE in numpy (van der Maaten & Hinton 2008), for up to a few thousand points.
+"""t-SNE (van der Maaten & Hinton 2008): exact numpy for reference, openTSNE for speed.
 
-    xy = tsne(x, TSNEConfig(perplexity=30, seed=0))   # (N, D) → (N, 2)
+    xy = tsne(x, TSNEConfig(perplexity=30, seed=0))                 # method "auto": openTSNE
+    xy = tsne(x, TSNEConfig(perplexity=30, seed=0, method="exact"))  # the numpy reference
 
 Used for the GEVRM paper's Fig. "Comparison of state representations" (t-SNE of z and ẑ with and
-without state alignment). Exact O(N²) gradients, no Barnes-Hut: memory is a few N×N float64
-matrices (3000 points ≈ 0.3 GB). Follows the reference implementation: per-point precision by binary
-search on the perplexity, symmetrised P, PCA initialisation scaled to std 1e-4 (as scikit-learn),
-early exaggeration, momentum 0.5 → 0.8 and delta-bar-delta gains.
+without state alignment).
+
+``method="exact"``: exact O(N²) gradients in numpy, for up to a few thousand points (memory is a
+few N×N float64 matrices; 3000 points ≈ 0.3 GB). Follows the reference implementation: per-point
+precision by binary search on the perplexity, symmetrised P, PCA initialisation scaled to std 1e-4
+(as scikit-learn), early exaggeration, momentum 0.5 → 0.8 and delta-bar-delta gains.
+
+``method="bh"`` / ``"fft"``: openTSNE (Poličar et al. 2024) with the same perplexity, exaggeration,
+iteration split, learning rate, momentum and PCA initialisation; P from approximate k = 3·perplexity
+neighbours, repulsion by Barnes–Hut or by FFT-accelerated interpolation (FIt-SNE). ``"auto"`` picks
+exact below 256 points, BH below 10 000 and FFT above (openTSNE's rule); exact if openTSNE is missing.
+tests/viz/test_viz_tsne.py checks that both keep the exact method's neighbourhoods;
+bench/bench_tsne.py measures the speed-up.
 """
 
 from __future__ import annotations
@@ -21,7 +31,9 @@ from gevrm_cli.progress import Progress, ensure
 
 log = logging.getLogger(__name__)
 
-MAX_POINTS = 6000
+MAX_POINTS = 6000  # exact method only
+METHODS = ("auto", "exact", "bh", "fft")
+EXACT_BELOW = 256  # "auto" keeps the exact method for small sets: about a second, and no approximation
 
 
 @dataclass
@@ -39,7 +51,11 @@ class TSNEConfig:
     learning_rate: float = 0.0
     """Step size; 0 means scikit-learn's 'auto': max(N / early_exaggeration / 4, 50)."""
     seed: int = 0
-    """Seed of the tiny jitter added to the PCA initialisation."""
+    """Seed of the tiny jitter added to the PCA initialisation (and of openTSNE's neighbour search)."""
+    method: str = "auto"
+    """exact (numpy, O(N²)), bh (Barnes–Hut), fft (interpolation) or auto (see the module doc)."""
+    n_jobs: int = 0
+    """Threads for openTSNE; 0 = all cores torch may use."""
 
     def __post_init__(self) -> None:
         if self.perplexity <= 0:
@@ -50,6 +66,8 @@ class TSNEConfig:
             raise ConfigError("tsne.early_exaggeration", self.early_exaggeration, "must be >= 1")
         if self.learning_rate < 0:
             raise ConfigError("tsne.learning_rate", self.learning_rate, "must be >= 0 (0 = auto)")
+        if self.method not in METHODS:
+            raise ConfigError("tsne.method", self.method, f"must be one of {', '.join(METHODS)}")
 
 
 def _sq_dists(x: np.ndarray) -> np.ndarray:
@@ -118,8 +136,22 @@ def pca_init(x: np.ndarray, dims: int = 2) -> np.ndarray:
     return y / std * 1e-4 if std > 0 else y
 
 
+def resolve_method(method: str, n: int) -> str:
+    """The method ``auto`` stands for with ``n`` points (and whether openTSNE is installed)."""
+    if method != "auto":
+        return method
+    if n < EXACT_BELOW:
+        return "exact"
+    try:
+        import openTSNE  # noqa: F401
+    except ImportError:
+        log.info("t-SNE: openTSNE is not installed; using the exact method")
+        return "exact"
+    return "bh" if n < 10_000 else "fft"
+
+
 def tsne(x: np.ndarray, cfg: TSNEConfig | None = None, progress: Progress | None = None) -> np.ndarray:
-    """Embed (N, D) points into (N, 2) float32 with exact t-SNE."""
+    """Embed (N, D) points into (N, 2) float32 with t-SNE (``cfg.method``)."""
     cfg = cfg or TSNEConfig()
     x = np.asarray(x, np.float64)
     if x.ndim != 2:
@@ -127,15 +159,20 @@ def tsne(x: np.ndarray, cfg: TSNEConfig | None = None, progress: Progress | None
     if not np.all(np.isfinite(x)):
         raise ValueError("t-SNE input contains NaN or inf")
     n = len(x)
-    if n > MAX_POINTS:
+    method = resolve_method(cfg.method, n)
+    if method == "exact" and n > MAX_POINTS:
         raise ConfigError(
-            "t-SNE points", n, f"exact t-SNE is limited to {MAX_POINTS}; subsample (e.g. --max-points)"
+            "t-SNE points",
+            n,
+            f"exact t-SNE is limited to {MAX_POINTS}; subsample (e.g. --max-points) or use openTSNE (pip install openTSNE)",
         )
     if n < 4:  # nothing to optimise: the PCA layout is as good as any
         return pca_init(x).astype(np.float32) * 1e4 if n > 1 else np.zeros((n, 2), np.float32)
     perplexity = min(cfg.perplexity, (n - 1) / 3.0)
     if perplexity < cfg.perplexity:
         log.info("t-SNE: perplexity %.1f lowered to %.1f for %d points", cfg.perplexity, perplexity, n)
+    if method != "exact":
+        return _opentsne(x, cfg, perplexity, method, progress)
     p = conditional_probabilities(_sq_dists(x), perplexity)
     p = (p + p.T) / (2.0 * n)  # symmetric joint P (t-SNE paper, §3)
     np.maximum(p, 1e-12, out=p)
@@ -179,6 +216,59 @@ def tsne(x: np.ndarray, cfg: TSNEConfig | None = None, progress: Progress | None
     return y.astype(np.float32)
 
 
+def _opentsne(
+    x: np.ndarray, cfg: TSNEConfig, perplexity: float, method: str, progress: Progress | None
+) -> np.ndarray:
+    from gevrm_cli.errors import require_package
+
+    otsne = require_package("openTSNE", "openTSNE")
+    n = len(x)
+    # openTSNE's gradient lacks the exact method's factor 4, so the same step is 4·lr; "auto" is
+    # openTSNE's N / exaggeration per phase (Belkina et al. 2019), which converges faster at large N.
+    lr: float | str = 4.0 * cfg.learning_rate if cfg.learning_rate else "auto"
+    jobs = cfg.n_jobs or _threads()
+    bar = ensure(progress)
+    bar.start(cfg.n_iter, f"t-SNE of {n} points ({method})")
+
+    def tick(iteration: int, error: float, embedding: object) -> bool:
+        bar.advance(50)
+        return False  # never stop early: the same number of steps as the exact method
+
+    ee = min(cfg.exaggeration_iters, cfg.n_iter)
+    rng = np.random.default_rng(cfg.seed)
+    init = (pca_init(x) + rng.normal(scale=1e-6, size=(n, 2))).astype(np.float64)
+    # Same schedule as the exact method: exaggerated phase with momentum 0.5, then 0.8.
+    affinities = otsne.affinity.PerplexityBasedNN(
+        x, perplexity=perplexity, method="auto", n_jobs=jobs, random_state=cfg.seed, verbose=False
+    )
+    emb = otsne.TSNEEmbedding(
+        init,
+        affinities,
+        negative_gradient_method=method,
+        learning_rate=lr,
+        n_jobs=jobs,
+        random_state=cfg.seed,
+        callbacks=tick,
+        callbacks_every_iters=50,
+        verbose=False,
+    )
+    emb = emb.optimize(n_iter=ee, exaggeration=cfg.early_exaggeration, momentum=0.5)
+    if cfg.n_iter > ee:
+        emb = emb.optimize(n_iter=cfg.n_iter - ee, exaggeration=1.0, momentum=0.8)
+    return np.asarray(emb, dtype=np.float32)
+
+
+def _threads() -> int:
+    try:
+        import torch
+
+        return max(1, int(torch.get_num_threads()))
+    except ImportError:  # pragma: no cover - torch is a dependency
+        import os
+
+        return max(1, os.cpu_count() or 1)
+
+
 def kl_divergence(x: np.ndarray, y: np.ndarray, perplexity: float = 30.0) -> float:
     """KL(P‖Q) of a layout ``y`` for points ``x`` (lower is a more faithful embedding)."""
     n = len(x)
@@ -191,4 +281,13 @@ def kl_divergence(x: np.ndarray, y: np.ndarray, perplexity: float = 30.0) -> flo
     return float((p[off] * np.log(p[off] / q[off])).sum())
 
 
-__all__ = ["MAX_POINTS", "TSNEConfig", "conditional_probabilities", "kl_divergence", "pca_init", "tsne"]
+__all__ = [
+    "MAX_POINTS",
+    "METHODS",
+    "TSNEConfig",
+    "conditional_probabilities",
+    "kl_divergence",
+    "pca_init",
+    "resolve_method",
+    "tsne",
+]

@@ -106,3 +106,40 @@ def test_cli_and_loader_errors(tmp_path: Path) -> None:
         load_embeddings(bad)
     emb = load_embeddings(write_embeddings(tmp_path / "e.npz", gap=1.0, n=10))
     assert len(emb) == 10 and emb.z_goal is not None and emb.goal_frame[0] == 5
+
+
+@pytest.mark.parametrize("method", ["bh", "fft"])
+def test_opentsne_keeps_the_exact_neighbourhoods(method: str) -> None:
+    """openTSNE (the default) against the exact numpy reference on the same points: the share of
+    10-NN kept in 2-D within 0.05 of the exact layout's, clusters as separable, KL within 15 %."""
+    from gevrm_cli.viz.embeddings import neighbourhood_preservation
+
+    rng = np.random.default_rng(0)
+    centres = rng.normal(size=(4, 16)) * 4
+    lab = rng.integers(0, 4, 300)
+    x = centres[lab] + rng.normal(size=(300, 16))
+    ref = tsne(x, TSNEConfig(perplexity=30, n_iter=500, seed=0, method="exact"))
+    fast = tsne(x, TSNEConfig(perplexity=30, n_iter=500, seed=0, method=method))
+    assert fast.shape == (300, 2) and fast.dtype == np.float32
+    p_ref, p_fast = neighbourhood_preservation(x, ref), neighbourhood_preservation(x, fast)
+    assert p_ref > 0.3 and p_fast >= p_ref - 0.05, (p_ref, p_fast)
+    labels = [str(v) for v in lab]
+    assert knn_accuracy(fast, labels) >= knn_accuracy(ref, labels) - 0.02 >= 0.9
+    assert kl_divergence(x, fast, 30) <= 1.15 * kl_divergence(x, ref, 30)
+
+
+def test_method_choice_and_blocked_neighbours() -> None:
+    from gevrm_cli.viz.embeddings import nearest_neighbours
+    from gevrm_cli.viz.tsne import resolve_method
+
+    assert resolve_method("auto", 100) == "exact" and resolve_method("auto", 1000) == "bh"
+    assert resolve_method("auto", 20_000) == "fft"
+    assert resolve_method("exact", 50_000) == "exact"
+    with pytest.raises(ConfigError, match="tsne.method"):
+        TSNEConfig(method="umap")
+    with pytest.raises(ConfigError, match="exact t-SNE is limited"):
+        tsne(np.zeros((7000, 2)), TSNEConfig(method="exact"))
+    x = np.random.default_rng(1).normal(size=(300, 3))
+    d = ((x[:, None] - x[None]) ** 2).sum(-1)
+    np.fill_diagonal(d, np.inf)
+    np.testing.assert_array_equal(nearest_neighbours(x, 5, block=64), np.argsort(d, axis=1)[:, :5])

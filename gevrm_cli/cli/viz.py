@@ -267,9 +267,7 @@ def tsne_cmd(
     ] = None,
     max_points: Annotated[
         int,
-        typer.Option(
-            "--max-points", min=4, help="Points per view (current + goal); exact t-SNE is O(N²) a step."
-        ),
+        typer.Option("--max-points", min=4, help="Points per view (current + goal)."),
     ] = 1000,
     perplexity: Annotated[float, typer.Option("--perplexity", min=1.0, help="t-SNE perplexity.")] = 30.0,
     iters: Annotated[int, typer.Option("--iters", min=1, help="t-SNE gradient steps.")] = 1000,

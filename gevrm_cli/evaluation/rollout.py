@@ -56,7 +56,7 @@ class BuiltinEvalEnv:
         gripper_size: int = 84,
         renderer: str = "tiny",
         seed: int = 0,
-        button_bug: bool = True,
+        button_bug: bool = False,
     ) -> None:
         from gevrm_cli.sim.env import TabletopEnv
         from gevrm_cli.sim.tasks import Tasks

@@ -88,9 +88,11 @@ class EvalConfig:
     """Static camera image side (CALVIN: 200)."""
     gripper_size: int = 84
     """Gripper camera image side (CALVIN: 84); 0 renders none."""
-    button_bug: bool = True
-    """Builtin env: reset the button's logical state to OFF whatever the LED shows, as the pinned calvin_env
-    does, so turn_off_led from a lit LED takes two presses (calvin.md §3.9); false: HEAD's fixed logic."""
+    button_bug: bool = False
+    """Builtin env: true resets the button's logical state to OFF whatever the LED shows, as the pinned
+    calvin_env does, so turn_off_led from a lit LED takes two presses (calvin.md §3.9). Default false
+    (HEAD's fixed logic): every figure in README and bench/README was measured with it, and the
+    scripted expert's per-task success was established with it; set true for parity with calvin_env."""
     ep_len: int = EP_LEN
     """Step budget per subtask (CALVIN: 360)."""
     out: Path = Path("runs/eval")

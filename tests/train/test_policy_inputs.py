@@ -35,7 +35,9 @@ TASK_ACTION = {
 
 def make_state_h5(path: Path, length: int = 24) -> Path:
     rng = np.random.default_rng(0)
-    w = DatasetWriter(path, source_format="calvin", fps=30, codec="none")
+    from gevrm_cli.data.ingest.calvin import ACTION_SPACE
+
+    w = DatasetWriter(path, source_format="calvin", fps=30, codec="none", action_space=ACTION_SPACE)
     row = 0
     for e, task in enumerate(TASKS):
         robot = rng.normal(0, 0.2, (length, 15)).astype(np.float32)

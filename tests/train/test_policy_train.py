@@ -26,6 +26,7 @@ from gevrm_cli.train.policy import (
 
 RECIPE = Path(__file__).resolve().parents[2] / "recipes" / "minicalvin" / "policy.yaml"
 TINY = [
+    "model.lowdim=[]",  # the tiny dataset has no robot_obs
     "model.encoder.depths=[1]",
     "model.encoder.base_width=8",
     "model.image_size=32",

@@ -12,6 +12,9 @@ $(STAMP): pyproject.toml
 	# torch first, pinned: the CPU build lies on disk here; a bare `torch` pulls CUDA.
 	$(BIN)/python -m pip install -q torch==2.13.0
 	$(BIN)/python -m pip install -q -e '.[dev]'
+	# openpi's client, for the remote-policy tests: --no-deps because its numpy<2 pin is stale (the
+	# msgpack_numpy and websocket client it ships need only msgpack + websockets, ours already).
+	$(BIN)/python -m pip install -q --no-deps 'openpi-client==0.1.2'
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -60,6 +60,7 @@ COMMANDS: list[tuple[str, str, str, str, str | None]] = [
     ("generate", "generate", "generate", "command", "Sample goal videos with a trained planner into a generated-goals HDF5."),
     ("metrics", "metrics", "metrics", "command", "Score generated goals: FID, FVD, LPIPS, SSIM, PSNR (paper Table 1)."),
     ("eval", "eval", "eval_cmd", "command", "Evaluate a policy closed-loop on the CALVIN protocol, clean and perturbed."),
+    ("serve", "serve", "serve", "command", "Serve a policy over a websocket with the openpi protocol (robots, remote evals)."),
     ("embed", "embed", "embed", "command", "Export a policy's state encodings z, ẑ of a dataset (for the t-SNE view)."),
     ("viz", "viz", "app", "group", "Visualise datasets, goals, t-SNE, perturbations and rollouts in rerun."),
     ("doctor", "doctor", "doctor", "command", "Check rendering, packages, devices, metric weights and calvin_env."),

@@ -3,6 +3,7 @@
 gevrm eval --policy expert --chains 10 --static-size 0
 gevrm eval --policy random --chains 10 --perturb rotation --paired --out runs/eval_rot
 gevrm eval --policy mypkg.policy:MyPolicy --checkpoint ckpt/ --perturb all --workers 2 --resume
+gevrm eval --policy ws://127.0.0.1:8000 --action-chunk 4 --chains 10
 torchrun --nproc-per-node 2 --no-python gevrm eval --policy expert --chains 100 --static-size 0
 """
 
@@ -21,7 +22,7 @@ from gevrm_cli.cli.options import JsonOpt, OverwriteOpt, RecipeOpt, ResumeOpt, S
 
 def eval_cmd(
     policy: Annotated[
-        str, typer.Option("--policy", "-p", help="expert, random, gevrm, or module:Class.")
+        str, typer.Option("--policy", "-p", help="expert, random, gevrm, module:Class, or ws://HOST:PORT.")
     ] = "expert",
     checkpoint: Annotated[
         Optional[str], typer.Option("--checkpoint", help="Policy checkpoint file or folder.")
@@ -67,6 +68,10 @@ def eval_cmd(
     device: Annotated[
         Optional[str], typer.Option("--device", help="torch device for learned policies.")
     ] = None,
+    action_chunk: Annotated[
+        Optional[int],
+        typer.Option("--action-chunk", min=1, help="ws:// policies: actions per answer run open loop."),
+    ] = None,
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("runs/eval"),
     seed: SeedOpt = 0,
     workers: WorkersOpt = 0,
@@ -99,6 +104,7 @@ def eval_cmd(
       gevrm eval --policy random --chains 20 --perturb rotation --paired --workers 2
       gevrm eval --policy gevrm --checkpoint runs/policy/checkpoints/last --perturb all --resume
       gevrm eval --policy expert --chains 2 --perturb rotation --rerun       # writes OUT/rollouts.rrd
+      gevrm eval --policy ws://127.0.0.1:8000 --action-chunk 4 --chains 10  # an openpi-protocol server
     """
     from gevrm_cli.config import load_config
     from gevrm_cli.evaluation.runner import EvalConfig, run_eval
@@ -124,6 +130,7 @@ def eval_cmd(
         video_dir=video,
         video_count=video_count,
         device=device,
+        action_chunk=action_chunk,
         out=out_dir,
         seed=seed,
         workers=workers,

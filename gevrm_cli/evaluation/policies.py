@@ -12,7 +12,8 @@ The interface is CALVIN's ``CalvinBaseModel`` (calvin.md §2.1): ``reset()`` bef
 
 A trained policy plugs in with one line in ``POLICY_FACTORIES`` (a lazy import inside the factory), or
 without touching gevrm as ``--policy mypkg.mymod:MyPolicy`` (constructed with ``checkpoint=``/``device=``
-when its ``__init__`` accepts them).
+when its ``__init__`` accepts them), or out of process as ``--policy ws://HOST:PORT``: a server speaking
+openpi's websocket protocol (`evaluation.remote`; ``gevrm serve`` is one).
 """
 
 from __future__ import annotations
@@ -112,8 +113,21 @@ def _check_policy(obj: Any, name: str) -> Any:
     return obj
 
 
-def load_policy(name: str, checkpoint: str | None = None, device: str = "cpu") -> Any:
-    """Build a policy from a registered name or ``module:Class`` (one importlib call, clear errors)."""
+def load_policy(name: str, checkpoint: str | None = None, device: str = "cpu", action_chunk: int = 1) -> Any:
+    """Build a policy from a registered name, ``module:Class`` (one importlib call, clear errors) or a
+    ``ws://`` URL (``action_chunk``: actions of each answer executed open loop)."""
+    from gevrm_cli.evaluation.remote import RemotePolicy, is_remote
+
+    if is_remote(name):
+        if checkpoint is not None:
+            raise ConfigError("checkpoint", checkpoint, "a ws:// policy is loaded by its server, not here")
+        return RemotePolicy(name, action_chunk=action_chunk)
+    if action_chunk != 1:
+        raise ConfigError(
+            "action_chunk",
+            action_chunk,
+            "applies to ws:// policies (gevrm's own chunk: action_chunk in its YAML)",
+        )
     if name in POLICY_FACTORIES:
         return _check_policy(POLICY_FACTORIES[name](checkpoint=checkpoint, device=device), name)
     if ":" not in name:

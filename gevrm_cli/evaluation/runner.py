@@ -41,7 +41,7 @@ PERTURB_CHOICES = ("none", *PERTURBATION_KINDS, "all")
 # Fields that change what a chain does; a --resume must match them (chains/workers/out/video may change).
 RESULT_FIELDS = (
     "policy", "checkpoint", "seed", "resample", "cameras", "env", "scene", "renderer", "static_size",
-    "gripper_size", "button_bug", "ep_len", "calvin_root", "device",
+    "gripper_size", "button_bug", "ep_len", "calvin_root", "device", "action_chunk",
 )  # fmt: skip
 
 
@@ -50,7 +50,7 @@ class EvalConfig:
     """Closed-loop evaluation on the CALVIN protocol (calvin.md §2)."""
 
     policy: str = "expert"
-    """Policy name (expert, random, gevrm) or module:Class."""
+    """Policy name (expert, random, gevrm), module:Class, or ws://HOST:PORT (an openpi-protocol server)."""
     checkpoint: str | None = None
     """Checkpoint file/folder handed to the policy factory."""
     chains: int = NUM_SEQUENCES
@@ -97,6 +97,8 @@ class EvalConfig:
     """--env calvin: a Python that can import calvin_env, to run it out of process."""
     device: str = "cpu"
     """torch device for learned policies."""
+    action_chunk: int = 1
+    """ws:// policies: actions of each answered chunk executed open loop before the next query."""
     shard_wait_s: float = 86400.0
     """Under torchrun, how long rank 0 waits for the other ranks' chains before giving up."""
 
@@ -107,6 +109,10 @@ class EvalConfig:
             raise ConfigError("workers", self.workers, "must be >= 0")
         if self.ep_len < 1:
             raise ConfigError("ep_len", self.ep_len, "must be >= 1")
+        if self.action_chunk < 1:
+            raise ConfigError("action_chunk", self.action_chunk, "must be >= 1")
+        if self.action_chunk != 1 and not self.policy.startswith(("ws://", "wss://")):
+            raise ConfigError("action_chunk", self.action_chunk, "applies to ws:// policies only")
         if self.env not in ("builtin", "calvin") and ":" not in self.env:
             raise ConfigError("env", self.env, "must be builtin, calvin or module:factory")
         if self.renderer not in ("tiny", "egl"):
@@ -209,7 +215,7 @@ def _state(cfg: EvalConfig) -> dict[str, Any]:
     key = config_key(cfg)
     if _WORKER.get("key") != key:
         _close_worker()
-        policy = load_policy(cfg.policy, cfg.checkpoint, cfg.device)
+        policy = load_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.action_chunk)
         ident = policy_identity(policy, cfg.policy, cfg.checkpoint)  # hashes the checkpoint once per process
         _WORKER.update(key=key, env=None, policy=policy, policy_id=ident)
     if _WORKER["env"] is None:
@@ -221,6 +227,9 @@ def _close_worker() -> None:
     env = _WORKER.pop("env", None)
     if env is not None:
         env.close()
+    close = getattr(_WORKER.get("policy"), "close", None)
+    if callable(close):  # a ws:// policy's connection
+        close()
     _WORKER.clear()
 
 

@@ -4,6 +4,7 @@ gevrm eval --policy expert --chains 10 --static-size 0
 gevrm eval --policy random --chains 10 --perturb rotation --paired --out runs/eval_rot
 gevrm eval --policy mypkg.policy:MyPolicy --checkpoint ckpt/ --perturb all --workers 2 --resume
 gevrm eval --policy ws://127.0.0.1:8000 --action-chunk 4 --chains 10
+gevrm eval --policy gevrm --checkpoint gevrm.yaml --envs-per-worker 8
 torchrun --nproc-per-node 2 --no-python gevrm eval --policy expert --chains 100 --static-size 0
 """
 
@@ -75,6 +76,12 @@ def eval_cmd(
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("runs/eval"),
     seed: SeedOpt = 0,
     workers: WorkersOpt = 0,
+    envs_per_worker: Annotated[
+        Optional[int],
+        typer.Option(
+            "--envs-per-worker", "-k", min=1, help="Envs stepped in lockstep per process (batched policy)."
+        ),
+    ] = None,
     resume: ResumeOpt = False,
     overwrite: OverwriteOpt = False,
     rerun: Annotated[
@@ -105,6 +112,7 @@ def eval_cmd(
       gevrm eval --policy gevrm --checkpoint runs/policy/checkpoints/last --perturb all --resume
       gevrm eval --policy expert --chains 2 --perturb rotation --rerun       # writes OUT/rollouts.rrd
       gevrm eval --policy ws://127.0.0.1:8000 --action-chunk 4 --chains 10  # an openpi-protocol server
+      gevrm eval --policy gevrm --checkpoint gevrm.yaml --envs-per-worker 8  # one batched forward per step
     """
     from gevrm_cli.config import load_config
     from gevrm_cli.evaluation.runner import EvalConfig, run_eval
@@ -134,6 +142,7 @@ def eval_cmd(
         out=out_dir,
         seed=seed,
         workers=workers,
+        envs_per_worker=envs_per_worker,
         resume=resume or None,
         overwrite=overwrite or None,
     )

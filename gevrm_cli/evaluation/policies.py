@@ -8,7 +8,11 @@ The interface is CALVIN's ``CalvinBaseModel`` (calvin.md §2.1): ``reset()`` bef
   simulator instead of pixels;
 * ``seed(seed)`` at the start of each chain, so a stochastic policy is a pure function of (seed, chain)
   and results do not depend on how chains are spread over workers;
-* ``describe() -> dict`` for the policy identity written into every result file.
+* ``describe() -> dict`` for the policy identity written into every result file;
+* ``fork()`` and a classmethod ``step_batch(members, obs_list, instructions) -> (B, 7)``, for
+  ``--envs-per-worker K`` (`evaluation.lockstep`): a fork has its own episode state and shares the
+  weights, and ``step_batch`` steps B forks at once (one batched forward); without them each slot
+  loads its own policy and is stepped alone.
 
 A trained policy plugs in with one line in ``POLICY_FACTORIES`` (a lazy import inside the factory), or
 without touching gevrm as ``--policy mypkg.mymod:MyPolicy`` (constructed with ``checkpoint=``/``device=``
@@ -58,6 +62,9 @@ class ExpertPolicy:
     def reset(self) -> None:
         pass
 
+    def fork(self) -> ExpertPolicy:
+        return ExpertPolicy()
+
     def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
         if self._expert is None:
             raise RuntimeError("ExpertPolicy.step called before bind(env, task)")
@@ -78,6 +85,9 @@ class RandomPolicy:
 
     def reset(self) -> None:
         pass
+
+    def fork(self) -> RandomPolicy:
+        return RandomPolicy()
 
     def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
         a = self._rng.uniform(-1.0, 1.0, size=7)

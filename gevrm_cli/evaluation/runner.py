@@ -99,6 +99,8 @@ class EvalConfig:
     """torch device for learned policies."""
     action_chunk: int = 1
     """ws:// policies: actions of each answered chunk executed open loop before the next query."""
+    envs_per_worker: int = 1
+    """Environments stepped in lockstep per process, one batched policy forward per step. Results do not depend on it."""
     shard_wait_s: float = 86400.0
     """Under torchrun, how long rank 0 waits for the other ranks' chains before giving up."""
 
@@ -109,6 +111,8 @@ class EvalConfig:
             raise ConfigError("workers", self.workers, "must be >= 0")
         if self.ep_len < 1:
             raise ConfigError("ep_len", self.ep_len, "must be >= 1")
+        if self.envs_per_worker < 1:
+            raise ConfigError("envs_per_worker", self.envs_per_worker, "must be >= 1")
         if self.action_chunk < 1:
             raise ConfigError("action_chunk", self.action_chunk, "must be >= 1")
         if self.action_chunk != 1 and not self.policy.startswith(("ws://", "wss://")):
@@ -233,12 +237,19 @@ def _close_worker() -> None:
     _WORKER.clear()
 
 
-def run_unit(cfg: EvalConfig, arm: str, chain: int, observer: Any = None) -> dict[str, Any]:
-    """Run (arm, chain) in this process and return its JSONL record."""
+def run_unit(
+    cfg: EvalConfig, arm: str, chain: int, observer: Any = None, st: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """Run (arm, chain) in this process and return its JSONL record.
+
+    ``st`` ({env, policy, policy_id}): run on these instead of this process's own (a lockstep slot,
+    `evaluation.lockstep`, which rebuilds them itself after a failed chain).
+    """
     condition, tasks = eval_chains(cfg.chains)[chain]
-    st = _state(cfg)
+    own = st is None
+    st = _state(cfg) if st is None else st
     policy_seed = seed_for(cfg.seed, chain)
-    if "torch" in sys.modules:  # learned policies sample with torch's global generator
+    if own and "torch" in sys.modules:  # learned policies sample with torch's global generator
         sys.modules["torch"].manual_seed(policy_seed)
     perturber, perturb_seed = None, None
     if arm != "clean":
@@ -260,7 +271,7 @@ def run_unit(cfg: EvalConfig, arm: str, chain: int, observer: Any = None) -> dic
         record["env_info"] = {"error": f"{type(e).__name__}: {e}"}
     if perturber is not None:
         record["perturb_resample"] = perturber.resample
-    if res.error is not None:
+    if res.error is not None and own:
         _close_worker()  # the env may be in a bad state: rebuild for the next unit
     record["config_key"] = config_key(cfg)
     return record
@@ -415,6 +426,10 @@ def run_eval(cfg: EvalConfig, progress: Progress | None = None, observer: Any = 
             cfg.workers,
             "a live recording (--rerun) runs chains in this process: use --workers 0",
         )
+    if observer is not None and cfg.envs_per_worker > 1:
+        raise ConfigError(
+            "--envs-per-worker", cfg.envs_per_worker, "a live recording (--rerun) runs one env: use 1"
+        )
     rank, world = _shard_env()
     out = Path(cfg.out)
     own = out / ("chains.jsonl" if world == 1 else f"chains.rank{rank}.jsonl")
@@ -442,7 +457,11 @@ def run_eval(cfg: EvalConfig, progress: Progress | None = None, observer: Any = 
         errs = sum(1 for r in mine_done.values() if r.get("error"))
         progress.advance(1, avg_len=float(np.mean(lens)) if lens else 0.0, errors=errs)
 
-    if todo and cfg.workers > 0:
+    if todo and cfg.envs_per_worker > 1:
+        from gevrm_cli.evaluation.lockstep import run_lockstep
+
+        run_lockstep(cfg, todo, on_result)
+    elif todo and cfg.workers > 0:
         cfg_dict = to_dict(cfg)
         ctx = mp.get_context("spawn")  # a fresh interpreter per worker: no forked pybullet or torch state
         with ctx.Pool(processes=min(cfg.workers, len(todo))) as pool:

@@ -12,6 +12,7 @@ jaxrl_m's early-fused single encoder.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 from torch import nn
@@ -118,16 +119,28 @@ class DiffusionPolicy(GoalConditionedPolicy):
         z_hat: torch.Tensor,
         steps: int | None = None,
         temperature: float = 1.0,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
     ) -> torch.Tensor:
+        """``generator``: one for the batch, or one per row (a row's noise then does not depend on the
+        other rows, so a batched evaluation samples what one-row calls would)."""
         cfg = self.config
         cond = torch.cat([z, z_hat], dim=1)
         b = cond.shape[0]
         shape = (b, cfg.horizon, cfg.action_dim)
-        gdev = generator.device if generator is not None else cond.device
+        if isinstance(generator, Sequence):
+            if len(generator) != b:
+                raise ValueError(f"{len(generator)} generators for a batch of {b}")
+            rows = list(generator)
 
-        def noise() -> torch.Tensor:
-            return torch.randn(shape, generator=generator, device=gdev).to(cond.device)
+            def noise() -> torch.Tensor:
+                return torch.cat(
+                    [torch.randn((1, *shape[1:]), generator=g, device=g.device).to(cond.device) for g in rows]
+                )
+        else:
+            gdev = generator.device if generator is not None else cond.device
+
+            def noise() -> torch.Tensor:
+                return torch.randn(shape, generator=generator, device=gdev).to(cond.device)
 
         ts, betas, abars = self._schedule(steps)
         x = noise()

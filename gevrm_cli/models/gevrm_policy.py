@@ -170,20 +170,52 @@ class GevrmPolicy:
             "privileged": c.goals == "oracle",
         }
 
+    def fork(self) -> GevrmPolicy:
+        """Another closed loop on the same networks (its own history, goals, queue and sampler)."""
+        return GevrmPolicy(self.model, self.config, planner=self.planner)
+
     # ---------------------------------------------------------------- the loop
     def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
         """One control step of Algorithm 1 → a (7,) action (gripper ±1 when the model binarises it)."""
         img = _static(obs)
+        if self._advance(img, instruction):
+            self._queue.extend(self._query(img))
+        return self._pop()
+
+    @classmethod
+    def step_batch(
+        cls, members: list[GevrmPolicy], obs: list[dict[str, Any]], instructions: list[str]
+    ) -> np.ndarray:
+        """One control step of each member (forks sharing one model) → (B, 7), with one batched policy
+        forward for the members whose queue is empty. Planning stays per member (every replan_every steps).
+        Each row draws its noise from its member's own generator, so a row equals that member's
+        :meth:`step` up to float rounding of the batched matmuls."""
+        model = members[0].model
+        if any(m.model is not model or m.config != members[0].config for m in members):
+            raise ValueError("step_batch needs forks of one GevrmPolicy (same model and config)")
+        imgs = [_static(o) for o in obs]  # validate every row before any member's state moves
+        need = [i for i, m in enumerate(members) if m._advance(imgs[i], instructions[i])]
+        if need:
+            chunks = cls._query_rows([members[i] for i in need], [imgs[i] for i in need])
+            for i, chunk in zip(need, chunks):
+                members[i]._queue.extend(chunk)
+        return np.stack([m._pop() for m in members])
+
+    def _advance(self, img: np.ndarray, instruction: str) -> bool:
+        """Book-keeping before the action of this step; True when the policy must be queried."""
         if not self._history:
             for _ in range(self.config.condition_frames):  # pad the history with the first frame
                 self._history.append(img)
         else:
             self._history.append(img)
-        if not self._queue:
-            if self._goals is None or self._since_plan >= self.config.replan_every:
-                self._goals = self._plan(instruction)
-                self._since_plan = 0
-            self._queue.extend(self._query(img))
+        if self._queue:
+            return False
+        if self._goals is None or self._since_plan >= self.config.replan_every:
+            self._goals = self._plan(instruction)
+            self._since_plan = 0
+        return True
+
+    def _pop(self) -> np.ndarray:
         self._since_plan += 1
         self._t += 1
         return self._queue.popleft()
@@ -236,6 +268,23 @@ class GevrmPolicy:
         chunk = self.model.postprocess(chunk)[0].cpu().double().numpy()  # (H, A)
         self.n_queries += 1
         return [chunk[i].copy() for i in range(c.action_chunk)]
+
+    @staticmethod
+    @torch.no_grad()
+    def _query_rows(members: list[GevrmPolicy], imgs: list[np.ndarray]) -> list[list[np.ndarray]]:
+        """:meth:`_query` for several members in one forward (row i: member i's goal and generator)."""
+        first, c = members[0], members[0].config
+        goal = torch.stack(
+            [m._goals[min(m._since_plan + c.goal_offset, len(m._goals) - 1)] for m in members]  # type: ignore[index]
+        )
+        size = first.model.config.image_size
+        x = preprocess_images(torch.from_numpy(np.stack(imgs)), size).to(first.device)
+        gens = [m._gen for m in members]
+        chunk = first.model.sample(x, goal, steps=c.sampling_steps, temperature=c.temperature, generator=gens)
+        chunk = first.model.postprocess(chunk).cpu().double().numpy()  # (B, H, A)
+        for m in members:
+            m.n_queries += 1
+        return [[chunk[b, i].copy() for i in range(c.action_chunk)] for b in range(len(members))]
 
 
 __all__ = ["GevrmPolicy", "GevrmPolicyConfig", "GoalPlanner"]

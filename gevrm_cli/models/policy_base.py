@@ -13,6 +13,7 @@ taken at execution); Bridge/teleop actions are normalised by the dataset statist
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -237,7 +238,7 @@ class GoalConditionedPolicy(nn.Module):
         goal: torch.Tensor,
         steps: int | None = None,
         temperature: float = 1.0,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
     ) -> torch.Tensor:
         """Un-normalised action chunks (B, H, A) for (obs, goal) images (Eq. 6 for the diffusion head)."""
         self._check(obs, goal)
@@ -250,7 +251,7 @@ class GoalConditionedPolicy(nn.Module):
         z_hat: torch.Tensor,
         steps: int | None = None,
         temperature: float = 1.0,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
     ) -> torch.Tensor:
         """Each action head (DiffusionPolicy, MLPPolicy) turns encoded states into action chunks."""
         raise NotImplementedError(f"{type(self).__name__} must implement sample_from_features")

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from evaluation.evalfakes import FakeEnv
+from evaluation.tinygevrm import make as TinyGevrm
 from gevrm_cli.cli.app import run
 from gevrm_cli.evaluation import remote
 from gevrm_cli.evaluation.policies import RandomPolicy, load_policy
@@ -93,20 +93,6 @@ def test_actions_are_checked_for_layout() -> None:
 
 
 # ----------------------------------------------------------------------------------------- gevrm serve
-
-
-class TinyGevrm:
-    """A tiny untrained GEVRM (diffusion policy + a planner stand-in), built identically every time."""
-
-    def __new__(cls):
-        from evaluation.test_gevrm_policy import FakePlanner, tiny_model_config
-        from gevrm_cli.models.diffusion_policy import DiffusionPolicy
-        from gevrm_cli.models.gevrm_policy import GevrmPolicy, GevrmPolicyConfig
-
-        torch.manual_seed(0)
-        model = DiffusionPolicy(tiny_model_config())
-        cfg = GevrmPolicyConfig(replan_every=3, condition_frames=2, goal_frames=6, action_chunk=2)
-        return GevrmPolicy(model, cfg, planner=FakePlanner())
 
 
 def test_openpi_client_gets_the_in_process_actions_of_a_learned_policy() -> None:

@@ -1,0 +1,18 @@
+"""A tiny untrained GEVRM closed loop (diffusion policy + a planner stand-in), built identically every
+call: a learned policy for the remote and lockstep tests (``--policy evaluation.tinygevrm:make``)."""
+
+from __future__ import annotations
+
+import torch
+
+from gevrm_cli.models.diffusion_policy import DiffusionPolicy
+from gevrm_cli.models.gevrm_policy import GevrmPolicy, GevrmPolicyConfig
+
+
+def make() -> GevrmPolicy:
+    from evaluation.test_gevrm_policy import FakePlanner, tiny_model_config
+
+    torch.manual_seed(0)
+    model = DiffusionPolicy(tiny_model_config())
+    cfg = GevrmPolicyConfig(replan_every=3, condition_frames=2, goal_frames=6, action_chunk=2)
+    return GevrmPolicy(model, cfg, planner=FakePlanner())

@@ -28,6 +28,16 @@ from typing import Any
 import numpy as np
 
 GROUP_ROUNDS = 4  # units per worker task = K x this, so a worker refills slots inside its group
+# Env construction is not thread-safe: the builtin env silences pybullet by swapping file descriptor 1,
+# and two slots doing that at once leave stdout pointing at /dev/null. Slots build one at a time.
+_BUILD_LOCK = threading.Lock()
+
+
+def _build(cfg: Any, primary: Any) -> tuple[Any, Any]:
+    from gevrm_cli.evaluation.runner import _make_env
+
+    with _BUILD_LOCK:
+        return _make_env(cfg), fork_policy(primary, cfg)
 
 
 def fork_policy(policy: Any, cfg: Any) -> Any:
@@ -130,7 +140,7 @@ def run_units(cfg: Any, units: Sequence[tuple[str, int]], on_result: Callable[[d
     Returns the number of batched policy calls.
     """
     from gevrm_cli.evaluation.policies import load_policy, policy_identity
-    from gevrm_cli.evaluation.runner import _make_env, run_unit
+    from gevrm_cli.evaluation.runner import run_unit
 
     primary = load_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.action_chunk)
     ident = policy_identity(primary, cfg.policy, cfg.checkpoint)
@@ -144,7 +154,7 @@ def run_units(cfg: Any, units: Sequence[tuple[str, int]], on_result: Callable[[d
         env = None
         try:
             # built in the slot's own thread: an EGL context belongs to the thread that made it
-            env, member = _make_env(cfg), fork_policy(primary, cfg)
+            env, member = _build(cfg, primary)
             while True:
                 with feed_lock:
                     unit = None if fatal else next(feed, None)
@@ -157,7 +167,7 @@ def run_units(cfg: Any, units: Sequence[tuple[str, int]], on_result: Callable[[d
                 if record.get("error") is not None:  # the env or the member may be broken: rebuild both
                     env.close()
                     env = None
-                    env, member = _make_env(cfg), fork_policy(primary, cfg)
+                    env, member = _build(cfg, primary)
         except BaseException as e:  # a setup error (GevrmError) or a failed on_result: stop all slots
             with feed_lock:
                 fatal.append(e)

@@ -4,6 +4,8 @@ gevrm eval --policy expert --chains 10 --static-size 0
 gevrm eval --policy random --chains 10 --perturb rotation --paired --out runs/eval_rot
 gevrm eval --policy mypkg.policy:MyPolicy --checkpoint ckpt/ --perturb all --workers 2 --resume
 gevrm eval --policy random --chains 10 --perturb rotation,rotation+noise --severity all --out runs/eval_sev
+gevrm eval --policy ws://127.0.0.1:8000 --action-chunk 4 --chains 10
+gevrm eval --policy gevrm --checkpoint gevrm.yaml --envs-per-worker 8
 torchrun --nproc-per-node 2 --no-python gevrm eval --policy expert --chains 100 --static-size 0
 """
 
@@ -23,7 +25,7 @@ from gevrm_cli.locks import output_lock
 
 def eval_cmd(
     policy: Annotated[
-        str, typer.Option("--policy", "-p", help="expert, random, gevrm, or module:Class.")
+        str, typer.Option("--policy", "-p", help="expert, random, gevrm, module:Class, or ws://HOST:PORT.")
     ] = "expert",
     checkpoint: Annotated[
         Optional[str], typer.Option("--checkpoint", help="Policy checkpoint file or folder.")
@@ -109,9 +111,19 @@ def eval_cmd(
     device: Annotated[
         Optional[str], typer.Option("--device", help="torch device for learned policies.")
     ] = None,
+    action_chunk: Annotated[
+        Optional[int],
+        typer.Option("--action-chunk", min=1, help="ws:// policies: actions per answer run open loop."),
+    ] = None,
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("runs/eval"),
     seed: SeedOpt = 0,
     workers: WorkersOpt = 0,
+    envs_per_worker: Annotated[
+        Optional[int],
+        typer.Option(
+            "--envs-per-worker", "-k", min=1, help="Envs stepped in lockstep per process (batched policy)."
+        ),
+    ] = None,
     resume: ResumeOpt = False,
     overwrite: OverwriteOpt = False,
     rerun: Annotated[
@@ -145,6 +157,8 @@ def eval_cmd(
           --relative-to runs/eval_ref/results.json     # severity table, mCE, OUT/robustness.png
       gevrm eval --policy random --chains 20 --perturb scene,camera+noise --severity 2-4  # builtin env only
       gevrm eval --env calvin --calvin-root task_D_D --calvin-python ~/calvin/.venv/bin/python --chain-ids 13,40-59
+      gevrm eval --policy ws://127.0.0.1:8000 --action-chunk 4 --chains 10  # an openpi-protocol server
+      gevrm eval --policy gevrm --checkpoint gevrm.yaml --envs-per-worker 8  # one batched forward per step
     """
     from gevrm_cli.config import load_config
     from gevrm_cli.errors import ConfigError
@@ -186,9 +200,11 @@ def eval_cmd(
         video_dir=video,
         video_count=video_count,
         device=device,
+        action_chunk=action_chunk,
         out=out_dir,
         seed=seed,
         workers=workers,
+        envs_per_worker=envs_per_worker,
         resume=resume or None,
         overwrite=overwrite or None,
     )

@@ -8,11 +8,16 @@ The interface is CALVIN's ``CalvinBaseModel`` (calvin.md §2.1): ``reset()`` bef
   simulator instead of pixels;
 * ``seed(seed)`` at the start of each chain, so a stochastic policy is a pure function of (seed, chain)
   and results do not depend on how chains are spread over workers;
-* ``describe() -> dict`` for the policy identity written into every result file.
+* ``describe() -> dict`` for the policy identity written into every result file;
+* ``fork()`` and a classmethod ``step_batch(members, obs_list, instructions) -> (B, 7)``, for
+  ``--envs-per-worker K`` (`evaluation.lockstep`): a fork has its own episode state and shares the
+  weights, and ``step_batch`` steps B forks at once (one batched forward); without them each slot
+  loads its own policy and is stepped alone.
 
 A trained policy plugs in with one line in ``POLICY_FACTORIES`` (a lazy import inside the factory), or
 without touching gevrm as ``--policy mypkg.mymod:MyPolicy`` (constructed with ``checkpoint=``/``device=``
-when its ``__init__`` accepts them).
+when its ``__init__`` accepts them), or out of process as ``--policy ws://HOST:PORT``: a server speaking
+openpi's websocket protocol (`evaluation.remote`; ``gevrm serve`` is one).
 """
 
 from __future__ import annotations
@@ -57,6 +62,9 @@ class ExpertPolicy:
     def reset(self) -> None:
         pass
 
+    def fork(self) -> ExpertPolicy:
+        return ExpertPolicy()
+
     def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
         if self._expert is None:
             raise RuntimeError("ExpertPolicy.step called before bind(env, task)")
@@ -77,6 +85,9 @@ class RandomPolicy:
 
     def reset(self) -> None:
         pass
+
+    def fork(self) -> RandomPolicy:
+        return RandomPolicy()
 
     def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
         a = self._rng.uniform(-1.0, 1.0, size=7)
@@ -112,8 +123,21 @@ def _check_policy(obj: Any, name: str) -> Any:
     return obj
 
 
-def load_policy(name: str, checkpoint: str | None = None, device: str = "cpu") -> Any:
-    """Build a policy from a registered name or ``module:Class`` (one importlib call, clear errors)."""
+def load_policy(name: str, checkpoint: str | None = None, device: str = "cpu", action_chunk: int = 1) -> Any:
+    """Build a policy from a registered name, ``module:Class`` (one importlib call, clear errors) or a
+    ``ws://`` URL (``action_chunk``: actions of each answer executed open loop)."""
+    from gevrm_cli.evaluation.remote import RemotePolicy, is_remote
+
+    if is_remote(name):
+        if checkpoint is not None:
+            raise ConfigError("checkpoint", checkpoint, "a ws:// policy is loaded by its server, not here")
+        return RemotePolicy(name, action_chunk=action_chunk)
+    if action_chunk != 1:
+        raise ConfigError(
+            "action_chunk",
+            action_chunk,
+            "applies to ws:// policies (gevrm's own chunk: action_chunk in its YAML)",
+        )
     if name in POLICY_FACTORIES:
         return _check_policy(POLICY_FACTORIES[name](checkpoint=checkpoint, device=device), name)
     if ":" not in name:

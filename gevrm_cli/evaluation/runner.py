@@ -45,7 +45,7 @@ PERTURB_CHOICES = ("none", *PERTURBATION_KINDS, "all")
 # Fields that change what a chain does; a --resume must match them (chains/workers/out/video may change).
 RESULT_FIELDS = (
     "policy", "checkpoint", "seed", "resample", "cameras", "env", "scene", "renderer", "static_size",
-    "gripper_size", "button_bug", "ep_len", "calvin_root", "calvin_env_repo", "device",
+    "gripper_size", "button_bug", "ep_len", "calvin_root", "calvin_env_repo", "device", "action_chunk",
 )  # fmt: skip
 
 
@@ -54,7 +54,7 @@ class EvalConfig:
     """Closed-loop evaluation on the CALVIN protocol (calvin.md §2)."""
 
     policy: str = "expert"
-    """Policy name (expert, random, gevrm) or module:Class."""
+    """Policy name (expert, random, gevrm), module:Class, or ws://HOST:PORT (an openpi-protocol server)."""
     checkpoint: str | None = None
     """Checkpoint file/folder handed to the policy factory."""
     chains: int = NUM_SEQUENCES
@@ -114,6 +114,10 @@ class EvalConfig:
     """--env calvin: a Python that can import calvin_env, to run it out of process."""
     device: str = "cpu"
     """torch device for learned policies."""
+    action_chunk: int = 1
+    """ws:// policies: actions of each answered chunk executed open loop before the next query."""
+    envs_per_worker: int = 1
+    """Environments stepped in lockstep per process, one batched policy forward per step. Results do not depend on it."""
     shard_wait_s: float = 86400.0
     """Under torchrun, how long rank 0 waits for the other ranks' chains before giving up."""
 
@@ -124,6 +128,12 @@ class EvalConfig:
             raise ConfigError("workers", self.workers, "must be >= 0")
         if self.ep_len < 1:
             raise ConfigError("ep_len", self.ep_len, "must be >= 1")
+        if self.envs_per_worker < 1:
+            raise ConfigError("envs_per_worker", self.envs_per_worker, "must be >= 1")
+        if self.action_chunk < 1:
+            raise ConfigError("action_chunk", self.action_chunk, "must be >= 1")
+        if self.action_chunk != 1 and not self.policy.startswith(("ws://", "wss://")):
+            raise ConfigError("action_chunk", self.action_chunk, "applies to ws:// policies only")
         if self.env not in ("builtin", "calvin") and ":" not in self.env:
             raise ConfigError("env", self.env, "must be builtin, calvin or module:factory")
         if self.renderer not in ("tiny", "egl"):
@@ -250,7 +260,7 @@ def _state(cfg: EvalConfig) -> dict[str, Any]:
     key = config_key(cfg)
     if _WORKER.get("key") != key:
         _close_worker()
-        policy = load_policy(cfg.policy, cfg.checkpoint, cfg.device)
+        policy = load_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.action_chunk)
         ident = policy_identity(policy, cfg.policy, cfg.checkpoint)  # hashes the checkpoint once per process
         _WORKER.update(key=key, env=None, policy=policy, policy_id=ident)
     if _WORKER["env"] is None:
@@ -262,6 +272,9 @@ def _close_worker() -> None:
     env = _WORKER.pop("env", None)
     if env is not None:
         env.close()
+    close = getattr(_WORKER.get("policy"), "close", None)
+    if callable(close):  # a ws:// policy's connection
+        close()
     _WORKER.clear()
 
 
@@ -286,12 +299,19 @@ def one_torch_thread() -> Iterator[None]:
         torch.set_num_threads(before)
 
 
-def run_unit(cfg: EvalConfig, arm: str, chain: int, observer: Any = None) -> dict[str, Any]:
-    """Run (arm, chain) in this process and return its JSONL record."""
+def run_unit(
+    cfg: EvalConfig, arm: str, chain: int, observer: Any = None, st: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """Run (arm, chain) in this process and return its JSONL record.
+
+    ``st`` ({env, policy, policy_id}): run on these instead of this process's own (a lockstep slot,
+    `evaluation.lockstep`, which rebuilds them itself after a failed chain).
+    """
     condition, tasks = eval_chains(cfg.chain_pool())[chain]
-    st = _state(cfg)
+    own = st is None
+    st = _state(cfg) if st is None else st
     policy_seed = seed_for(cfg.seed, chain)
-    if "torch" in sys.modules:  # learned policies sample with torch's global generator
+    if own and "torch" in sys.modules:  # learned policies sample with torch's global generator
         sys.modules["torch"].manual_seed(policy_seed)
     perturber, perturb_seed, perturb_info = None, None, None
     if arm != "clean":
@@ -318,7 +338,7 @@ def run_unit(cfg: EvalConfig, arm: str, chain: int, observer: Any = None) -> dic
         record["perturb"] = perturb_info
     if scene_info is not None:
         record["scene_perturb"] = scene_info
-    if res.error is not None:
+    if res.error is not None and own:
         _close_worker()  # the env may be in a bad state: rebuild for the next unit
     record["config_key"] = config_key(cfg)
     return record
@@ -492,6 +512,10 @@ def run_eval(cfg: EvalConfig, progress: Progress | None = None, observer: Any = 
             cfg.workers,
             "a live recording (--rerun) runs chains in this process: use --workers 0",
         )
+    if observer is not None and cfg.envs_per_worker > 1:
+        raise ConfigError(
+            "--envs-per-worker", cfg.envs_per_worker, "a live recording (--rerun) runs one env: use 1"
+        )
     rank, world = _shard_env()
     reference = robustness.load_reference(cfg.relative_to) if cfg.relative_to else None
     out = Path(cfg.out)
@@ -520,7 +544,11 @@ def run_eval(cfg: EvalConfig, progress: Progress | None = None, observer: Any = 
         errs = sum(1 for r in mine_done.values() if r.get("error"))
         progress.advance(1, avg_len=float(np.mean(lens)) if lens else 0.0, errors=errs)
 
-    if todo and cfg.workers > 0:
+    if todo and cfg.envs_per_worker > 1:
+        from gevrm_cli.evaluation.lockstep import run_lockstep
+
+        run_lockstep(cfg, todo, on_result)
+    elif todo and cfg.workers > 0:
         cfg_dict = to_dict(cfg)
         ctx = mp.get_context("spawn")  # a fresh interpreter per worker: no forked pybullet or torch state
         with ctx.Pool(processes=min(cfg.workers, len(todo))) as pool:

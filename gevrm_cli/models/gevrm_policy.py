@@ -273,22 +273,55 @@ class GevrmPolicy:
         }
 
     # ---------------------------------------------------------------- the loop
+    def fork(self) -> GevrmPolicy:
+        """Another closed loop on the same networks (its own history, goals, queue and sampler)."""
+        return GevrmPolicy(self.model, self.config, planner=self.planner)
+
     def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
         """One control step of Algorithm 1 → a (7,) action (gripper ±1 when the model binarises it)."""
         img = _static(obs)
         lowdim = self._lowdim(obs, instruction)
+        if self._advance(img, instruction):
+            self._queue.extend(self._query(img, lowdim))
+        return self._pop()
+
+    @classmethod
+    def step_batch(
+        cls, members: list[GevrmPolicy], obs: list[dict[str, Any]], instructions: list[str]
+    ) -> np.ndarray:
+        """One control step of each member (forks sharing one model) → (B, 7), with one batched policy
+        forward for the members whose queue is empty. Planning stays per member (every replan_every steps).
+        Each row draws its noise from its member's own generator, so a row equals that member's
+        :meth:`step` up to float rounding of the batched matmuls."""
+        model = members[0].model
+        if any(m.model is not model or m.config != members[0].config for m in members):
+            raise ValueError("step_batch needs forks of one GevrmPolicy (same model and config)")
+        imgs = [_static(o) for o in obs]  # validate every row before any member's state moves
+        lows = [m._lowdim(o, ins) for m, o, ins in zip(members, obs, instructions)]
+        need = [i for i, m in enumerate(members) if m._advance(imgs[i], instructions[i])]
+        if need:
+            chunks = cls._query_rows(
+                [members[i] for i in need], [imgs[i] for i in need], [lows[i] for i in need]
+            )
+            for i, chunk in zip(need, chunks):
+                members[i]._queue.extend(chunk)
+        return np.stack([m._pop() for m in members])
+
+    def _advance(self, img: np.ndarray, instruction: str) -> bool:
+        """Book-keeping before the action of this step; True when the policy must be queried."""
         if not self._history:
             for _ in range(self._history.maxlen or 1):  # pad the history with the first frame
                 self._history.append(img)
         else:
             self._history.append(img)
-        if not self._queue:
-            if self.model.uses_images and (
-                self._goals is None or self._since_plan >= self.config.replan_every
-            ):
-                self._goals = self._plan(instruction, img)
-                self._since_plan = 0
-            self._queue.extend(self._query(img, lowdim))
+        if self._queue:
+            return False
+        if self.model.uses_images and (self._goals is None or self._since_plan >= self.config.replan_every):
+            self._goals = self._plan(instruction, img)
+            self._since_plan = 0
+        return True
+
+    def _pop(self) -> np.ndarray:
         self._since_plan += 1
         self._t += 1
         return self._queue.popleft()
@@ -365,20 +398,26 @@ class GevrmPolicy:
         seed = int(torch.randint(0, 2**31 - 1, (1,), generator=self._gen, device=self._gen.device))
         return torch.Generator(device=dev).manual_seed(seed)
 
+    def _goal_for_query(self) -> torch.Tensor:
+        """This query's goal (3, S, S) from the current plan; records it and whether it was clamped."""
+        c = self.config
+        if self._goals is None:
+            raise RuntimeError("_query before _plan")
+        n_future, stride = len(self._goals), self._stride() if c.goals == "planner" else 1
+        j = c.goal_index(self._since_plan, n_future, stride)
+        ahead = c.goal_steps_ahead(self._since_plan)
+        self.n_clamped += int(ahead is not None and -(-ahead // stride) > n_future)
+        goal = self._goals[j]
+        self.goal_frame = (goal.permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu().numpy()
+        return goal
+
     @torch.no_grad()
     def _query(self, img: np.ndarray, lowdim: torch.Tensor | None = None) -> list[np.ndarray]:
         """Sample a chunk for (x_t, x_{l,goal}); return the first ``action_chunk`` actions in order."""
         c = self.config
         x = goal = None
         if self.model.uses_images:
-            if self._goals is None:
-                raise RuntimeError("_query before _plan")
-            n_future, stride = len(self._goals), self._stride() if c.goals == "planner" else 1
-            j = c.goal_index(self._since_plan, n_future, stride)
-            ahead = c.goal_steps_ahead(self._since_plan)
-            self.n_clamped += int(ahead is not None and -(-ahead // stride) > n_future)
-            goal = self._goals[j][None]
-            self.goal_frame = (goal[0].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu().numpy()
+            goal = self._goal_for_query()[None]
             x = preprocess_images(torch.from_numpy(img)[None], self.model.config.image_size).to(self.device)
         chunk = self.model.sample(
             x, goal, steps=c.sampling_steps, temperature=c.temperature, generator=self._gen, lowdim=lowdim
@@ -398,6 +437,30 @@ class GevrmPolicy:
         avg = (w[:, None] * preds).sum(0) / w.sum()
         out = self.model.postprocess(torch.from_numpy(avg)[None, None])[0, 0].double().numpy()
         return [out.copy()]
+
+    @staticmethod
+    @torch.no_grad()
+    def _query_rows(
+        members: list[GevrmPolicy], imgs: list[np.ndarray], lows: list[torch.Tensor | None]
+    ) -> list[list[np.ndarray]]:
+        """:meth:`_query` for several members in one forward (row i: member i's goal and generator)."""
+        first, c = members[0], members[0].config
+        if c.ensemble is not None:  # each member averages its own chunk history: no shared forward
+            return [m._query(img, low) for m, img, low in zip(members, imgs, lows)]
+        model = first.model
+        x = goal = None
+        if model.uses_images:
+            goal = torch.stack([m._goal_for_query() for m in members])
+            x = preprocess_images(torch.from_numpy(np.stack(imgs)), model.config.image_size).to(first.device)
+        lowdim = torch.cat(lows) if lows and lows[0] is not None else None  # type: ignore[arg-type]
+        gens = [m._gen for m in members]
+        chunk = model.sample(
+            x, goal, steps=c.sampling_steps, temperature=c.temperature, generator=gens, lowdim=lowdim
+        )
+        out = model.postprocess(chunk).cpu().double().numpy()  # (B, H, A)
+        for m in members:
+            m.n_queries += 1
+        return [[out[b, i].copy() for i in range(c.action_chunk)] for b in range(len(members))]
 
 
 __all__ = ["GevrmPolicy", "GevrmPolicyConfig", "GoalPlanner", "parse_goal_select"]

@@ -13,6 +13,7 @@ taken at execution); Bridge/teleop actions are normalised by the dataset statist
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -320,7 +321,7 @@ class GoalConditionedPolicy(nn.Module):
         goal: torch.Tensor | None,
         steps: int | None = None,
         temperature: float = 1.0,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
         lowdim: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Un-normalised action chunks (B, H, A) for (obs, goal) images (Eq. 6 for the diffusion head)."""
@@ -333,7 +334,7 @@ class GoalConditionedPolicy(nn.Module):
         cond: torch.Tensor,
         steps: int | None = None,
         temperature: float = 1.0,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
     ) -> torch.Tensor:
         """Each action head (DiffusionPolicy, MLPPolicy) turns the head input into action chunks."""
         raise NotImplementedError(f"{type(self).__name__} must implement sample_from_cond")

@@ -118,7 +118,7 @@ def test_gevrm_step_batch_rows_are_the_members_single_steps() -> None:
         rows = type(first).step_batch(batched, obs, ["open the drawer"] * 3)
         want = np.stack([s.step(o, "open the drawer") for s, o in zip(single, obs)])
         assert rows.shape == (3, 7)
-        np.testing.assert_allclose(rows, want, atol=1e-5)
+        np.testing.assert_allclose(rows, want, atol=1e-4)  # batched vs one-row matmul rounding
     for b, s in zip(batched, single):  # the same noise draws from each member's own generator
         assert torch.equal(b._gen.get_state(), s._gen.get_state())
         assert b.n_queries == s.n_queries == 4 and b.n_plans == s.n_plans

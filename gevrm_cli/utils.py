@@ -120,3 +120,24 @@ def seed_everything(seed: int) -> np.random.Generator:
     torch.manual_seed(seed)
     np.random.seed(seed % (2**32))
     return np.random.default_rng(seed)
+
+
+@contextlib.contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """Run a chain's batch-1 policy forwards on one intra-op thread, whatever runs it.
+
+    Why: two eval workers with torch's default two threads each on a 2-core machine made a width-16
+    encoder forward 5x slower (40 ms vs 8.6 ms measured), and the thread count changes the order of
+    float reductions, so results could differ between --workers 0, 1, 2. One thread everywhere is both
+    the fast setting for batch-1 inference and the one that keeps results independent of --workers.
+    """
+    torch = sys.modules.get("torch")
+    if torch is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

@@ -12,7 +12,6 @@ finished units are appended to ``chains*.jsonl`` as they finish and never rerun.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
 import json
@@ -21,7 +20,6 @@ import multiprocessing as mp
 import os
 import sys
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,7 +35,7 @@ from gevrm_cli.evaluation.rollout import ChainResult, run_chain
 from gevrm_cli.evaluation.sequences import EP_LEN, NUM_SEQUENCES, eval_chains, sequences_sha256
 from gevrm_cli.perturb import PERTURBATIONS as PERTURBATION_KINDS
 from gevrm_cli.progress import Progress, ensure
-from gevrm_cli.utils import atomic_path, run_metadata, write_json
+from gevrm_cli.utils import atomic_path, one_torch_thread, run_metadata, write_json
 
 log = logging.getLogger(__name__)
 
@@ -276,27 +274,6 @@ def _close_worker() -> None:
     if callable(close):  # a ws:// policy's connection
         close()
     _WORKER.clear()
-
-
-@contextlib.contextmanager
-def one_torch_thread() -> Iterator[None]:
-    """Run a chain's batch-1 policy forwards on one intra-op thread, whatever runs it.
-
-    Why: two eval workers with torch's default two threads each on a 2-core machine made a width-16
-    encoder forward 5x slower (40 ms vs 8.6 ms measured), and the thread count changes the order of
-    float reductions, so results could differ between --workers 0, 1, 2. One thread everywhere is both
-    the fast setting for batch-1 inference and the one that keeps results independent of --workers.
-    """
-    torch = sys.modules.get("torch")
-    if torch is None:
-        yield
-        return
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def run_unit(

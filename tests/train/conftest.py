@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from gevrm_cli.data.samples import synthetic_frames
 from gevrm_cli.data.writer import DatasetWriter
+from gevrm_cli.utils import one_torch_thread
 
 TASKS = [
     ("open_drawer", "open the drawer"),
@@ -35,15 +35,9 @@ def make_tiny_h5(path: Path, size: int = 32, length: int = 30) -> Path:
     return w.finalize()
 
 
-@contextlib.contextmanager
-def one_thread() -> Iterator[None]:
+def one_thread() -> contextlib.AbstractContextManager[None]:
     """Training fixtures run on one intra-op thread (the machine's 2 cores are shared)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
+    return one_torch_thread()
 
 
 @pytest.fixture(scope="session")

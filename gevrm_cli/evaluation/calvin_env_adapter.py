@@ -589,7 +589,7 @@ def make_calvin_env(cfg: Any) -> Any:
         raise ConfigError(
             "scene", cfg.scene, "CALVIN's initial conditions exist for scene D only (mees/calvin#79)"
         )
-    if not cfg.button_bug:
+    if cfg.button_bug is False:
         raise ConfigError(
             "button_bug",
             cfg.button_bug,

@@ -86,8 +86,8 @@ class EvalConfig:
     """Static camera image side (CALVIN: 200)."""
     gripper_size: int = 84
     """Gripper camera image side (CALVIN: 84); 0 renders none."""
-    button_bug: bool = False
-    """Builtin env: true resets the button's logical state to OFF whatever the LED shows, as the pinned
+    button_bug: bool | None = None
+    """Builtin env (None: false): true resets the button's logical state to OFF whatever the LED shows, as the pinned
     calvin_env does, so turn_off_led from a lit LED takes two presses (calvin.md §3.9). Default false
     (HEAD's fixed logic): every figure in README and bench/README was measured with it, and the
     scripted expert's per-task success was established with it; set true for parity with calvin_env."""
@@ -201,10 +201,11 @@ def seed_for(seed: int, chain: int, kind: str | None = None) -> int:
 
 
 def start_state_mismatches(recs: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Chains whose arms saw different first observations (records without a hash are not compared)."""
+    """Chains whose arms saw different first observations (records without a hash are not compared,
+    nor arms that perturb the scene itself: their first frame differs on purpose)."""
     by_chain: dict[int, dict[str, str]] = {}
     for r in recs:
-        if r.get("start_hash"):
+        if r.get("start_hash") and not r.get("scene_perturb"):
             by_chain.setdefault(int(r["chain"]), {})[r["arm"]] = r["start_hash"]
     return [{"chain": c, "hashes": h} for c, h in sorted(by_chain.items()) if len(set(h.values())) > 1]
 
@@ -247,7 +248,7 @@ def _make_env(cfg: EvalConfig) -> Any:
     from gevrm_cli.evaluation.rollout import BuiltinEvalEnv
 
     return BuiltinEvalEnv(
-        cfg.scene, cfg.static_size, cfg.gripper_size, cfg.renderer, cfg.seed, cfg.button_bug
+        cfg.scene, cfg.static_size, cfg.gripper_size, cfg.renderer, cfg.seed, bool(cfg.button_bug)
     )
 
 

@@ -457,7 +457,13 @@ def train_policy(cfg: PolicyTrainConfig, progress: Progress | None = None) -> Tr
         images=cfg.model.kind != "state",
     )
     with GevrmFile(cfg.data) as f:
-        action_space = f.attrs.get("action_space") or {}
+        action_space = dict(f.attrs.get("action_space") or {})
+        source_format = f.attrs.get("source_format")
+    if S.GRIPPER_CONVENTION not in action_space and source_format == "calvin":
+        # files ingested before conventions were recorded: CALVIN's gripper is ±1 by definition
+        from gevrm_cli.data.ingest.calvin import ACTION_SPACE
+
+        action_space[S.GRIPPER_CONVENTION] = ACTION_SPACE[S.GRIPPER_CONVENTION]
     model = build_policy(cfg, data.stats, action_space, data)
     stage = {**to_dict(dataclasses.replace(cfg, model=model.config)), "kind": "policy"}
     return train(model, make_loss(cfg.dataset.augment), data, cfg.train, config=stage, progress=progress)

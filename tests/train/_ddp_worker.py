@@ -62,7 +62,9 @@ def sa_forwards(rank: int, world: int, gather: bool = True) -> dict[str, torch.T
     from gevrm_cli.models.policy_base import build_policy_model
     from gevrm_cli.train.policy import PolicyTrainConfig
 
-    model_cfg = load_config(PolicyTrainConfig, "recipes/minicalvin/policy.yaml", data="x.h5").model
+    model_cfg = load_config(
+        PolicyTrainConfig, "recipes/minicalvin/policy.yaml", ["model.lowdim=[]"], data="x.h5"
+    ).model
     align = dataclasses.replace(
         model_cfg.alignment, queue_length=12, freeze_prototypes_steps=0, gather=gather
     )

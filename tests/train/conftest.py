@@ -52,7 +52,7 @@ def _few_threads() -> Iterator[None]:
 
 
 RECIPE = "recipes/minicalvin/planner.yaml"
-CLIPS = ["clips.frames=9", "clips.size=32", "clips.stride=2"]
+CLIPS = ["clips.frames=9", "clips.size=32", "clips.stride=2", "clips.frame_interval=1"]
 
 
 def planner_cfg(data: Path, out: Path, vae: Path | None = None, **train):
@@ -81,7 +81,14 @@ def tiny_vae(tiny_h5: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     from gevrm_cli.train.vae import VAETrainConfig, train_vae
 
     out = tmp_path_factory.mktemp("vae")
-    sets = ["clips.frames=9", "clips.size=32", "clips.stride=3", "train.steps=10", "train.batch_size=2"]
+    sets = [
+        "clips.frames=9",
+        "clips.size=32",
+        "clips.stride=3",
+        "clips.frame_interval=1",
+        "train.steps=10",
+        "train.batch_size=2",
+    ]
     sets += [f"train.out={out}", "train.device=cpu", "train.lr=3e-3"]
     with one_thread():
         train_vae(load_config(VAETrainConfig, "recipes/minicalvin/vae.yaml", sets, data=str(tiny_h5)))

@@ -10,6 +10,7 @@ from gevrm_cli.cli.app import run
 SMALL = [
     "--set",
     "clips.frames=5",
+    "clips.frame_interval=1",
     "--set",
     "clips.size=32",
     "--set",

@@ -10,7 +10,6 @@ from gevrm_cli.cli.app import run
 SMALL = [
     "--set",
     "clips.frames=5",
-    "clips.frame_interval=1",
     "--set",
     "clips.size=32",
     "--set",

@@ -34,7 +34,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 import torch
 
-from gevrm_cli.models.policy_base import GoalConditionedPolicy, preprocess_images
+from gevrm_cli.models.policy_base import GoalConditionedPolicy, preprocess_images, robot_delta, task_one_hot
 
 
 class GoalPlanner(Protocol):
@@ -175,16 +175,11 @@ def _small(img: np.ndarray) -> np.ndarray:
     return cv2.resize(img, (16, 16), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
 
 
-def _task_one_hot(instruction: str) -> np.ndarray:
-    """The privileged task input: the CALVIN task whose annotations contain ``instruction``."""
+def _task_for(instruction: str) -> np.ndarray:
+    """The privileged task input: the one-hot of the CALVIN task the instruction names."""
     from gevrm_cli.sim.lang import task_for_instruction
-    from gevrm_cli.sim.tasks import TASK_NAMES
 
-    v = np.zeros(len(TASK_NAMES))
-    task = task_for_instruction(instruction)
-    if task is not None:
-        v[TASK_NAMES.index(task)] = 1.0
-    return v
+    return task_one_hot(task_for_instruction(instruction) or "")
 
 
 class GevrmPolicy:
@@ -341,11 +336,9 @@ class GevrmPolicy:
             elif key == "scene_obs":
                 parts.append(np.asarray(obs["scene_obs"], dtype=np.float64))
             elif key == "robot_delta":
-                d = robot[:7] - prev[:7]
-                d[3:6] = (d[3:6] + np.pi) % (2 * np.pi) - np.pi
-                parts.append(d)
+                parts.append(robot_delta(robot, prev))
             elif key == "task":
-                parts.append(_task_one_hot(instruction))
+                parts.append(_task_for(instruction))
         return torch.from_numpy(np.concatenate(parts).astype(np.float32))[None].to(self.device)
 
     def _plan(self, instruction: str, img: np.ndarray) -> torch.Tensor:

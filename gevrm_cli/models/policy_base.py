@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -164,6 +165,23 @@ LOWDIM_DIMS = {"robot_obs": 15, "robot_delta": 7, "scene_obs": 24, "task": 34}
 
 def lowdim_dim(keys: list[str]) -> int:
     return sum(LOWDIM_DIMS[k] for k in keys)
+
+
+def robot_delta(robot_obs: np.ndarray, prev: np.ndarray) -> np.ndarray:
+    """The arm's last move: first 7 dims of robot_obs[t] - robot_obs[t-1], Euler angles wrapped to ±π."""
+    d = np.asarray(robot_obs[:7], dtype=np.float64) - np.asarray(prev[:7], dtype=np.float64)
+    d[3:6] = (d[3:6] + np.pi) % (2 * np.pi) - np.pi
+    return d.astype(np.float32)
+
+
+def task_one_hot(task: str) -> np.ndarray:
+    """One-hot over the 34 CALVIN tasks (zeros for an unknown or empty task)."""
+    from gevrm_cli.sim.tasks import TASK_NAMES
+
+    v = np.zeros(len(TASK_NAMES), np.float32)
+    if task in TASK_NAMES:
+        v[TASK_NAMES.index(task)] = 1.0
+    return v
 
 
 class ActionNormalizer(nn.Module):
@@ -381,4 +399,6 @@ __all__ = [
     "build_policy_model",
     "lowdim_dim",
     "preprocess_images",
+    "robot_delta",
+    "task_one_hot",
 ]

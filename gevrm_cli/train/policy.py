@@ -31,7 +31,13 @@ from gevrm_cli.data.loader import GoalSpec, WindowDataset
 from gevrm_cli.data.reader import GevrmFile
 from gevrm_cli.errors import ConfigError, DatasetFormatError
 from gevrm_cli.models.gevrm_policy import GevrmPolicy, GevrmPolicyConfig
-from gevrm_cli.models.policy_base import GoalConditionedPolicy, PolicyModelConfig, build_policy_model
+from gevrm_cli.models.policy_base import (
+    GoalConditionedPolicy,
+    PolicyModelConfig,
+    build_policy_model,
+    robot_delta,
+    task_one_hot,
+)
 from gevrm_cli.models.resnet import load_torchvision_file
 from gevrm_cli.progress import Progress
 from gevrm_cli.train import checkpoint as ckpt
@@ -266,23 +272,6 @@ class PolicyDataset(torch.utils.data.Dataset):
 
 LOWDIM_SOURCE = {"robot_obs": "robot_obs", "robot_delta": "robot_obs", "scene_obs": "scene_obs"}
 """The per-frame dataset key each lowdim input is computed from (task comes from the language window)."""
-
-
-def robot_delta(robot_obs: np.ndarray, prev: np.ndarray) -> np.ndarray:
-    """The arm's last move: first 7 dims of robot_obs[t] - robot_obs[t-1], Euler angles wrapped to ±π."""
-    d = np.asarray(robot_obs[:7], dtype=np.float64) - np.asarray(prev[:7], dtype=np.float64)
-    d[3:6] = (d[3:6] + np.pi) % (2 * np.pi) - np.pi
-    return d.astype(np.float32)
-
-
-def task_one_hot(task: str) -> np.ndarray:
-    """One-hot over the 34 CALVIN tasks (zeros for an unknown or empty task)."""
-    from gevrm_cli.sim.tasks import TASK_NAMES
-
-    v = np.zeros(len(TASK_NAMES), np.float32)
-    if task in TASK_NAMES:
-        v[TASK_NAMES.index(task)] = 1.0
-    return v
 
 
 # --------------------------------------------------------------------------------------------------

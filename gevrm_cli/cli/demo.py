@@ -20,7 +20,13 @@ def demo(
         bool, typer.Option("--quick", help="Smoke run in under 5 minutes (numbers not meaningful).")
     ] = False,
     workers: Annotated[
-        int, typer.Option("--workers", "-j", min=0, help="Processes for data collection.")
+        int,
+        typer.Option(
+            "--workers",
+            "-j",
+            min=1,
+            help="CPU cores to keep busy: collect/eval workers and stages run at once.",
+        ),
     ] = 2,
     recipes: Annotated[
         Path | None, typer.Option("--recipes", help="Folder with vae/planner/policy.yaml.")
@@ -40,9 +46,10 @@ def demo(
 ) -> None:
     """Collect → ingest → train VAE, planner, policy → generate + metrics → eval (clean + 5 perturbations) → viz.
 
-    Runs each stage as the `gevrm` command a user would type (listed in the report), shows its
-    progress and time, and skips stages that already finished (rerun the same command to resume
-    after an interruption). Ends with RUN/report.md, RUN/report.json, RUN/goals.rrd, RUN/videos/*.mp4.
+    Runs each stage as the `gevrm` command a user would type (listed in the report), several at
+    once up to --workers cores, with its output in RUN/logs/<stage>.log. A finished stage is reused
+    only while its command, recipe and agent files and upstream outputs are unchanged: edit a recipe
+    and the stages that depend on it rerun. Rerun the same command to resume after an interruption. Ends with RUN/report.md, RUN/report.json, RUN/goals.rrd, RUN/videos/*.mp4.
 
     Examples:
         gevrm demo --quick --out runs/smoke

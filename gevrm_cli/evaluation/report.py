@@ -154,7 +154,8 @@ def build_report(records: list[dict[str, Any]], arms: list[str], meta: dict[str,
     }
 
 
-def _row(cells: list[str]) -> str:
+def md_row(cells: list[str]) -> str:
+    """One Markdown table row (shared by `gevrm eval` and `gevrm demo` reports)."""
     return "| " + " | ".join(cells) + " |"
 
 
@@ -174,25 +175,25 @@ def markdown(report: dict[str, Any]) -> str:
     if report.get("warnings"):
         lines.append("")
     lines += [
-        _row(["Perturbed Tasks", "Algorithms", "1", "2", "3", "4", "5", "Avg. Length"]),
-        _row(["---", "---", "---:", "---:", "---:", "---:", "---:", "---:"]),
+        md_row(["Perturbed Tasks", "Algorithms", "1", "2", "3", "4", "5", "Avg. Length"]),
+        md_row(["---", "---", "---:", "---:", "---:", "---:", "---:", "---:"]),
     ]
     for a, s in arms.items():
         sr = [f"{s['chain_sr'][i]:.2f}" for i in range(1, 6)]
-        lines.append(_row([ARM_TITLES.get(a, a), policy, *sr, f"{s['avg_len']:.2f}"]))
+        lines.append(md_row([ARM_TITLES.get(a, a), policy, *sr, f"{s['avg_len']:.2f}"]))
     avg = report.get("perturbed_average")
     if avg:
         sr = [f"{avg['chain_sr'][i]:.2f}" for i in range(1, 6)]
-        lines.append(_row(["Average", policy, *sr, f"{avg['avg_len']:.2f}"]))
+        lines.append(md_row(["Average", policy, *sr, f"{avg['avg_len']:.2f}"]))
     lines += ["", "Wilson 95 % intervals (chain success) and normal 95 % interval (avg. length):", ""]
     lines += [
-        _row(["Arm", "n", "1", "5", "Avg. Length", "errors"]),
-        _row(["---", "---:", "---", "---", "---", "---:"]),
+        md_row(["Arm", "n", "1", "5", "Avg. Length", "errors"]),
+        md_row(["---", "---:", "---", "---", "---", "---:"]),
     ]
     for a, s in arms.items():
         ci1, ci5, cil = s["chain_sr_ci95"][1], s["chain_sr_ci95"][5], s["avg_len_ci95"]
         lines.append(
-            _row(
+            md_row(
                 [
                     ARM_TITLES.get(a, a),
                     str(s["n"]),
@@ -207,13 +208,13 @@ def markdown(report: dict[str, Any]) -> str:
     if deltas:
         lines += ["", "Paired difference to the clean arm (same chains, same seeds):", ""]
         lines += [
-            _row(["Arm", "pairs", "Δ avg. length [95 %]", "Δ SR(1)"]),
-            _row(["---", "---:", "---", "---:"]),
+            md_row(["Arm", "pairs", "Δ avg. length [95 %]", "Δ SR(1)"]),
+            md_row(["---", "---:", "---", "---:"]),
         ]
         for a, d in deltas.items():
             lo, hi = d["avg_len_delta_ci95"]
             lines.append(
-                _row(
+                md_row(
                     [
                         ARM_TITLES.get(a, a),
                         str(d["n_pairs"]),
@@ -227,15 +228,15 @@ def markdown(report: dict[str, Any]) -> str:
         names = list(arms)
         lines += ["", "Per-task success (success / attempts):", ""]
         lines += [
-            _row(["Task", *[ARM_TITLES.get(a, a) for a in names]]),
-            _row(["---"] + ["---:"] * len(names)),
+            md_row(["Task", *[ARM_TITLES.get(a, a) for a in names]]),
+            md_row(["---"] + ["---:"] * len(names)),
         ]
         for t in tasks:
             cells = []
             for a in names:
                 v = arms[a]["task_info"].get(t)
                 cells.append(f"{v['success']}/{v['total']}" if v else "–")
-            lines.append(_row([t, *cells]))
+            lines.append(md_row([t, *cells]))
     from gevrm_cli.evaluation.robustness import markdown as robustness_markdown
 
     lines += robustness_markdown(report)

@@ -1,0 +1,273 @@
+"""What `gevrm demo` runs: its configuration, the stages (commands, upstream stages, CPU cores)
+and the closed-loop settings written next to them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from gevrm_cli.demo.pipeline import Stage
+from gevrm_cli.errors import GevrmError
+
+
+@dataclass
+class DemoConfig:
+    """What `gevrm demo` runs. Defaults: the 30-minute run on 2 CPU cores; ``budget="long"`` the 2-hour
+    one; ``quick`` is a smoke run. Training data are expert chains from CALVIN's evaluation start
+    states (`gevrm collect --mode chains`): on this budget, play data covers each task about once per
+    scene and no learned policy solved a subtask from it."""
+
+    out: Path = Path("runs/demo")
+    quick: bool = False
+    """Smoke run (< 5 min): every stage on a tiny budget; numbers are not meaningful."""
+    budget: str = "default"
+    """default (<= 30 min on 2 cores: scene A) or long (<= 2 h: scenes A, B, C, and held-out scene D)."""
+    workers: int = 2
+    """CPU cores the demo keeps busy: stages run concurrently up to this many (one torch thread
+    each for training: on 2 cores two 1-thread trainings finish sooner than two 2-thread ones in turn)."""
+    recipes: Path | None = None
+    """Folder with vae.yaml, planner.yaml, policy.yaml, policy_state.yaml (default: recipes/minicalvin)."""
+    train_scenes: str = "A"
+    """Scenes the training chains are collected in."""
+    chains_per_scene: int = 60
+    """Expert chains (up to 5 subtasks each) collected per training scene."""
+    heldout_episodes: int = 2
+    """Scene-D play episodes for goal generation and metrics."""
+    image_size: int = 64
+    """Static camera side (px) for collection, training and evaluation."""
+    vae_steps: int = 300
+    planner_steps: int = 600
+    policy_steps: int = 1500
+    state_steps: int = 3000
+    chains: int = 20
+    """Evaluation chains per arm."""
+    eval_scene: str = "A"
+    """Scene of the main evaluation (a training scene: the targets of issue 11)."""
+    heldout_scene: str | None = None
+    """Also evaluate the oracle-goal and GEVRM policies here (long budget: D, never seen in training)."""
+    ep_len: int = 360
+    """Steps per subtask in evaluation (CALVIN: 360; --quick uses fewer, labelled in the report)."""
+    generate_samples: int = 8
+    tables: bool = False
+    """Also run the ablations and sweeps of the paper's tables (recipes/minicalvin/README.md):
+    no state alignment (λ = 0), the MLP policy, each under the five perturbations, planner sampling
+    steps 50/40/30/20/10 (Table 6) and open-loop action steps 1–4 (Table 7) on the noise arm."""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.budget not in ("default", "long"):
+            raise GevrmError(f"--budget {self.budget!r}: expected default or long")
+        if self.workers < 1:
+            raise GevrmError(f"--workers {self.workers}: the demo needs at least one CPU core")
+        if self.budget == "long":
+            self.train_scenes, self.chains_per_scene, self.heldout_scene = "A,B,C", 100, "D"
+            self.vae_steps, self.planner_steps, self.policy_steps, self.state_steps = 1000, 2000, 8000, 5000
+            self.chains = 30
+        if self.quick:
+            self.chains_per_scene, self.heldout_episodes = 1, 1
+            self.vae_steps, self.planner_steps, self.policy_steps, self.state_steps = 10, 10, 10, 10
+            self.chains, self.ep_len, self.generate_samples = 1, 60, 2
+
+
+def default_recipes() -> Path:
+    here = Path(__file__).resolve().parents[2] / "recipes" / "minicalvin"
+    if not (here / "policy.yaml").exists():
+        raise GevrmError(f"{here}: recipes not found; run from a gevrm source checkout or pass --recipes DIR")
+    return here
+
+
+def _eval_stage(cfg: DemoConfig, name: str, agent: str | None, scene: str, after: tuple[str, ...],
+                perturb: str = "none", description: str = "", extra: list[str] | None = None,
+                cpus: int = 1) -> Stage:  # fmt: skip
+    """``gevrm eval`` of ``agent`` (a YAML in the run folder; None: the scripted expert) on ``cpus`` workers."""
+    policy = ["--policy", "expert"] if agent is None else ["--policy", "gevrm", "--checkpoint", agent]
+    workers = min(cpus, cfg.workers)
+    return Stage(
+        f"eval-{name}",
+        ["eval", *policy, "--chains", str(cfg.chains), "--scene", scene, "--static-size", str(cfg.image_size),
+         "--gripper-size", "32", "--ep-len", str(cfg.ep_len), "--perturb", perturb, "--out", f"eval/{name}",
+         "--workers", str(workers), "--seed", str(cfg.seed), *(extra or [])],
+        [f"eval/{name}/results.json"],
+        description,
+        after=after,
+        inputs=(agent,) if agent else (),
+        cpus=workers,
+        resumable=True,
+    )  # fmt: skip
+
+
+def plan(cfg: DemoConfig) -> list[Stage]:
+    """The commands of the demo, in priority order (paths relative to the run folder).
+
+    Upstream stages are named explicitly; the critical path (data → VAE → planner → GEVRM eval)
+    comes first in each tier, so the scheduler fills the other core with the policies and evals."""
+    r = (cfg.recipes or default_recipes()).resolve()
+    px = str(cfg.image_size)
+    cam = ["--static-size", px, "--gripper-size", "32"]
+    seed = ["--seed", str(cfg.seed)]
+    arms = "none" if cfg.quick else "all"
+    both = min(2, cfg.workers)
+
+    def train(kind: str, name: str, recipe: str, steps: int, after: tuple[str, ...],
+              extra: list[str] | None = None) -> Stage:  # fmt: skip
+        return Stage(
+            f"train-{name.replace('_', '-')}",
+            ["train", kind, "--recipe", str(r / recipe), "--data", "data/train.h5", *(extra or []),
+             "--out", name, "--steps", str(steps), *seed],
+            [f"{name}/checkpoints/last"],
+            resume_dir=name,
+            after=after,
+            inputs=(str(r / recipe),),
+        )  # fmt: skip
+
+    stages = [
+        Stage(
+            "collect",
+            ["collect", "--scenes", cfg.train_scenes, "--mode", "chains", "--episodes", str(cfg.chains_per_scene),
+             "--tasks-per-episode", "5", "--out", "data/train", "--workers", str(cfg.workers), *cam, *seed],
+            ["data/train/training/ep_start_end_ids.npy"],
+            f"expert chains from CALVIN's start states on scenes {cfg.train_scenes}",
+            cpus=cfg.workers,
+            resumable=True,
+        ),
+        Stage(
+            "collect-heldout",
+            ["collect", "--scenes", "D", "--episodes", str(cfg.heldout_episodes), "--split", "validation",
+             "--out", "data/d", "--workers", str(cfg.workers), *cam, "--seed", str(cfg.seed + 1000)],
+            ["data/d/validation/ep_start_end_ids.npy"],
+            "held-out expert play on scene D",
+            cpus=cfg.workers,
+            resumable=True,
+        ),
+        Stage("ingest", ["ingest", "calvin", "data/train/training", "--out", "data/train.h5", "--overwrite"],
+              ["data/train.h5"], after=("collect",)),
+        Stage("ingest-heldout", ["ingest", "calvin", "data/d/validation", "--out", "data/d.h5", "--overwrite"],
+              ["data/d.h5"], after=("collect-heldout",)),
+        train("vae", "vae", "vae.yaml", cfg.vae_steps, ("ingest",)),
+        train("policy", "policy", "policy.yaml", cfg.policy_steps, ("ingest",)),
+        train("planner", "planner", "planner.yaml", cfg.planner_steps, ("ingest", "train-vae"), ["--vae", "vae"]),
+        train("policy", "policy_state", "policy_state.yaml", cfg.state_steps, ("ingest",)),
+        Stage(
+            "generate",
+            ["generate", "--planner", "planner", "--data", "data/d.h5", "--out", "goals.h5", "--max-samples",
+             str(cfg.generate_samples), *seed, "--overwrite"],
+            ["goals.h5"],
+            "goal videos for held-out scene-D episodes",
+            after=("train-planner", "ingest-heldout"),
+        ),
+        _eval_stage(cfg, "gevrm", "gevrm.yaml", cfg.eval_scene, ("train-policy", "train-planner"),
+                    arms if cfg.tables else "none",
+                    "GEVRM closed loop (planner goals)" + (", clean and under each perturbation" if cfg.tables else ""),
+                    ["--video", "videos", "--video-count", "1"], cpus=both),
+        _eval_stage(cfg, "state", "state.yaml", cfg.eval_scene, ("train-policy-state",),
+                    description="privileged-state behaviour cloning (robot_obs + scene_obs + task): is the loop sound?"),
+        _eval_stage(cfg, "oracle-goals", "oracle-goals.yaml", cfg.eval_scene, ("train-policy",),
+                    description="the visual policy with the subtask's final expert frame as goal (its upper bound)"),
+        _eval_stage(cfg, "expert", None, cfg.eval_scene, (), description="the scripted expert (upper bound)"),
+        Stage("metrics", ["metrics", "goals.h5", "--metrics", "ssim,psnr", "--out", "metrics.json", "--force"],
+              ["metrics.json"], after=("generate",)),
+        Stage("viz", ["viz", "goals", "goals.h5", "--save", "goals.rrd"], ["goals.rrd"],
+              "generated vs real goals in rerun", after=("generate",)),
+    ]  # fmt: skip
+    if cfg.heldout_scene:
+        for name, after in (
+            ("oracle-goals", ("train-policy",)),
+            ("gevrm", ("train-policy", "train-planner")),
+        ):
+            stages.append(
+                _eval_stage(cfg, f"{name}-{cfg.heldout_scene.lower()}", f"{name}.yaml", cfg.heldout_scene, after,
+                            description=f"{name} on held-out scene {cfg.heldout_scene}", cpus=both)
+            )  # fmt: skip
+    return stages + (table_stages(cfg, r) if cfg.tables else [])
+
+
+def write_gevrm_yaml(run_dir: Path, name: str = "gevrm", policy: str = "policy", **settings: Any) -> Path:
+    """The closed-loop settings `gevrm eval --policy gevrm` reads (Algorithm 1, paper test hyperparameters).
+
+    Rewritten only when its text changes, so an unchanged file keeps its stages' cache keys."""
+    import yaml
+
+    p = run_dir / f"{name}.yaml"
+    body = {
+        "checkpoint": str(run_dir / policy / "checkpoints" / "last"),
+        "planner": str(run_dir / "planner" / "checkpoints" / "last"),
+        "goals": "planner",
+        **DEMO_AGENT,
+        **settings,
+    }
+    text = yaml.safe_dump(body, sort_keys=False)
+    if not p.exists() or p.read_text() != text:
+        p.write_text(text)
+    return p
+
+
+# Closed-loop settings of every demo policy (measured choices: README "Results on the embedded benchmark").
+# The policy is trained on the language window's last frame as goal (recipes/minicalvin/policy.yaml), so
+# the goal is the plan's last frame: with oracle goals the subtask's final frame, with the planner its
+# last generated frame (17 frames, 4 steps apart: 48 steps ahead, about one subtask).
+DEMO_AGENT: dict[str, Any] = {
+    "replan_every": 20,
+    "condition_frames": 5,
+    "goal_frames": 17,
+    "goal_select": "final",
+    "action_chunk": 1,
+    "temperature": 1.0,
+}
+
+# Policies of the paper's Table 2/3 on the embedded benchmark: (eval name, yaml settings, policy run).
+TABLE_POLICIES = {
+    "gevrm": ({}, "policy"),
+    "oracle-goals": ({"goals": "oracle"}, "policy"),
+    "no-sa": ({}, "policy_nosa"),
+    "mlp": ({}, "policy_mlp"),
+}
+TABLE6_STEPS = (50, 40, 30, 20, 10)
+TABLE7_CHUNKS = (1, 2, 3, 4)
+SWEEP_ARM = "noise"  # the paper's Tables 6/7 are measured under random noise blocks, not on clean images
+
+
+def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
+    """Extra stages for the paper's tables: ablation policies, their evals, and the two sweeps.
+
+    The sweeps run on the noise-perturbed arm, as the paper's Tables 6 and 7 do."""
+    seed = ["--seed", str(cfg.seed)]
+    arms = "none" if cfg.quick else "all"
+    both = min(2, cfg.workers)
+    stages = []
+    for run_name, sets in (
+        ("policy_nosa", ["--set", "model.sa_lambda=0"]),
+        ("policy_mlp", ["--set", "model.kind=mlp"]),
+    ):
+        stages.append(
+            Stage(
+                f"train-{run_name.replace('_', '-')}",
+                ["train", "policy", "--recipe", str(r / "policy.yaml"), "--data", "data/train.h5", "--out", run_name,
+                 "--steps", str(cfg.policy_steps), *sets, *seed],
+                [f"{run_name}/checkpoints/last"],
+                resume_dir=run_name,
+                after=("ingest",),
+                inputs=(str(r / "policy.yaml"),),
+            )
+        )  # fmt: skip
+    for name, run_name in (("no-sa", "policy_nosa"), ("mlp", "policy_mlp")):
+        after = (f"train-{run_name.replace('_', '-')}", "train-planner")
+        stages.append(_eval_stage(cfg, name, f"{name}.yaml", cfg.eval_scene, after, arms, cpus=both))
+    sweep_arm = "none" if cfg.quick else SWEEP_ARM
+    up = ("train-policy", "train-planner")
+    for steps in TABLE6_STEPS:
+        stages.append(
+            _eval_stage(cfg, f"steps-{steps}", f"steps-{steps}.yaml", cfg.eval_scene, up, sweep_arm)
+        )
+    for k in TABLE7_CHUNKS:
+        stages.append(_eval_stage(cfg, f"chunk-{k}", f"chunk-{k}.yaml", cfg.eval_scene, up, sweep_arm))
+    return stages
+
+
+def write_table_yamls(run_dir: Path) -> None:
+    for name, (settings, policy) in TABLE_POLICIES.items():
+        write_gevrm_yaml(run_dir, name, policy, **settings)
+    for steps in TABLE6_STEPS:
+        write_gevrm_yaml(run_dir, f"steps-{steps}", planner_steps=steps)
+    for k in TABLE7_CHUNKS:
+        write_gevrm_yaml(run_dir, f"chunk-{k}", action_chunk=k)

@@ -1,0 +1,207 @@
+"""The demo's report: report.json (everything measured, with the commands) and report.md, whose
+tables use the paper's layouts and the same row format as `gevrm eval`'s own report."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from gevrm_cli.demo.pipeline import DemoResult
+from gevrm_cli.demo.plan import SWEEP_ARM, DemoConfig
+from gevrm_cli.evaluation.report import md_row
+
+POLICY_COLUMNS = ("policy", "chains", "1", "2", "3", "4", "5", "1: 95% CI", "avg. len", "95% CI")
+
+
+def _load(p: Path) -> dict[str, Any] | None:
+    return json.loads(p.read_text()) if p.exists() else None
+
+
+def _fmt_ci(ci: list[float] | None) -> str:
+    return f"{ci[0]:.2f}–{ci[1]:.2f}" if ci else ""
+
+
+def _policy_cells(label: str, a: dict[str, Any]) -> list[str]:
+    """One policy in the paper's Table 2/3 layout: success for 1..5 chained instructions, avg. length."""
+    sr = a.get("chain_sr", {})
+    cells = [label, str(a.get("n", ""))] + [f"{100 * sr.get(str(k), 0.0):.0f}%" for k in range(1, 6)]
+    ci1 = (a.get("chain_sr_ci95") or {}).get("1")
+    cells += [_fmt_ci(ci1), f"{a.get('avg_len', 0.0):.2f}", _fmt_ci(a.get("avg_len_ci95"))]
+    return cells
+
+
+def eval_rows(name: str, res: dict[str, Any]) -> list[list[str]]:  # terminal summary
+    """Rows of the terminal summary, one per arm of one evaluation (same cells as report.md)."""
+    return [_policy_cells(f"{name} ({arm})", a) for arm, a in res.get("arms", {}).items()]
+
+
+def _step_time(eval_dir: Path) -> float | None:
+    """Wall seconds per control step over the clean arm's chains (policy + planner + sim)."""
+    p = eval_dir / "chains.jsonl"
+    if not p.exists():
+        return None
+    secs = steps = 0.0
+    for line in p.read_text().splitlines():
+        r = json.loads(line)
+        if r.get("arm") == "clean":
+            secs += float(r.get("elapsed_s", 0.0))
+            steps += float(sum(r.get("steps", [])))
+    return secs / steps if steps else None
+
+
+def build_report(cfg: DemoConfig, result: DemoResult) -> dict[str, Any]:
+    run = result.run_dir
+    metrics = _load(run / "metrics.json")
+    evals: dict[str, Any] = {}
+    for d in sorted((run / "eval").glob("*")) if (run / "eval").exists() else []:
+        res = _load(d / "results.json")
+        if res:
+            evals[d.name] = {
+                "arms": res.get("arms", {}),
+                "delta_vs_clean": res.get("delta_vs_clean"),
+                "perturbed_average": res.get("perturbed_average"),
+                "not_comparable_because": res.get("not_comparable_because"),
+                "seconds_per_step": _step_time(d),
+            }
+    videos = (
+        sorted(str(p.relative_to(run)) for p in (run / "videos").glob("*.mp4"))
+        if (run / "videos").exists()
+        else []
+    )
+    return {
+        "quick": cfg.quick,
+        "meaningful": not cfg.quick,
+        "run_dir": str(run),
+        "seconds": result.seconds,
+        "stages": [s.__dict__ for s in result.stages],
+        "config": {k: str(v) if isinstance(v, Path) else v for k, v in cfg.__dict__.items()},
+        "goal_metrics": (metrics or {}).get("metrics", {}),
+        "eval": evals,
+        "artifacts": {"rrd": "goals.rrd", "videos": videos, "report_md": "report.md"},
+    }
+
+
+_TABLE2 = (("expert", "scripted expert (upper bound)"), ("state", "privileged-state BC baseline"),
+           ("gevrm", "GEVRM"), ("oracle-goals", "policy with oracle goals"),
+           ("no-sa", "GEVRM without state alignment (λ = 0)"), ("mlp", "MLP policy"),
+           ("oracle-goals-d", "policy with oracle goals, held-out scene D"),
+           ("gevrm-d", "GEVRM, held-out scene D"))  # fmt: skip
+
+
+def _row(label: str, a: dict[str, Any]) -> str:
+    return md_row(_policy_cells(label, a))
+
+
+def report_markdown(rep: dict[str, Any]) -> str:
+    ev = rep["eval"]
+    lines = ["# gevrm demo report", ""]
+    if rep["quick"]:
+        lines += [
+            "> **Smoke run (`--quick`)**: every stage ran on a tiny budget; the numbers below are not meaningful.",
+            "",
+        ]
+    lines += [f"Run folder: `{rep['run_dir']}` — total {rep['seconds'] / 60:.1f} min.", ""]
+    lines += ["## Goal generation (paper Table 1 layout; held-out scene D)", ""]
+    gm = rep["goal_metrics"]
+    if gm:
+        lines += ["| metric | mean ± std | N |", "| --- | --- | --- |"]
+        for k, v in gm.items():
+            std = f" ± {v['std']:.3f}" if v.get("std") is not None else ""
+            lines.append(f"| {k.upper()} | {v['mean']:.3f}{std} | {v.get('n', '')} |")
+        lines += [
+            "",
+            "FID/FVD/LPIPS need pretrained weights (`gevrm doctor` lists them); SSIM/PSNR need none.",
+            "",
+        ]
+    head = [md_row(list(POLICY_COLUMNS)), md_row(["---"] * len(POLICY_COLUMNS))]
+    c = rep["config"]
+    lines += [
+        f"## Long-horizon success, clean (paper Table 2 layout; scene {c.get('eval_scene')} after training on "
+        f"{c.get('train_scenes')})",
+        "",
+        *head,
+    ]
+    for key, label in _TABLE2:
+        if key in ev and "clean" in ev[key]["arms"]:
+            lines.append(_row(label, ev[key]["arms"]["clean"]))
+    perturbed = [(k, e) for k, e in ev.items() if len(e["arms"]) > 1]
+    if perturbed:
+        lines += [
+            "",
+            "## Under perturbations (paper Table 3/8 layout: avg. len, Δ vs the paired clean arm)",
+            "",
+        ]
+        arms = [a for a in next(iter(perturbed))[1]["arms"] if a != "clean"]
+        lines += ["| policy | clean | " + " | ".join(arms) + " | average |", "| --- " * (len(arms) + 3) + "|"]
+        for k, e in perturbed:
+            cells = [dict(_TABLE2).get(k, k), f"{e['arms']['clean']['avg_len']:.2f}"]
+            cells += [f"{e['arms'][a]['avg_len']:.2f}" for a in arms if a in e["arms"]]
+            avg = e.get("perturbed_average") or {}
+            cells.append(
+                f"{avg.get('avg_len', float('nan')):.2f}"
+                if isinstance(avg, dict) and "avg_len" in avg
+                else ""
+            )
+            lines.append("| " + " | ".join(cells) + " |")
+    sweeps = [("Planner sampling steps (paper Table 6 layout)", "steps-", "sampling steps"),
+              ("Open-loop action steps (paper Table 7 layout)", "chunk-", "action steps")]  # fmt: skip
+    for title, prefix, col in sweeps:
+        rows = sorted(
+            ((int(k[len(prefix) :]), e) for k, e in ev.items() if k.startswith(prefix)),
+            key=lambda x: -x[0] if prefix == "steps-" else x[0],
+        )
+        if not rows:
+            continue
+        lines += [
+            "",
+            f"## {title}",
+            "",
+            f"| {col} | chains | avg. len ({SWEEP_ARM} arm) | 95% CI | s / control step |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        for n, e in rows:
+            a = e["arms"].get(SWEEP_ARM) or e["arms"].get("clean", {})  # the paper sweeps on the noise arm
+            t = e.get("seconds_per_step")
+            lines.append(
+                f"| {n} | {a.get('n', '')} | {a.get('avg_len', 0.0):.2f} | {_fmt_ci(a.get('avg_len_ci95'))} | {t:.3f} |"
+                if t
+                else f"| {n} | {a.get('n', '')} | {a.get('avg_len', 0.0):.2f} | | |"
+            )
+        if prefix == "chunk-" and "mlp" in ev:
+            t = ev["mlp"].get("seconds_per_step")
+            a = ev["mlp"]["arms"].get(SWEEP_ARM) or ev["mlp"]["arms"].get("clean", {})
+            lines.append(
+                f"| MLP | {a.get('n', '')} | {a.get('avg_len', 0.0):.2f} | {_fmt_ci(a.get('avg_len_ci95'))} | {t:.3f} |"
+                if t
+                else ""
+            )
+    why = next(
+        (e.get("not_comparable_because") for e in ev.values() if e.get("not_comparable_because")), None
+    )
+    if why:
+        lines += [
+            "",
+            "Not comparable to published CALVIN numbers: "
+            + "; ".join(why if isinstance(why, list) else [str(why)])
+            + ".",
+        ]
+    lines += [
+        "",
+        "## Stages and the commands that produced them",
+        "",
+        "| stage | status | time | command |",
+        "| --- | --- | --- | --- |",
+    ]
+    for s in rep["stages"]:
+        status = f"{s['status']} ({s['reason']})" if s.get("reason") else s["status"]
+        lines.append(f"| {s['name']} | {status} | {s['seconds']:.0f} s | `{s['command']}` |")
+    lines += [
+        "",
+        "## Artefacts",
+        "",
+        f"- rerun recording: `{rep['artifacts']['rrd']}` (open with `rerun {rep['artifacts']['rrd']}`)",
+    ]
+    lines += [f"- rollout video: `{v}`" for v in rep["artifacts"]["videos"]]
+    lines += ["- logs of every stage: `logs/`", ""]
+    return "\n".join(lines)

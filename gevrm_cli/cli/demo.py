@@ -57,33 +57,46 @@ def demo(
         gevrm demo --budget long --out runs/demo-long   # scenes A, B, C; held-out D; about 2 h
         gevrm demo --tables --out runs/minicalvin     # the paper's tables on the embedded benchmark
     """
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
     from gevrm_cli.demo import DemoConfig, run_demo
     from gevrm_cli.locks import output_lock
     from gevrm_cli.utils import to_json_text
 
     cfg = DemoConfig(out=out_dir, quick=quick, budget=budget, workers=workers, recipes=recipes, tables=tables)
 
+    # One spinner line per running stage (several run at once; their own output is in RUN/logs/).
+    live = Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), console=err)
+    tasks: dict[str, int] = {}
+
     def on_stage(stage, status: str, seconds: float) -> None:
         if status == "start":
-            err.print(f"[bold cyan]▶ {stage.name}[/]  gevrm {' '.join(stage.argv[:2])} …", highlight=False)
-        elif status == "reused":
-            err.print(
-                f"[dim]✓ {stage.name}: already done ({seconds:.0f} s earlier), reused[/]", highlight=False
-            )
+            tasks[stage.name] = live.add_task(f"[bold cyan]{stage.name}[/]  gevrm {' '.join(stage.argv[:2])}")
+            return
+        if stage.name in tasks:
+            live.remove_task(tasks.pop(stage.name))
+        if status == "reused":
+            live.console.print(f"[dim]✓ {stage.name}: unchanged since its run ({seconds:.0f} s), reused[/]")
         else:
-            err.print(f"[green]✓ {stage.name}[/] in {seconds:.0f} s", highlight=False)
+            live.console.print(f"[green]✓ {stage.name}[/] in {seconds:.0f} s  [dim]logs/{stage.name}.log[/]")
 
     with output_lock(out_dir):  # a second demo on the same folder is refused, not interleaved
-        rep = run_demo(cfg, on_stage=None if as_json else on_stage)
+        if as_json:
+            rep = run_demo(cfg)
+        else:
+            with live:
+                rep = run_demo(cfg, on_stage=on_stage)
     if as_json:
         print(to_json_text(rep))
         return
     t = Table(
         title="gevrm demo" + (" (smoke run: numbers not meaningful)" if quick else ""), title_justify="left"
     )
-    for col in ("policy (arm)", "chains", "1", "2", "3", "4", "5", "avg. len", "95% CI"):
-        t.add_column(col)
     from gevrm_cli.demo import eval_rows
+    from gevrm_cli.demo.report import POLICY_COLUMNS
+
+    for col in ("policy (arm)", *POLICY_COLUMNS[1:]):
+        t.add_column(col)
 
     for name, ev in rep["eval"].items():
         for row in eval_rows(name, ev):

@@ -14,6 +14,7 @@ from typing import Any
 
 from gevrm_cli.demo.pipeline import DemoResult, Stage, StageResult, run_stages
 from gevrm_cli.demo.plan import (
+    STATE_AGENT,
     TABLE6_STEPS,
     TABLE7_CHUNKS,
     DemoConfig,
@@ -50,7 +51,7 @@ def run_demo(cfg: DemoConfig, on_stage: Callable[[Stage, str, float], None] | No
     run.mkdir(parents=True, exist_ok=True)
     write_gevrm_yaml(run)
     write_gevrm_yaml(run, "oracle-goals", goals="oracle")
-    write_gevrm_yaml(run, "state", "policy_state", goals="oracle")  # no images: no goals are used
+    write_gevrm_yaml(run, "state", "policy_state", **STATE_AGENT)
     if cfg.tables:
         write_table_yamls(run)
     result = run_stages(run, plan(cfg), on_stage=on_stage, cpus=cfg.workers)

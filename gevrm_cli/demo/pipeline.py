@@ -211,7 +211,7 @@ def run_stages(
     finished: dict[str, dict[str, Any]] = {}
     pending = list(stages)
     running: dict[str, _Running] = {}
-    concurrent = cpus > 1
+    concurrent = cpus > 1  # else strictly in plan order
     t_all = time.perf_counter()
 
     def launch(st: Stage, key: str, parts: dict[str, Any], reason: str) -> None:
@@ -235,7 +235,7 @@ def run_stages(
             [*prefix, *argv],
             cwd=run_dir,
             stdout=logf,
-            stderr=logf if concurrent else None,  # one stage alone keeps its progress bars on the terminal
+            stderr=logf,  # the demo shows one line per running stage; the stage's own output is its log
             env={**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads, **(env or {})},
         )
         running[st.name] = _Running(st, proc, logf, time.perf_counter(), key, parts, reason)

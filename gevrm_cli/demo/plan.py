@@ -30,7 +30,7 @@ class DemoConfig:
     """Folder with vae.yaml, planner.yaml, policy.yaml, policy_state.yaml (default: recipes/minicalvin)."""
     train_scenes: str = "A"
     """Scenes the training chains are collected in."""
-    chains_per_scene: int = 60
+    chains_per_scene: int = 90
     """Expert chains (up to 5 subtasks each) collected per training scene."""
     heldout_episodes: int = 2
     """Scene-D play episodes for goal generation and metrics."""
@@ -38,7 +38,7 @@ class DemoConfig:
     """Static camera side (px) for collection, training and evaluation."""
     vae_steps: int = 300
     planner_steps: int = 600
-    policy_steps: int = 1500
+    policy_steps: int = 2000
     state_steps: int = 3000
     chains: int = 20
     """Evaluation chains per arm."""
@@ -205,15 +205,22 @@ def write_gevrm_yaml(run_dir: Path, name: str = "gevrm", policy: str = "policy",
 # Closed-loop settings of every demo policy (measured choices: README "Results on the embedded benchmark").
 # The policy is trained on the language window's last frame as goal (recipes/minicalvin/policy.yaml), so
 # the goal is the plan's last frame: with oracle goals the subtask's final frame, with the planner its
-# last generated frame (17 frames, 4 steps apart: 48 steps ahead, about one subtask).
+# last generated frame (17 frames, 4 steps apart: 64 steps ahead, about one subtask).
 DEMO_AGENT: dict[str, Any] = {
     "replan_every": 20,
     "condition_frames": 5,
     "goal_frames": 17,
     "goal_select": "final",
     "action_chunk": 1,
-    "temperature": 1.0,
+    # Deterministic DDPM sampling (SuSIE's CALVIN eval; Eq. 6 uses 1). Measured with oracle goals on scene
+    # A, 20 chains each: 60 chains/1500 steps 1/20 at 1 vs 5/20 at 0; 120 chains/2000 steps 4/20 vs 3/20.
+    "temperature": 0.0,
 }
+
+# The state baseline executes its chunks with temporal ensembling (ACT, m = 0.1): measured on scene A,
+# 20 chains, it lifted the first subtask from 7/20 to 12/20; on the visual policy it changed 1/20 to
+# 1/20 and 4/20 to 3/20, so the visual arms execute each chunk's first action (README, Results).
+STATE_AGENT: dict[str, Any] = {"goals": "oracle", "ensemble": 0.1}  # no images: no goals are used
 
 # Policies of the paper's Table 2/3 on the embedded benchmark: (eval name, yaml settings, policy run).
 TABLE_POLICIES = {

@@ -61,3 +61,126 @@ def test_no_plain_pickle_or_unsafe_torch_load() -> None:
             if "torch.load(" in line and "weights_only=True" not in line and "def " not in line:
                 offenders.append(f"{p.relative_to(PKG)}: {line.strip()}")
     assert not offenders, offenders
+
+
+# --- The module graph (issue 14, item 7) -------------------------------------------------------------
+# Every `import` counts, including the deferred ones inside functions and under `if TYPE_CHECKING:`:
+# a deferred import hides a cycle from the interpreter but not from the reader who follows it.
+
+#: A module longer than this needs a `# size: <why>` comment in its first lines (style.md §6.1 aims at
+#: ~500; 450 leaves room to add a little before the file has to be split or justified).
+MAX_LINES = 450
+SIZE_NOTE = "# size:"
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(PKG.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _modules() -> dict[str, Path]:
+    return {_module_name(p): p for p in PKG.rglob("*.py")}
+
+
+def _targets(path: Path, modules: dict[str, Path]) -> set[str]:
+    """The gevrm_cli modules `path` imports, each resolved to the deepest module file that exists."""
+    me = _module_name(path)
+    package = me if path.name == "__init__.py" else me.rpartition(".")[0]
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join([*anchor, *([base] if base else [])])
+            # `from gevrm_cli.data import schema` imports the module gevrm_cli.data.schema.
+            subs = {f"{base}.{a.name}" for a in node.names if f"{base}.{a.name}" in modules}
+            names |= subs or {base}
+    out = set()
+    for name in names:
+        while name and name not in modules:
+            name = name.rpartition(".")[0]
+        if name.startswith("gevrm_cli") and name != me:
+            out.add(name)
+    return out
+
+
+def _graph() -> dict[str, set[str]]:
+    modules = _modules()
+    return {name: _targets(path, modules) for name, path in modules.items()}
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            scc = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                scc.append(w)
+                if w == v:
+                    break
+            if len(scc) > 1:
+                out.append(sorted(scc))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(out)
+
+
+def test_cycle_finder_finds_a_cycle_and_nothing_else() -> None:
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}, "e": set()}
+    assert _cycles(graph) == [["a", "b", "c"]]
+    assert _cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_import_cycles_between_modules() -> None:
+    cycles = _cycles(_graph())
+    assert not cycles, "import cycles (deferred imports count too): " + "; ".join(
+        " <-> ".join(c) for c in cycles
+    )
+
+
+def _back_edges(src: str, banned: tuple[str, ...]) -> list[str]:
+    return sorted(
+        f"{m}: {t}" for m, ts in _graph().items() if m.startswith(src) for t in ts if t.startswith(banned)
+    )
+
+
+def test_models_import_neither_sim_nor_evaluation() -> None:
+    offenders = _back_edges("gevrm_cli.models.", ("gevrm_cli.sim", "gevrm_cli.evaluation"))
+    assert not offenders, f"models must not know the benchmark: {offenders}"
+
+
+def test_evaluation_does_not_import_train() -> None:
+    offenders = _back_edges("gevrm_cli.evaluation.", ("gevrm_cli.train",))
+    assert not offenders, f"evaluation loads checkpoints through the policy factory, not train/: {offenders}"
+
+
+def test_long_modules_say_why() -> None:
+    """A module over MAX_LINES lines carries `# size: <reason>` in its first 30 lines, or is split."""
+    offenders = []
+    for p in sorted(PKG.rglob("*.py")):
+        lines = p.read_text().splitlines()
+        if len(lines) > MAX_LINES and not any(line.startswith(SIZE_NOTE) for line in lines[:30]):
+            offenders.append(f"{p.relative_to(PKG)} ({len(lines)} lines)")
+    assert not offenders, f"split these or add a '{SIZE_NOTE} <why>' line near the top: {offenders}"

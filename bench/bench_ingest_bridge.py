@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from gevrm_cli.data.ingest.bridge import BridgeOptions, ingest_bridge
-from gevrm_cli.data.ingest.rlds import _crc_update_py, crc32c
-from gevrm_cli.data.samples_bridge import make_bridge_raw, make_bridge_rlds
+from gevrm_cli.data.ingest.tfrecord import _crc_update_py, crc32c
+from gevrm_cli.testing.bridge import make_bridge_raw, make_bridge_rlds
 
 
 def bench_crc(n_bytes: int) -> None:

@@ -25,7 +25,7 @@ import torch
 from gevrm_cli.data.ingest.calvin import CalvinOptions, ingest_calvin
 from gevrm_cli.data.loader import WindowDataset
 from gevrm_cli.data.reader import GevrmFile
-from gevrm_cli.data.samples import make_calvin_split
+from gevrm_cli.testing.calvin import make_calvin_split
 
 CAMS = ("rgb_static", "rgb_gripper")
 LOWDIM = ("rel_actions", "robot_obs")

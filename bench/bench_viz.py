@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from gevrm_cli.data.reader import open_dataset
-from gevrm_cli.data.samples import synthetic_frames
 from gevrm_cli.data.writer import DatasetWriter
+from gevrm_cli.testing.calvin import synthetic_frames
 from gevrm_cli.viz.dataset import log_dataset, select_segments
 from gevrm_cli.viz.sinks import SinkOptions, open_recording
 

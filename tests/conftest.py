@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from gevrm_cli.data.samples import make_calvin_split
+from gevrm_cli.testing.calvin import make_calvin_split
 
 
 @pytest.fixture(scope="session")

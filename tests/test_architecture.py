@@ -184,3 +184,15 @@ def test_long_modules_say_why() -> None:
         if len(lines) > MAX_LINES and not any(line.startswith(SIZE_NOTE) for line in lines[:30]):
             offenders.append(f"{p.relative_to(PKG)} ({len(lines)} lines)")
     assert not offenders, f"split these or add a '{SIZE_NOTE} <why>' line near the top: {offenders}"
+
+
+def test_sample_datasets_stay_out_of_the_commands() -> None:
+    """gevrm_cli.testing holds sample datasets for the tests and bench/ scripts, nothing a command runs."""
+    offenders = [
+        f"{m}: {t}"
+        for m, ts in _graph().items()
+        if not m.startswith("gevrm_cli.testing")
+        for t in ts
+        if t.startswith("gevrm_cli.testing")
+    ]
+    assert not offenders, offenders

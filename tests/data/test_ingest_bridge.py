@@ -14,11 +14,13 @@ import numpy as np
 import pytest
 
 from gevrm_cli.cli.app import run
-from gevrm_cli.data.ingest.bridge import BridgeOptions, binarize_gripper, ingest_bridge
+from gevrm_cli.data.ingest.bridge import BridgeOptions, ingest_bridge
+from gevrm_cli.data.ingest.bridge_common import binarize_gripper
 from gevrm_cli.data.reader import open_dataset
-from gevrm_cli.data.samples_bridge import make_bridge_numpy, make_bridge_raw
 from gevrm_cli.errors import DatasetFormatError, UnsafePickleError
+from gevrm_cli.testing.bridge import make_bridge_raw
 from tests.data.ingest_helpers import assert_same_h5, kill_mid_run
+from tests.data.samples import make_bridge_numpy
 
 LENGTHS = (6, 9, 5)
 

@@ -169,7 +169,7 @@ def _datasets(path: Path) -> dict[str, np.ndarray]:
 
 
 def test_resume_after_kill_equals_uninterrupted(tmp_path: Path) -> None:
-    from gevrm_cli.data.samples import make_calvin_split
+    from gevrm_cli.testing.calvin import make_calvin_split
 
     src = make_calvin_split(
         tmp_path / "big", segments=((0, 599), (1000, 1399)), static_size=32, gripper_size=16

@@ -18,9 +18,9 @@ pq = pytest.importorskip("pyarrow.parquet")
 from gevrm_cli.cli.app import run  # noqa: E402
 from gevrm_cli.data.ingest.lerobot import LeRobotOptions, ingest_lerobot  # noqa: E402
 from gevrm_cli.data.reader import open_dataset  # noqa: E402
-from gevrm_cli.data.samples_bridge import make_lerobot, write_video  # noqa: E402
 from gevrm_cli.errors import DatasetFormatError  # noqa: E402
 from tests.data.ingest_helpers import assert_same_h5, kill_mid_run  # noqa: E402
+from tests.data.samples import make_lerobot, write_video  # noqa: E402
 
 LENGTHS = (6, 8, 5)
 

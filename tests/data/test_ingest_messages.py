@@ -11,8 +11,9 @@ import pytest
 
 from gevrm_cli.data.ingest.bridge import BridgeOptions, ingest_bridge
 from gevrm_cli.data.ingest.lerobot import LeRobotOptions, ingest_lerobot
-from gevrm_cli.data.samples_bridge import bridge_rlds_episode, encode_example, make_lerobot, write_tfrecord
 from gevrm_cli.errors import DatasetFormatError
+from gevrm_cli.testing.bridge import bridge_rlds_episode, encode_example, write_tfrecord
+from tests.data.samples import make_lerobot
 
 
 def test_lerobot_missing_and_corrupt_video(tmp_path: Path) -> None:

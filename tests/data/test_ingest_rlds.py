@@ -12,16 +12,16 @@ import pytest
 
 from gevrm_cli.cli.app import run
 from gevrm_cli.data.ingest.bridge import BridgeOptions, ingest_bridge
-from gevrm_cli.data.ingest.rlds import crc32c, masked_crc32c, parse_example, read_record, scan_tfrecord
+from gevrm_cli.data.ingest.tfrecord import crc32c, masked_crc32c, parse_example, read_record, scan_tfrecord
 from gevrm_cli.data.reader import open_dataset
-from gevrm_cli.data.samples_bridge import (
+from gevrm_cli.errors import DatasetFormatError
+from gevrm_cli.testing.bridge import (
     bridge_rlds_episode,
     encode_example,
     encode_sequence_example,
     make_bridge_rlds,
     write_tfrecord,
 )
-from gevrm_cli.errors import DatasetFormatError
 from tests.data.ingest_helpers import assert_same_h5, h5_contents, kill_mid_run
 
 

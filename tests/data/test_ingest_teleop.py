@@ -14,9 +14,9 @@ import pytest
 from gevrm_cli.cli.app import run
 from gevrm_cli.data.ingest.teleop import TeleopOptions, ingest_teleop, read_csv
 from gevrm_cli.data.reader import open_dataset
-from gevrm_cli.data.samples_bridge import make_teleop
 from gevrm_cli.errors import DatasetFormatError
 from tests.data.ingest_helpers import assert_same_h5, kill_mid_run
+from tests.data.samples import make_teleop
 
 LENGTHS = (6, 9, 5)
 

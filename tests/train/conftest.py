@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gevrm_cli.data.samples import synthetic_frames
 from gevrm_cli.data.writer import DatasetWriter
+from gevrm_cli.testing.calvin import synthetic_frames
 from gevrm_cli.utils import one_torch_thread
 
 TASKS = [

@@ -1,4 +1,4 @@
-"""Small format-faithful sample datasets made in code (for tests, `make demo` and bug reports).
+"""Small format-faithful sample datasets made in code (for tests, bench/ scripts and bug reports).
 
 ``make_calvin_split`` writes a CALVIN split folder exactly as the real ones are laid out
 (calvin.md §1): per-frame ``episode_XXXXXXX.npz`` with float64 low-dim arrays, inclusive
@@ -127,7 +127,7 @@ def make_calvin_split(
     return root
 
 
-if __name__ == "__main__":  # python -m gevrm_cli.data.samples OUT_DIR: a sample CALVIN split
+if __name__ == "__main__":  # python -m gevrm_cli.testing.calvin OUT_DIR: a sample CALVIN split
     import sys
 
     print(

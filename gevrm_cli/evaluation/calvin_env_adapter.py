@@ -7,9 +7,11 @@ pickled: each message is a 4-byte big-endian length, a JSON header, then the raw
 header lists (name, dtype from a fixed allow-list, shape). The server half imports only the standard
 library, numpy and calvin_env, so gevrm need not be installed there.
 
-The oracle is calvin_env's own ``Tasks`` configured with ``CALVIN_TASKS`` (calvin.md §2.5, the table of
-``new_playtable_tasks.yaml``), and initial states come from `sequences.calvin_scene_state` (CALVIN's
-``get_env_state_for_initial_condition``, scene D), so the chain protocol is CALVIN's exactly.
+The oracle is calvin_env's own ``Tasks`` configured with gevrm's one task table (`gevrm_cli.task_table`,
+calvin.md §2.5), which the gevrm side hands to ``CalvinCore`` (a server gets it as ``--tasks JSON`` at
+start-up, since gevrm need not be importable there). Initial states come from
+`sequences.calvin_scene_state` (CALVIN's ``get_env_state_for_initial_condition``, scene D), so the chain
+protocol is CALVIN's exactly.
 
 Every chain starts from exactly its initial state whatever ran before (`CalvinCore.reset` clears what
 calvin_env's own reset keeps), so paired arms and any ``--workers`` see bit-identical chains. ``--renderer``
@@ -40,31 +42,6 @@ INSTALL_HINT = (
     "git clone --recurse-submodules https://github.com/mees/calvin_env && pip install -e calvin_env "
     "(into this Python), or point --calvin-python at a Python where `import calvin_env` works"
 )
-
-# calvin_env Tasks config (new_playtable_tasks.yaml, calvin.md §2.5): task -> [method, *args], in id order.
-_C = ("red", "blue", "pink")
-CALVIN_TASKS: dict[str, list[Any]] = {
-    **{f"rotate_{c}_block_{d}": ["rotate_object", f"block_{c}", a] for c in _C for d, a in (("right", -60), ("left", 60))},
-    **{f"push_{c}_block_{d}": ["push_object", f"block_{c}", x, 0] for c in _C for d, x in (("right", 0.1), ("left", -0.1))},
-    "move_slider_left": ["move_door_rel", "base__slide", 0.15],
-    "move_slider_right": ["move_door_rel", "base__slide", -0.15],
-    "open_drawer": ["move_door_rel", "base__drawer", 0.12],
-    "close_drawer": ["move_door_rel", "base__drawer", -0.12],
-    **{
-        f"lift_{c}_block_{where}": ["lift_object", f"block_{c}", dz, "table", link]
-        for c in _C
-        for where, dz, link in (("table", 0.05, "base_link"), ("slider", 0.03, "plank_link"), ("drawer", 0.05, "drawer_link"))
-    },
-    "place_in_slider": ["place_object", "table", "plank_link"],
-    "place_in_drawer": ["place_object", "table", "drawer_link"],
-    "stack_block": ["stack_objects"],
-    "unstack_block": ["unstack_objects"],
-    "turn_on_lightbulb": ["toggle_light", "lightbulb", 0, 1],
-    "turn_off_lightbulb": ["toggle_light", "lightbulb", 1, 0],
-    "turn_on_led": ["toggle_light", "led", 0, 1],
-    "turn_off_led": ["toggle_light", "led", 1, 0],
-    "push_into_drawer": ["push_object_into", ["block_red", "block_blue", "block_pink"], "table", "base_link", "table", "drawer_link"],
-}  # fmt: skip
 
 # ----------------------------------------------------------------------------------------- wire format
 
@@ -195,6 +172,7 @@ class CalvinCore:
 
     ``renderer``, ``static_size`` and ``gripper_size`` are applied to calvin_env's own config (``use_egl``
     and the cameras' width/height; a size of 0 drops that camera), so what is recorded is what ran.
+    ``tasks`` is the oracle's table (`gevrm_cli.task_table.TASK_SPECS`, sent by the gevrm side).
     """
 
     def __init__(
@@ -204,6 +182,7 @@ class CalvinCore:
         static_size: int = 200,
         gripper_size: int = 84,
         conf_repo: str | Path | None = None,
+        tasks: dict[str, list[Any]] | None = None,
     ) -> None:
         if renderer not in ("tiny", "egl"):
             raise ValueError(f"renderer={renderer!r}: expected tiny or egl")
@@ -238,7 +217,7 @@ class CalvinCore:
         self.renderer = "egl" if self.env.use_egl else "tiny"
         from calvin_env.envs.tasks import Tasks
 
-        self.oracle = Tasks(CALVIN_TASKS)
+        self.oracle = None if tasks is None else Tasks(tasks)  # None: a probe, which judges nothing
         self.info: dict[str, Any] | None = None
         self.start_info: dict[str, Any] | None = None
         self._closed = False
@@ -314,6 +293,8 @@ class CalvinCore:
         self.start_info = self.info if self.info is not None else self.env.get_info()
 
     def solved(self, task: str) -> bool:
+        if self.oracle is None:
+            raise RuntimeError("no task table was given (the gevrm side passes gevrm_cli.task_table)")
         if self.start_info is None or self.info is None:
             return False
         return bool(self.oracle.get_task_info_for_set(self.start_info, self.info, {task}))
@@ -541,21 +522,26 @@ class CalvinInProcessEnv(_CalvinEvalEnv):
 
 
 def server_command(python: str | Path, root: str | Path, **options: Any) -> list[str]:
-    """The server's command line; ``options`` are CalvinCore's keyword arguments (None: its default)."""
+    """The server's command line; ``options`` are CalvinCore's keyword arguments (None: its default;
+    the task table travels as JSON)."""
     cmd = [str(python), "-u", str(Path(__file__).resolve()), "serve", "--root", str(root)]
     for k, v in options.items():
         if v is not None:
-            cmd += [f"--{k.replace('_', '-')}", str(v)]
+            cmd += [f"--{k.replace('_', '-')}", json.dumps(v) if isinstance(v, dict) else str(v)]
     return cmd
 
 
 def core_options(cfg: Any) -> dict[str, Any]:
-    """CalvinCore's keyword arguments from an EvalConfig: every camera/renderer flag is honoured."""
+    """CalvinCore's keyword arguments from an EvalConfig: every camera/renderer flag is honoured, and
+    the oracle gets gevrm's task table."""
+    from gevrm_cli.task_table import TASK_SPECS
+
     return {
         "renderer": cfg.renderer,
         "static_size": cfg.static_size,
         "gripper_size": cfg.gripper_size,
         "conf_repo": getattr(cfg, "calvin_env_repo", None),
+        "tasks": TASK_SPECS,
     }
 
 
@@ -607,7 +593,9 @@ def probe(python: str | Path, root: str | Path | None = None, timeout: float = 3
     """Build a calvin_env env in ``python`` (as an evaluation would) and describe it; never raises.
 
     Importing is not enough: calvin_env fails at construction when, e.g., it is not a git checkout."""
-    cmd = [str(python), "-u", str(Path(__file__).resolve()), "probe"] + (
+    from gevrm_cli.task_table import TASK_SPECS
+
+    cmd = [str(python), "-u", str(Path(__file__).resolve()), "probe", "--tasks", json.dumps(TASK_SPECS)] + (
         [] if root is None else ["--root", str(root)]
     )
     try:
@@ -635,9 +623,10 @@ def _main(argv: list[str]) -> int:
     ap.add_argument("--static-size", type=int, default=200)
     ap.add_argument("--gripper-size", type=int, default=84)
     ap.add_argument("--conf-repo", help="calvin_env checkout whose conf/ is used for a split without .hydra")
+    ap.add_argument("--tasks", type=json.loads, help="the oracle's task table as JSON (serve needs it)")
     args = ap.parse_args(argv)
     options = dict(renderer=args.renderer, static_size=args.static_size, gripper_size=args.gripper_size,
-                   conf_repo=args.conf_repo)  # fmt: skip
+                   conf_repo=args.conf_repo, tasks=args.tasks)  # fmt: skip
     if args.mode == "probe":
         out = os.fdopen(os.dup(1), "w")
         os.dup2(2, 1)
@@ -654,8 +643,8 @@ def _main(argv: list[str]) -> int:
         out.write(json.dumps(desc) + "\n")
         out.flush()
         return 0
-    if args.root is None:
-        ap.error("serve needs --root")
+    if args.root is None or args.tasks is None:
+        ap.error("serve needs --root and --tasks")
     serve_stdio(lambda: CalvinCore(args.root, **options))
     return 0
 

@@ -176,7 +176,7 @@ def robot_delta(robot_obs: np.ndarray, prev: np.ndarray) -> np.ndarray:
 
 def task_one_hot(task: str) -> np.ndarray:
     """One-hot over the 34 CALVIN tasks (zeros for an unknown or empty task)."""
-    from gevrm_cli.sim.tasks import TASK_NAMES
+    from gevrm_cli.task_table import TASK_NAMES
 
     v = np.zeros(len(TASK_NAMES), np.float32)
     if task in TASK_NAMES:

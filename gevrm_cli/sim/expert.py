@@ -15,7 +15,8 @@ import numpy as np
 
 from gevrm_cli.sim import scene as sc
 from gevrm_cli.sim.env import MAX_REL_ORN, MAX_REL_POS, TabletopEnv
-from gevrm_cli.sim.tasks import TASK_NAMES, Tasks
+from gevrm_cli.sim.tasks import Tasks
+from gevrm_cli.task_table import TASK_NAMES
 
 SAFE_Z = 0.60  # travel height of the TCP when carrying a block
 GRASP_DZ = -0.008  # TCP below the block centre when closing (fingertips stay above the surface)

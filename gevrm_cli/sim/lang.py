@@ -8,7 +8,7 @@ CALVIN, where validation instructions are not among the training ones).
 
 from __future__ import annotations
 
-from gevrm_cli.sim.tasks import TASK_NAMES
+from gevrm_cli.task_table import TASK_NAMES
 
 VAL_INSTRUCTIONS: dict[str, str] = {
     "move_slider_left": "push the sliding door to the left side",

@@ -21,7 +21,8 @@ from gevrm_cli.progress import Progress, ensure
 from gevrm_cli.sim import scene as sc
 from gevrm_cli.sim.env import TabletopEnv
 from gevrm_cli.sim.expert import ScriptedExpert
-from gevrm_cli.sim.tasks import TASK_NAMES, Tasks
+from gevrm_cli.sim.tasks import Tasks
+from gevrm_cli.task_table import TASK_NAMES
 
 EP_LEN = 360
 

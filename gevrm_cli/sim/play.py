@@ -12,7 +12,7 @@ import numpy as np
 
 from gevrm_cli.sim import scene as sc
 from gevrm_cli.sim.env import TabletopEnv
-from gevrm_cli.sim.tasks import TASK_NAMES
+from gevrm_cli.task_table import TASK_NAMES
 
 COLORS = ("red", "blue", "pink")
 

@@ -1,9 +1,9 @@
 """CALVIN's task oracle (calvin_env ``Tasks`` with ``new_playtable_tasks.yaml``), ported to our env.
 
 Each of the 34 tasks is judged on two ``env.get_info()`` dicts: the state when the subtask started and
-the current state, with CALVIN's thresholds (calvin.md §2.5). ``TASK_SPECS`` mirrors the YAML
-(``name: [fn_name, *args]``) and its order gives the task ids 0-33. Deliberately kept: the
-``push_object_into`` "robot not touching" clause that is always true in calvin_env (a bug there).
+the current state, with CALVIN's thresholds (calvin.md §2.5). The table of tasks and their arguments
+(``name: [fn_name, *args]``, ids 0-33) is `gevrm_cli.task_table`, shared with the calvin_env adapter.
+Deliberately kept: the ``push_object_into`` "robot not touching" clause that is always true in calvin_env (a bug there).
 """
 
 from __future__ import annotations
@@ -14,42 +14,7 @@ from typing import Any
 
 import numpy as np
 
-_BLOCKS = ("block_red", "block_blue", "block_pink")
-_COLORS = ("red", "blue", "pink")
-
-TASK_SPECS: dict[str, list[Any]] = {}
-for _c in _COLORS:
-    TASK_SPECS[f"rotate_{_c}_block_right"] = ["rotate_object", f"block_{_c}", -60]
-    TASK_SPECS[f"rotate_{_c}_block_left"] = ["rotate_object", f"block_{_c}", 60]
-for _c in _COLORS:
-    TASK_SPECS[f"push_{_c}_block_right"] = ["push_object", f"block_{_c}", 0.1, 0]
-    TASK_SPECS[f"push_{_c}_block_left"] = ["push_object", f"block_{_c}", -0.1, 0]
-TASK_SPECS["move_slider_left"] = ["move_door_rel", "base__slide", 0.15]
-TASK_SPECS["move_slider_right"] = ["move_door_rel", "base__slide", -0.15]
-TASK_SPECS["open_drawer"] = ["move_door_rel", "base__drawer", 0.12]
-TASK_SPECS["close_drawer"] = ["move_door_rel", "base__drawer", -0.12]
-for _c in _COLORS:
-    TASK_SPECS[f"lift_{_c}_block_table"] = ["lift_object", f"block_{_c}", 0.05, "table", "base_link"]
-    TASK_SPECS[f"lift_{_c}_block_slider"] = ["lift_object", f"block_{_c}", 0.03, "table", "plank_link"]
-    TASK_SPECS[f"lift_{_c}_block_drawer"] = ["lift_object", f"block_{_c}", 0.05, "table", "drawer_link"]
-TASK_SPECS["place_in_slider"] = ["place_object", "table", "plank_link"]
-TASK_SPECS["place_in_drawer"] = ["place_object", "table", "drawer_link"]
-TASK_SPECS["stack_block"] = ["stack_objects"]
-TASK_SPECS["unstack_block"] = ["unstack_objects"]
-TASK_SPECS["turn_on_lightbulb"] = ["toggle_light", "lightbulb", 0, 1]
-TASK_SPECS["turn_off_lightbulb"] = ["toggle_light", "lightbulb", 1, 0]
-TASK_SPECS["turn_on_led"] = ["toggle_light", "led", 0, 1]
-TASK_SPECS["turn_off_led"] = ["toggle_light", "led", 1, 0]
-TASK_SPECS["push_into_drawer"] = [
-    "push_object_into",
-    list(_BLOCKS),
-    "table",
-    "base_link",
-    "table",
-    "drawer_link",
-]
-
-TASK_NAMES: tuple[str, ...] = tuple(TASK_SPECS)
+from gevrm_cli.task_table import TASK_SPECS
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 import os
 import stat
 import sys
@@ -170,3 +171,39 @@ def test_calvin_root_forms_and_scene_check(tmp_path: Path) -> None:
     cfg = EvalConfig(env="calvin", calvin_root=bare, button_bug=False, out=tmp_path)
     with pytest.raises(ConfigError, match="button_bug"):
         ad.make_calvin_env(cfg)
+
+
+def test_the_task_table_reaches_the_server_at_start_up(
+    fake_server: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The server runs in another Python without gevrm: it gets gevrm's one task table on its command
+    line, and its own argument parser hands exactly that table to CalvinCore's oracle."""
+    from gevrm_cli.task_table import TASK_SPECS
+
+    argv_file = tmp_path / "argv.json"
+    recorder = tmp_path / "recorder.py"
+    recorder.write_text(
+        "import json, runpy, sys\n"
+        f"json.dump(sys.argv[1:], open({str(argv_file)!r}, 'w'))\n"
+        f"sys.argv = [{str(fake_server)!r}]\n"
+        f"runpy.run_path({str(fake_server)!r}, run_name='__main__')\n"
+    )
+    python = tmp_path / "calvin_python"
+    python.write_text(f'#!/bin/sh\nexec "{sys.executable}" "{recorder}" "$@"\n')
+    python.chmod(python.stat().st_mode | stat.S_IEXEC)
+    (tmp_path / "conf").mkdir()
+    env = ad.make_calvin_env(
+        EvalConfig(env="calvin", calvin_root=tmp_path, calvin_python=python, out=tmp_path)
+    )
+    env.close()
+    argv = json.loads(argv_file.read_text())
+    assert argv[:3] == ["-u", os.path.abspath(ad.__file__), "serve"]
+
+    built: list[dict] = []
+    monkeypatch.setattr(ad, "serve_stdio", lambda factory: built.append(factory()))
+    monkeypatch.setattr(ad, "CalvinCore", lambda root, **kw: {"root": root, **kw})
+    assert ad._main(argv[2:]) == 0
+    assert built[0]["tasks"] == TASK_SPECS and list(built[0]["tasks"]) == list(TASK_SPECS)
+    assert built[0]["root"] == str(tmp_path) and built[0]["renderer"] == "tiny"
+    with pytest.raises(SystemExit):  # a server without a table would judge nothing
+        ad._main(["serve", "--root", str(tmp_path)])

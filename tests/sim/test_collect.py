@@ -10,7 +10,7 @@ import yaml
 
 from gevrm_cli.errors import ConfigError, DatasetFormatError
 from gevrm_cli.sim.collect import CollectConfig, collect_play, rollout_episode, to_relative_action
-from gevrm_cli.sim.tasks import TASK_NAMES
+from gevrm_cli.task_table import TASK_NAMES
 
 TINY = {"static_size": 32, "gripper_size": 16, "tasks_per_episode": 2}
 

@@ -13,7 +13,8 @@ from gevrm_cli.sim import measure
 from gevrm_cli.sim.env import TabletopEnv
 from gevrm_cli.sim.expert import ScriptedExpert
 from gevrm_cli.sim.play import feasible_tasks, symbolic_state
-from gevrm_cli.sim.tasks import TASK_NAMES, Tasks
+from gevrm_cli.sim.tasks import Tasks
+from gevrm_cli.task_table import TASK_NAMES
 
 # every task in the evaluation scene D, plus one task in each training scene
 CASES = [("D", t) for t in TASK_NAMES] + [

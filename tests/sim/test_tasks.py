@@ -7,7 +7,8 @@ import copy
 import numpy as np
 import pytest
 
-from gevrm_cli.sim.tasks import TASK_NAMES, Tasks, matrix_to_euler_xyz, quat_to_matrix
+from gevrm_cli.sim.tasks import Tasks, matrix_to_euler_xyz, quat_to_matrix
+from gevrm_cli.task_table import TASK_NAMES
 
 ROBOT, TABLE, RED, BLUE, PINK = 2, 1, 3, 4, 5
 LINKS = {"base_link": -1, "slide_link": 0, "drawer_link": 1, "plank_link": 6}

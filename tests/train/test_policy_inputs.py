@@ -14,7 +14,7 @@ from gevrm_cli.data.writer import DatasetWriter
 from gevrm_cli.models.gevrm_policy import GevrmPolicy, GevrmPolicyConfig
 from gevrm_cli.models.policy_base import PolicyModelConfig, ScoreNetConfig, build_policy_model
 from gevrm_cli.sim.lang import TRAIN_INSTRUCTIONS, VAL_INSTRUCTIONS, task_for_instruction
-from gevrm_cli.sim.tasks import TASK_NAMES
+from gevrm_cli.task_table import TASK_NAMES
 from gevrm_cli.train.policy import (
     PolicyDataConfig,
     PolicyDataset,

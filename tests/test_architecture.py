@@ -67,8 +67,9 @@ def test_no_plain_pickle_or_unsafe_torch_load() -> None:
 # Every `import` counts, including the deferred ones inside functions and under `if TYPE_CHECKING:`:
 # a deferred import hides a cycle from the interpreter but not from the reader who follows it.
 
-#: A module longer than this needs a `# size: <why>` comment in its first lines (style.md §6.1 aims at
-#: ~500; 450 leaves room to add a little before the file has to be split or justified).
+#: A module longer than this needs a `# size: <why>` comment between its docstring and its imports
+#: (style.md §6.1 aims at ~500; 450 leaves room to add a little before the file has to be split or
+#: justified).
 MAX_LINES = 450
 SIZE_NOTE = "# size:"
 
@@ -176,14 +177,20 @@ def test_evaluation_does_not_import_train() -> None:
     assert not offenders, f"evaluation loads checkpoints through the policy factory, not train/: {offenders}"
 
 
+def _header(lines: list[str]) -> list[str]:
+    """The lines before the first import: the docstring and what stands between it and the imports."""
+    first = next((i for i, ln in enumerate(lines) if ln.startswith(("import ", "from "))), len(lines))
+    return lines[:first]
+
+
 def test_long_modules_say_why() -> None:
-    """A module over MAX_LINES lines carries `# size: <reason>` in its first 30 lines, or is split."""
+    """A module over MAX_LINES lines carries `# size: <reason>` above its imports, or is split."""
     offenders = []
     for p in sorted(PKG.rglob("*.py")):
         lines = p.read_text().splitlines()
-        if len(lines) > MAX_LINES and not any(line.startswith(SIZE_NOTE) for line in lines[:30]):
+        if len(lines) > MAX_LINES and not any(ln.startswith(SIZE_NOTE) for ln in _header(lines)):
             offenders.append(f"{p.relative_to(PKG)} ({len(lines)} lines)")
-    assert not offenders, f"split these or add a '{SIZE_NOTE} <why>' line near the top: {offenders}"
+    assert not offenders, f"split these or add a '{SIZE_NOTE} <why>' line above the imports: {offenders}"
 
 
 def test_sample_datasets_stay_out_of_the_commands() -> None:

@@ -38,9 +38,17 @@ class GoalSpec:
     ("last"). Offsets are clipped to the end of the episode (or language window in lang mode)."""
 
     mode: Literal["uniform", "fixed", "last"] = "uniform"
-    min_offset: int = 1
-    max_offset: int = 20
+    """uniform: offset ~ U{min_offset..max_offset} (bridge/SuSIE); fixed: always `offset`; last: the
+    language window's (with lang_only) or episode's last frame -- what oracle goals with
+    goal_select=final show at evaluation."""
+    min_offset: int = 0
+    """Smallest goal offset. The defaults are SuSIE's CALVIN relabelling, delta_goals [0, 24) (goals 0-23
+    frames ahead, bridge_policy.md A.4), which GEVRM's policy follows (paper Tab. "Goal-guided policy
+    training hyperparameters" = SuSIE's gc_ddpm_bc agent; the paper names no other relabelling)."""
+    max_offset: int = 23
+    """Largest goal offset (inclusive)."""
     offset: int = 20
+    """Offset for mode=fixed."""
 
     def __post_init__(self) -> None:
         if self.mode not in ("uniform", "fixed", "last"):

@@ -11,6 +11,8 @@ the first ``condition_frames`` of each video are the given context, identical on
 are left out by default (``exclude_cond_frames``), as CLOVER scores only predicted frames.
 """
 
+# size: one streaming pass that feeds all five metrics from the same decoded batch; split the
+# per-metric accumulators out of `_compute` before this grows further.
 from __future__ import annotations
 
 import logging

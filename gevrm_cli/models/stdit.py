@@ -21,6 +21,8 @@ with the prompt's own token mask, as upstream.
     out = model(x, t, y, y_mask, fps=fps, x_mask=x_mask)   # (B, 2C, T, H, W) when pred_sigma
 """
 
+# size: one network kept whole so its module names read as the released STDiT3 state dict
+# (checkpoints_opensora.py maps it 1:1); the layers are small classes above the model.
 from __future__ import annotations
 
 import math

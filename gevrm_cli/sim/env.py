@@ -27,6 +27,8 @@ calvin_env (calvin.md §3.9) is off by default here (``button_bug=True`` turns i
 turns it on by default to match calvin_env).
 """
 
+# size: one class, calvin_env's PlayTableSimEnv surface (reset/step/get_obs/get_info/render) on one
+# pybullet client; every scene number already lives in sim/scene.py and the oracle in sim/tasks.py.
 from __future__ import annotations
 
 import logging

@@ -23,10 +23,11 @@ import numpy as np
 import torch
 
 from gevrm_cli.config import from_dict
+from gevrm_cli.data.loader import GoalSpec
 from gevrm_cli.errors import ConfigError
 from gevrm_cli.progress import Progress, ensure
 from gevrm_cli.train import checkpoint as ckpt
-from gevrm_cli.train.policy import GoalRelabelConfig, PolicyDataConfig, PolicyDataset, load_policy_model
+from gevrm_cli.train.policy import PolicyDataConfig, PolicyDataset, load_policy_model
 from gevrm_cli.utils import atomic_path
 
 EMBED_FORMAT = "gevrm-embeddings"
@@ -42,7 +43,7 @@ class EmbedConfig:
     """gevrm HDF5 dataset."""
     out: str = "runs/embeddings.npz"
     """Output .npz or .h5."""
-    goal: GoalRelabelConfig | None = None
+    goal: GoalSpec | None = None
     """Goal relabelling (None: the checkpoint's training setting)."""
     stride: int = 1
     """Embed every stride-th sample."""

@@ -19,7 +19,7 @@ import dataclasses
 import logging
 import math
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
@@ -45,28 +45,6 @@ from gevrm_cli.train.distributed import resolve_device
 from gevrm_cli.train.trainer import TrainConfig, TrainResult, train
 
 log = logging.getLogger(__name__)
-
-
-@dataclasses.dataclass
-class GoalRelabelConfig:
-    """Which future frame of the same episode is the goal (offsets counted from the current frame)."""
-
-    mode: Literal["uniform", "fixed", "last"] = "uniform"
-    """uniform: offset ~ U{min_offset..max_offset} (bridge/SuSIE); fixed: always `offset`; last: the
-    language window's (with lang_only) or episode's last frame -- what oracle goals with
-    goal_select=final show at evaluation."""
-    min_offset: int = 1
-    """Smallest goal offset (SuSIE CALVIN delta_goals [0, 24): 0)."""
-    max_offset: int = 24
-    """Largest goal offset."""
-    offset: int = 20
-    """Offset for mode=fixed."""
-
-    def __post_init__(self) -> None:
-        if not 0 <= self.min_offset <= self.max_offset or self.offset < 0:
-            raise ValueError(
-                f"min_offset={self.min_offset}, max_offset={self.max_offset}, offset={self.offset}"
-            )
 
 
 @dataclasses.dataclass
@@ -97,8 +75,8 @@ class PolicyDataConfig:
     """Camera the policy sees (GEVRM: the static camera only)."""
     action_key: str = "rel_actions"
     """Per-frame action array (CALVIN: rel_actions; Bridge/teleop: actions)."""
-    goal: GoalRelabelConfig = dataclasses.field(default_factory=GoalRelabelConfig)
-    """Goal relabelling."""
+    goal: GoalSpec = dataclasses.field(default_factory=GoalSpec)
+    """Goal relabelling (which future frame of the same episode is the goal)."""
     lang_only: bool = False
     """Only frames inside language windows (goals then stay inside the window)."""
     scenes: list[str] | None = None
@@ -155,14 +133,12 @@ class PolicyDataset(torch.utils.data.Dataset):
         lowdim: list[str] | tuple[str, ...] = (),
         images: bool = True,
     ) -> None:
-        g = cfg.goal
-        spec = GoalSpec(mode=g.mode, min_offset=g.min_offset, max_offset=g.max_offset, offset=g.offset)
         self.windows = WindowDataset(
             path,
             window=1,
             cameras=(cfg.camera,) if images else (),  # the state baseline decodes no frames
             keys=(),
-            goal=spec,
+            goal=cfg.goal,
             resize=(image_size, image_size),
             lang_only=cfg.lang_only,
             scenes=tuple(cfg.scenes) if cfg.scenes else None,
@@ -510,7 +486,6 @@ def load_gevrm_policy(checkpoint: str | None, device: str = "cpu") -> GevrmPolic
 
 __all__ = [
     "AugmentConfig",
-    "GoalRelabelConfig",
     "PolicyDataConfig",
     "PolicyDataset",
     "PolicyTrainConfig",

@@ -11,11 +11,11 @@ import torch
 
 from gevrm_cli.cli.app import run
 from gevrm_cli.config import load_config
+from gevrm_cli.data.loader import GoalSpec
 from gevrm_cli.data.reader import GevrmFile
 from gevrm_cli.errors import ConfigError
 from gevrm_cli.train.policy import (
     AugmentConfig,
-    GoalRelabelConfig,
     PolicyDataConfig,
     PolicyDataset,
     PolicyTrainConfig,
@@ -46,7 +46,7 @@ def _sets(items: list[str]) -> list[str]:
 
 
 def test_samples_relabel_goals_inside_the_episode_and_pad_chunks(tiny_h5):
-    cfg = PolicyDataConfig(goal=GoalRelabelConfig(mode="uniform", min_offset=2, max_offset=5))
+    cfg = PolicyDataConfig(goal=GoalSpec(mode="uniform", min_offset=2, max_offset=5))
     ds = PolicyDataset(tiny_h5, cfg, horizon=4, image_size=16)
     with GevrmFile(tiny_h5) as f:
         acts = f.read("rel_actions")
@@ -68,7 +68,7 @@ def test_samples_relabel_goals_inside_the_episode_and_pad_chunks(tiny_h5):
             s["obs"].shape == (3, 16, 16) and s["obs"].dtype == torch.uint8 and s["goal"].shape == (3, 16, 16)
         )
     assert set(offsets) == {2, 3, 4, 5}
-    fixed = PolicyDataset(tiny_h5, PolicyDataConfig(goal=GoalRelabelConfig(mode="fixed", offset=3)), 1, 16)
+    fixed = PolicyDataset(tiny_h5, PolicyDataConfig(goal=GoalSpec(mode="fixed", offset=3)), 1, 16)
     assert fixed[0]["goal_offset"] == 3 and fixed[29]["goal_offset"] == 0  # clipped at the episode end
 
 

@@ -203,3 +203,38 @@ def test_sample_datasets_stay_out_of_the_commands() -> None:
         if t.startswith("gevrm_cli.testing")
     ]
     assert not offenders, offenders
+
+
+# The README's Development map, as data: what each folder of gevrm_cli may import besides itself and
+# the shared top-level modules. cli/ may import everything.
+SHARED = {"gevrm_cli", "errors", "utils", "progress", "config", "task_table", "perturb", "locks", "children"}
+MAY_IMPORT: dict[str, set[str]] = {
+    "models": {"errors", "utils", "task_table"},  # pure nn.Modules: no progress bars, no I/O layers
+    "policies": SHARED | {"models", "data"},
+    "sim": SHARED,
+    "data": SHARED,
+    "metrics": SHARED | {"data"},
+    "viz": SHARED | {"data"},
+    "testing": SHARED | {"data"},
+    "train": SHARED | {"policies", "models", "data", "metrics"},
+    "evaluation": SHARED | {"policies", "models", "sim", "data"},
+    "demo": SHARED | {"evaluation"},  # runs gevrm commands as children; renders with evaluation.report
+    **{name: SHARED for name in SHARED - {"gevrm_cli"}},
+}
+
+
+def _room(module: str) -> str:
+    """The folder (or top-level module) of gevrm_cli a module lives in: gevrm_cli.data.ingest.x -> data."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else "gevrm_cli"
+
+
+def test_folders_import_only_what_the_readme_map_allows() -> None:
+    offenders = sorted(
+        f"{m}: {t}"
+        for m, ts in _graph().items()
+        if _room(m) in MAY_IMPORT
+        for t in ts
+        if _room(t) != _room(m) and _room(t) not in MAY_IMPORT[_room(m)]
+    )
+    assert not offenders, f"imports the README map does not allow: {offenders}"

@@ -5,6 +5,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
 PKG = Path(__file__).resolve().parents[1] / "gevrm_cli"
 
 
@@ -238,3 +240,15 @@ def test_folders_import_only_what_the_readme_map_allows() -> None:
         if _room(t) != _room(m) and _room(t) not in MAY_IMPORT[_room(m)]
     )
     assert not offenders, f"imports the README map does not allow: {offenders}"
+
+
+def test_sample_datasets_stay_out_of_the_wheel() -> None:
+    tomllib = pytest.importorskip("tomllib")
+    from setuptools import find_packages
+
+    find = tomllib.loads((PKG.parent / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"][
+        "find"
+    ]
+    shipped = set(find_packages(str(PKG.parent), include=find["include"], exclude=find.get("exclude", ())))
+    every = {_module_name(p) for p in PKG.rglob("__init__.py")}
+    assert shipped == every - {"gevrm_cli.testing"}

@@ -1,4 +1,5 @@
-"""Sample datasets made in code, for the tests and the bench/ scripts (no command imports this package).
+"""Sample datasets made in code, for the tests and the bench/ scripts (no command imports this package,
+and pyproject.toml leaves it out of the wheel; a checkout and its editable install have it).
 
 * `calvin`: a CALVIN training split in CALVIN's on-disk format (``python -m gevrm_cli.testing.calvin OUT``).
 * `bridge`: raw and RLDS BridgeData V2 folders.

@@ -89,18 +89,25 @@ def demo(
     if as_json:
         print(to_json_text(rep))
         return
+    from rich import box
+
     t = Table(
-        title="gevrm demo" + (" (smoke run: numbers not meaningful)" if quick else ""), title_justify="left"
+        title="gevrm demo" + (" (smoke run: numbers not meaningful)" if quick else ""),
+        title_justify="left",
+        box=box.SIMPLE_HEAD,
+        padding=(0, 1),  # narrow: fits 80 columns with every cell on one line
     )
     from gevrm_cli.demo import eval_rows
-    from gevrm_cli.demo.report import POLICY_COLUMNS
 
-    for col in ("policy (arm)", *POLICY_COLUMNS[1:]):
-        t.add_column(col)
+    for col in ("policy", "n", "1", "2", "3", "4", "5", "avg.", "first (95% CI)"):
+        t.add_column(col, no_wrap=True)
 
     for name, ev in rep["eval"].items():
         for row in eval_rows(name, ev):
-            t.add_row(*row)
+            label = name if list(ev["arms"]) == ["clean"] else row[0]  # the arm only when there are several
+            t.add_row(
+                label, *row[1:7], row[7].split(" ")[0], row[8]
+            )  # report.md has the avg. length interval
     out.print(t)
     gm = rep["goal_metrics"]
     if gm:

@@ -11,7 +11,17 @@ from gevrm_cli.demo.pipeline import DemoResult
 from gevrm_cli.demo.plan import SWEEP_ARM, DemoConfig
 from gevrm_cli.evaluation.report import md_row
 
-POLICY_COLUMNS = ("policy", "chains", "1", "2", "3", "4", "5", "1: 95% CI", "avg. len", "95% CI")
+POLICY_COLUMNS = (
+    "policy",
+    "chains",
+    "1",
+    "2",
+    "3",
+    "4",
+    "5",
+    "avg. len (95% CI)",
+    "first subtask (Wilson 95%)",
+)
 
 
 def _load(p: Path) -> dict[str, Any] | None:
@@ -24,10 +34,13 @@ def _fmt_ci(ci: list[float] | None) -> str:
 
 def _policy_cells(label: str, a: dict[str, Any]) -> list[str]:
     """One policy in the paper's Table 2/3 layout: success for 1..5 chained instructions, avg. length."""
-    sr = a.get("chain_sr", {})
-    cells = [label, str(a.get("n", ""))] + [f"{100 * sr.get(str(k), 0.0):.0f}%" for k in range(1, 6)]
+    sr, n = a.get("chain_sr", {}), int(a.get("n", 0))
+    cells = [label, str(n)] + [f"{100 * sr.get(str(k), 0.0):.0f}%" for k in range(1, 6)]
+    ci = a.get("avg_len_ci95")
+    cells.append(f"{a.get('avg_len', 0.0):.2f}" + (f" ({max(ci[0], 0.0):.2f}–{ci[1]:.2f})" if ci else ""))
     ci1 = (a.get("chain_sr_ci95") or {}).get("1")
-    cells += [_fmt_ci(ci1), f"{a.get('avg_len', 0.0):.2f}", _fmt_ci(a.get("avg_len_ci95"))]
+    first = f"{round(sr.get('1', 0.0) * n)}/{n}"
+    cells.append(first + (f" ({100 * ci1[0]:.0f}–{100 * ci1[1]:.0f}%)" if ci1 else ""))
     return cells
 
 

@@ -1,6 +1,6 @@
 # Tiny CPU recipe: a small goal-guided diffusion policy (ResNet 2 stages x 1 block, width 16) with
 # state alignment, trained on expert chains of the embedded benchmark at 64 px (`gevrm collect --mode
-# chains`; 2000 steps: about 11 min on 2 cores).
+# chains`; 2000 steps: about 9 min on one torch thread).
 #   gevrm train policy --recipe recipes/minicalvin/policy.yaml --data mini.h5 --out runs/mini/policy
 # Ablations: --set model.sa_lambda=0 (no SA), --set model.kind=mlp (Table 7 "MLP").
 # Measure it: python bench/bench_policy_learning.py --out /tmp/bpl (held-out error vs the mean action).

@@ -3,8 +3,10 @@
 # last move robot_delta (7), scene_obs (24) and the task one-hot (34, read from the instruction at
 # evaluation). If this baseline does not solve tasks, no visual policy will: check data and loop first.
 #   gevrm train policy --recipe recipes/minicalvin/policy_state.yaml --data chains_a.h5 --out runs/state
-# Measured (README "Results on the embedded benchmark"): 548 chain windows of scene A, 3000 steps
-# (about 3 min on 2 cores): first subtask 11/20 (55 %, Wilson 34-74 %) on scene A.
+# Measured (README "Results on the embedded benchmark"): 415 chain windows of scene A (the demo's 90
+# chains), 3000 steps (3 min on one torch thread), evaluated with temporal ensembling (ensemble: 0.1
+# in the agent YAML): first subtask 10/20 (50 %, Wilson 30-70 %) on scene A; without ensembling
+# the same recipe on 60 chains gave 8/20, with it 11/20.
 model:
   kind: state
   lowdim: [robot_obs, robot_delta, scene_obs, task]

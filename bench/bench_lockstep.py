@@ -33,10 +33,10 @@ class EchoPlanner:
 def small_gevrm():
     """The policy the benchmark evaluates (``--policy bench_lockstep:small_gevrm``)."""
     from gevrm_cli.models.alignment import AlignmentConfig
-    from gevrm_cli.models.diffusion_policy import DiffusionPolicy
-    from gevrm_cli.models.gevrm_policy import GevrmPolicy, GevrmPolicyConfig
-    from gevrm_cli.models.policy_base import PolicyModelConfig
     from gevrm_cli.models.resnet import ResNetConfig
+    from gevrm_cli.policies.gevrm.agent import GevrmPolicy, PlannerGoals
+    from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig, PolicyModelConfig
+    from gevrm_cli.policies.gevrm.diffusion import DiffusionPolicy
 
     torch.manual_seed(0)
     model = DiffusionPolicy(
@@ -47,7 +47,7 @@ def small_gevrm():
         )
     )
     cfg = GevrmPolicyConfig(replan_every=20, condition_frames=2, goal_frames=6, action_chunk=1)
-    return GevrmPolicy(model, cfg, planner=EchoPlanner())
+    return GevrmPolicy(model, cfg, PlannerGoals(EchoPlanner(), cfg))
 
 
 def measure(k: int, chains: int, ep_len: int, root: Path) -> tuple[float, int, dict]:

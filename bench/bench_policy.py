@@ -18,9 +18,10 @@ import numpy as np
 import torch
 
 from gevrm_cli.models.alignment import AlignmentConfig
-from gevrm_cli.models.gevrm_policy import GevrmPolicy, GevrmPolicyConfig
-from gevrm_cli.models.policy_base import PolicyModelConfig, ScoreNetConfig, build_policy_model
 from gevrm_cli.models.resnet import ResNetConfig
+from gevrm_cli.policies.gevrm.agent import GevrmPolicy, PlannerGoals
+from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig, PolicyModelConfig, ScoreNetConfig
+from gevrm_cli.policies.gevrm.factory import build_policy_model
 
 
 class StillPlanner:
@@ -51,7 +52,7 @@ def time_policy(kind: str, chunk: int, args: argparse.Namespace) -> float:
     cfg = GevrmPolicyConfig(
         replan_every=10**9, action_chunk=chunk, device=args.device, condition_frames=1, goal_frames=2
     )
-    pol = GevrmPolicy(model, cfg, planner=StillPlanner())
+    pol = GevrmPolicy(model, cfg, PlannerGoals(StillPlanner(), cfg))
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 256, (args.size, args.size, 3), dtype=np.uint8) for _ in range(8)]
     obs = [{"rgb_obs": {"rgb_static": f}} for f in frames]

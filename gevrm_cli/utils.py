@@ -12,9 +12,12 @@ import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import torch
 
 
 @contextlib.contextmanager
@@ -113,13 +116,28 @@ def run_metadata() -> dict[str, Any]:
     }
 
 
-def seed_everything(seed: int) -> np.random.Generator:
-    """Seed torch and numpy's legacy global state; return a fresh numpy Generator for explicit use."""
+def resolve_device(device: str, local_rank: int = 0) -> torch.device:
+    """``auto`` → the local GPU when CUDA is available, else CPU. ``cuda`` under torchrun → ``cuda:LOCAL_RANK``.
+
+    Training, the policy factory and evaluation share it, so it sits below all three.
+    """
     import torch
 
-    torch.manual_seed(seed)
-    np.random.seed(seed % (2**32))
-    return np.random.default_rng(seed)
+    from gevrm_cli.errors import ConfigError
+
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError(
+                "train.device", device, "CUDA is not available on this machine (use cpu or auto)"
+            )
+        if device == "cuda":
+            device = f"cuda:{local_rank}"
+    try:
+        return torch.device(device)
+    except RuntimeError:
+        raise ConfigError("train.device", device, "not a torch device (cpu, cuda, cuda:1, auto)") from None
 
 
 @contextlib.contextmanager

@@ -102,10 +102,13 @@ PolicyFactory = Callable[..., Any]
 
 
 def _gevrm_policy(checkpoint: str | None = None, device: str = "cpu") -> Any:
-    """GEVRM's closed loop (Algorithm 1); ``checkpoint`` is a policy checkpoint or a gevrm YAML."""
-    from gevrm_cli.train.policy import load_gevrm_policy
+    """GEVRM's closed loop (Algorithm 1); ``checkpoint`` is a policy checkpoint or a gevrm YAML.
+    Evaluation supplies what needs the simulator: oracle goals and the privileged task input."""
+    from gevrm_cli.evaluation.oracle_goals import OracleGoals
+    from gevrm_cli.policies.gevrm.factory import load_agent
+    from gevrm_cli.sim.lang import instruction_one_hot
 
-    return load_gevrm_policy(checkpoint, device)
+    return load_agent(checkpoint, device, oracle=OracleGoals, task_vector=instruction_one_hot)
 
 
 # name -> factory(checkpoint=None | str, device="cpu"). Factories import their heavy modules lazily.
@@ -192,8 +195,8 @@ def checkpoint_sha256(checkpoint: str | None) -> str | None:
 
 
 def _weights_file(path: Path) -> Path | None:
+    from gevrm_cli.checkpoint import MODEL_FILE, resolve_checkpoint
     from gevrm_cli.errors import GevrmError
-    from gevrm_cli.train.checkpoint import MODEL_FILE, resolve_checkpoint
 
     if path.is_file() and path.suffix == ".safetensors":
         return path
@@ -220,7 +223,7 @@ def _sha256_cached(file: Path) -> str:
 def checkpoint_weights(checkpoint: str | None) -> dict[str, dict[str, str]] | None:
     """The ``model.safetensors`` a checkpoint runs, each with its sha256: for a gevrm YAML the policy
     (``checkpoint:``) and, with goals=planner, the planner it names (paths relative to the YAML as
-    load_gevrm_policy reads them); for a checkpoint folder its own weights. None when there are none."""
+    policies.gevrm.factory.load_agent_config reads them); for a checkpoint folder its own weights. None when there are none."""
     if not checkpoint:
         return None
     path = Path(checkpoint)

@@ -8,6 +8,8 @@ CALVIN, where validation instructions are not among the training ones).
 
 from __future__ import annotations
 
+import numpy as np
+
 from gevrm_cli.sim.tasks import TASK_NAMES
 
 VAL_INSTRUCTIONS: dict[str, str] = {
@@ -223,3 +225,18 @@ def task_for_instruction(instruction: str) -> str | None:
         if any(p.lower() == text for p in phrases):
             return task
     return text if text in TRAIN_INSTRUCTIONS else None
+
+
+def task_one_hot(task: str) -> np.ndarray:
+    """One-hot over the 34 CALVIN tasks in `TASK_NAMES` order (zeros for an unknown or empty task):
+    the policy's privileged ``task`` lowdim input, in training (from the language window's task)."""
+    v = np.zeros(len(TASK_NAMES), np.float32)
+    if task in TASK_NAMES:
+        v[TASK_NAMES.index(task)] = 1.0
+    return v
+
+
+def instruction_one_hot(instruction: str) -> np.ndarray:
+    """The ``task`` lowdim input at evaluation time: the one-hot of the task the instruction names
+    (what ``GevrmPolicy`` gets as ``task_vector``, so the closed loop builds what training saw)."""
+    return task_one_hot(task_for_instruction(instruction) or "")

@@ -21,6 +21,7 @@ import torch.distributed as dist
 from torch import nn
 
 from gevrm_cli.errors import ConfigError
+from gevrm_cli.utils import resolve_device
 
 log = logging.getLogger(__name__)
 
@@ -44,23 +45,6 @@ class DistInfo:
     @property
     def distributed(self) -> bool:
         return self.world_size > 1
-
-
-def resolve_device(device: str, local_rank: int = 0) -> torch.device:
-    """``auto`` → the local GPU when CUDA is available, else CPU. ``cuda`` under torchrun → ``cuda:LOCAL_RANK``."""
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise ConfigError(
-                "train.device", device, "CUDA is not available on this machine (use cpu or auto)"
-            )
-        if device == "cuda":
-            device = f"cuda:{local_rank}"
-    try:
-        return torch.device(device)
-    except RuntimeError:
-        raise ConfigError("train.device", device, "not a torch device (cpu, cuda, cuda:1, auto)") from None
 
 
 def setup_distributed(device: str = "auto") -> DistInfo:
@@ -139,20 +123,6 @@ def unwrap_model(model: nn.Module) -> nn.Module:
             return model
 
 
-def strip_prefixes(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """Remove ``module.`` / ``_orig_mod.`` key prefixes from a state dict saved by someone else."""
-    out = {}
-    for k, v in state.items():
-        changed = True
-        while changed:
-            changed = False
-            for p in ("module.", "_orig_mod.", "_fsdp_wrapped_module."):
-                if k.startswith(p):
-                    k, changed = k[len(p) :], True
-        out[k.replace("._fsdp_wrapped_module", "").replace("._orig_mod", "")] = v
-    return out
-
-
 def all_reduce_mean(value: float, info: DistInfo) -> float:
     """Mean of a scalar over ranks (for logged losses); identity on one process."""
     if not info.distributed:
@@ -165,17 +135,3 @@ def all_reduce_mean(value: float, info: DistInfo) -> float:
 def barrier(info: DistInfo) -> None:
     if info.distributed and dist.is_initialized():
         dist.barrier()
-
-
-def broadcast_flag(flag: bool, info: DistInfo) -> bool:
-    """Rank 0's decision for everyone (e.g. "stop now")."""
-    if not info.distributed:
-        return flag
-    t = torch.tensor([int(flag)], device=info.device if info.backend == "nccl" else "cpu")
-    dist.broadcast(t, 0)
-    return bool(t.item())
-
-
-def cleanup_distributed() -> None:
-    if dist.is_initialized():
-        dist.destroy_process_group()

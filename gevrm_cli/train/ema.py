@@ -7,7 +7,8 @@ from collections.abc import Iterator
 import torch
 from torch import nn
 
-from gevrm_cli.train.distributed import is_fsdp, strip_prefixes
+from gevrm_cli.checkpoint import strip_prefixes
+from gevrm_cli.train.distributed import is_fsdp
 
 
 class EMA:

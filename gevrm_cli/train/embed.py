@@ -22,11 +22,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from gevrm_cli import checkpoint as ckpt
 from gevrm_cli.config import from_dict
 from gevrm_cli.errors import ConfigError
+from gevrm_cli.policies.gevrm.factory import load_policy_model
 from gevrm_cli.progress import Progress, ensure
-from gevrm_cli.train import checkpoint as ckpt
-from gevrm_cli.train.policy import GoalRelabelConfig, PolicyDataConfig, PolicyDataset, load_policy_model
+from gevrm_cli.train.policy import GoalRelabelConfig, PolicyDataConfig, PolicyDataset
 from gevrm_cli.utils import atomic_path
 
 EMBED_FORMAT = "gevrm-embeddings"

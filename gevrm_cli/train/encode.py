@@ -28,16 +28,15 @@ import torch
 from torch.utils.data import Dataset
 
 from gevrm_cli import __version__
+from gevrm_cli import checkpoint as ckpt
 from gevrm_cli.config import from_dict, to_dict
 from gevrm_cli.data.reader import open_dataset
 from gevrm_cli.errors import DatasetFormatError, GevrmError
 from gevrm_cli.models.vae3d import check_frame_count
 from gevrm_cli.progress import Progress, ensure
-from gevrm_cli.train import checkpoint as ckpt
 from gevrm_cli.train.clips import ClipsConfig, VideoClips
-from gevrm_cli.train.distributed import resolve_device
 from gevrm_cli.train.vae import collate_clips, load_vae
-from gevrm_cli.utils import atomic_path, sha256_file
+from gevrm_cli.utils import atomic_path, resolve_device, sha256_file
 
 LATENTS_FORMAT = "gevrm-latents"
 LATENTS_VERSION = 1

@@ -9,7 +9,8 @@ File contract (brief, "Generated-goals file"; names in data/schema.py)::
            cfg_scale, created_by, source, seed, sampler_deviations (models/flow.py)
     generated, reference (N, T, H, W, 3) uint8     instruction, task (N,) str     episode, start (N,) int64
 
-Python API for closed-loop evaluation: ``planner = load_planner(ckpt, device)`` then
+Python API for closed-loop evaluation: ``planner = load_planner(ckpt, device)``
+(``policies.gevrm.factory``), then
 ``planner.generate(obs, [instruction], num_frames=..., steps=..., cfg_scale=...)``.
 """
 
@@ -26,44 +27,19 @@ import numpy as np
 import torch
 
 from gevrm_cli import __version__
+from gevrm_cli import checkpoint as ckpt
 from gevrm_cli.config import from_dict
 from gevrm_cli.data import schema as S
 from gevrm_cli.errors import ConfigError, DatasetFormatError, GevrmError
 from gevrm_cli.models.algorithm1 import check_planner_condition
 from gevrm_cli.models.flow import SAMPLER_DEVIATIONS
-from gevrm_cli.models.planner import Planner, PlannerConfig
-from gevrm_cli.models.text import TextEncoder
 from gevrm_cli.models.vae3d import check_frame_count
+from gevrm_cli.policies.gevrm.factory import load_planner
 from gevrm_cli.progress import Progress, ensure
-from gevrm_cli.train import checkpoint as ckpt
 from gevrm_cli.train.clips import ClipsConfig, VideoClips, resize_crop
-from gevrm_cli.train.distributed import resolve_device
-from gevrm_cli.utils import atomic_path, sha256_file
+from gevrm_cli.utils import atomic_path, resolve_device, sha256_file
 
 log = logging.getLogger(__name__)
-
-
-def load_planner(
-    path: str | Path,
-    device: str | torch.device = "cpu",
-    ema: bool = True,
-    text_encoder: TextEncoder | None = None,
-) -> Planner:
-    """A trained planner (eval mode) from a `gevrm train planner` checkpoint or run folder.
-
-    The EMA weights are used when present (Open-Sora samples from the EMA). The training clip
-    settings are kept on ``planner.train_clips`` (camera, frames, size) for callers that need them.
-    """
-    state, stored = ckpt.load_weights(path, ema=ema)
-    if stored.get("kind") != "planner":
-        raise ConfigError(
-            "--planner", str(path), f"is a {stored.get('kind') or 'non-gevrm'} checkpoint, not a planner"
-        )
-    pcfg = from_dict(PlannerConfig, stored["planner"], prefix="planner.")
-    planner = Planner(pcfg, text_encoder=text_encoder)
-    planner.load_state_dict(state)
-    planner.train_clips = from_dict(ClipsConfig, stored.get("clips", {}), prefix="clips.")
-    return planner.to(resolve_device(str(device)) if isinstance(device, str) else device).eval()
 
 
 def resize_frames(frames: np.ndarray | torch.Tensor, size: int) -> torch.Tensor:
@@ -145,7 +121,8 @@ def generate_goals(cfg: GenerateConfig, progress: Progress | None = None) -> Gen
         raise DatasetFormatError(out, "output exists (use --overwrite to replace it)")
     device = resolve_device(cfg.device)
     planner = load_planner(cfg.planner, device, ema=cfg.ema)
-    tc = planner.train_clips
+    stored = ckpt.read_checkpoint_config(cfg.planner)
+    tc = from_dict(ClipsConfig, stored.get("clips", {}), prefix="clips.")  # the clips it was trained on
     frames = cfg.frames or tc.frames
     mf = planner.cfg.vae.micro_frame_size
     check_frame_count(frames, "--frames", mf)

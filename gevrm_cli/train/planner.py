@@ -5,7 +5,7 @@ instruction up in a per-instruction text-feature cache (the frozen encoder runs 
 instruction), draw one training mask per clip (GEVRM ratios: quarter_head 0.75, …), and regress the
 velocity on the generated frames only. Only the STDiT3 trains; the VAE comes from `gevrm train vae`
 (``--vae``) and is frozen. Checkpoints hold the whole planner (VAE + DiT) plus its PlannerConfig, so
-``load_planner(ckpt)`` (train/generate.py) rebuilds it alone.
+``load_planner(ckpt)`` (policies/gevrm/factory.py) rebuilds it alone.
 
     cfg = load_config(PlannerTrainConfig, "recipes/minicalvin/planner.yaml", data="mini.h5", vae="runs/vae")
     result = train_planner(cfg)
@@ -20,6 +20,7 @@ from typing import Any
 
 import torch
 
+from gevrm_cli import checkpoint as ckpt
 from gevrm_cli.config import from_dict, to_dict
 from gevrm_cli.data.reader import open_dataset
 from gevrm_cli.errors import ConfigError
@@ -29,7 +30,6 @@ from gevrm_cli.models.planner import Planner, PlannerConfig, build_text_encoder
 from gevrm_cli.models.text import CachedTextEncoder, TextEmbeddingCache
 from gevrm_cli.models.vae3d import VideoVAEConfig, check_frame_count
 from gevrm_cli.progress import Progress
-from gevrm_cli.train import checkpoint as ckpt
 from gevrm_cli.train.clips import ClipsConfig, VideoClips
 from gevrm_cli.train.trainer import TrainConfig, TrainResult, train
 from gevrm_cli.train.vae import collate_clips

@@ -10,7 +10,7 @@ common trainer (checkpoints, resume, torchrun DDP).
 
     cfg = load_config(PolicyTrainConfig, "recipes/minicalvin/policy.yaml", data="mini.h5")
     result = train_policy(cfg)
-    model = load_policy_model(result.checkpoint)
+    model = load_policy_model(result.checkpoint)   # gevrm_cli.policies.gevrm.factory
 """
 
 from __future__ import annotations
@@ -25,23 +25,18 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from gevrm_cli.config import from_dict, load_config, to_dict
+from gevrm_cli import checkpoint as ckpt
+from gevrm_cli.config import from_dict, to_dict
 from gevrm_cli.data import schema as S
 from gevrm_cli.data.loader import GoalSpec, WindowDataset
 from gevrm_cli.data.reader import GevrmFile
 from gevrm_cli.errors import ConfigError, DatasetFormatError
-from gevrm_cli.models.gevrm_policy import GevrmPolicy, GevrmPolicyConfig
-from gevrm_cli.models.policy_base import (
-    GoalConditionedPolicy,
-    PolicyModelConfig,
-    build_policy_model,
-    robot_delta,
-    task_one_hot,
-)
 from gevrm_cli.models.resnet import load_torchvision_file
+from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig
+from gevrm_cli.policies.gevrm.factory import build_policy_model
+from gevrm_cli.policies.gevrm.modeling import GoalConditionedPolicy, robot_delta
 from gevrm_cli.progress import Progress
-from gevrm_cli.train import checkpoint as ckpt
-from gevrm_cli.train.distributed import resolve_device
+from gevrm_cli.sim.lang import task_one_hot
 from gevrm_cli.train.trainer import TrainConfig, TrainResult, train
 
 log = logging.getLogger(__name__)
@@ -458,56 +453,6 @@ def train_policy(cfg: PolicyTrainConfig, progress: Progress | None = None) -> Tr
     return train(model, make_loss(cfg.dataset.augment), data, cfg.train, config=stage, progress=progress)
 
 
-def load_policy_model(
-    path: str | Path, device: str | torch.device = "cpu", ema: bool = True
-) -> GoalConditionedPolicy:
-    """A trained policy (eval mode; EMA weights when present) from a checkpoint or run folder."""
-    device = resolve_device(device) if isinstance(device, str) else device
-    state, stored = ckpt.load_weights(path, ema=ema)
-    if stored.get("kind") not in (None, "policy") or "model" not in stored:
-        raise ConfigError("--checkpoint", str(path), f"is a {stored.get('kind')} checkpoint, not a policy")
-    model = build_policy_model(from_dict(PolicyModelConfig, stored["model"], prefix="model."))
-    model.load_state_dict(state)
-    return model.to(device).eval()
-
-
-def load_gevrm_policy(checkpoint: str | None, device: str = "cpu") -> GevrmPolicy:
-    """The closed-loop GEVRM policy for `gevrm eval --policy gevrm --checkpoint X`.
-
-    ``X`` is a YAML file of :class:`GevrmPolicyConfig` fields (``checkpoint:``, ``planner:``,
-    ``goals:``, ``replan_every:``, ``action_chunk:``…), or a policy checkpoint folder, which then
-    runs with oracle goals unless the YAML names a planner.
-    """
-    if not checkpoint:
-        raise ConfigError(
-            "--checkpoint", checkpoint, "the gevrm policy needs a policy checkpoint or a gevrm YAML"
-        )
-    path = Path(checkpoint)
-    device = str(resolve_device(device))
-    if path.suffix in (".yaml", ".yml"):
-        cfg = load_config(GevrmPolicyConfig, path, device=device)
-
-        def near_yaml(p: str | None) -> str | None:  # relative paths may be relative to the YAML file
-            return str(path.parent / p) if p and not Path(p).is_absolute() and not Path(p).exists() else p
-
-        cfg = dataclasses.replace(
-            cfg, checkpoint=near_yaml(cfg.checkpoint) or "", planner=near_yaml(cfg.planner)
-        )
-    else:
-        cfg = GevrmPolicyConfig(checkpoint=str(path), goals="oracle", device=device)
-    model = load_policy_model(cfg.checkpoint, device=device)
-    planner = None
-    if cfg.goals == "planner":
-        if not cfg.planner:
-            raise ConfigError(
-                "planner", None, f"{checkpoint}: goals=planner needs `planner:` (a planner checkpoint)"
-            )
-        from gevrm_cli.train.generate import load_planner
-
-        planner = load_planner(cfg.planner, device=device)
-    return GevrmPolicy(model, cfg, planner=planner)
-
-
 __all__ = [
     "AugmentConfig",
     "GoalRelabelConfig",
@@ -516,8 +461,6 @@ __all__ = [
     "PolicyTrainConfig",
     "augment_pair",
     "build_policy",
-    "load_gevrm_policy",
-    "load_policy_model",
     "make_loss",
     "train_policy",
 ]

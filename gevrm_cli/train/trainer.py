@@ -31,10 +31,11 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
+from gevrm_cli import checkpoint as ckpt
+from gevrm_cli.checkpoint import strip_prefixes
 from gevrm_cli.config import to_dict
 from gevrm_cli.errors import ConfigError, GevrmError
 from gevrm_cli.progress import Progress, ensure
-from gevrm_cli.train import checkpoint as ckpt
 from gevrm_cli.train.batches import Batches, batch_len, to_device
 from gevrm_cli.train.distributed import (
     DistInfo,
@@ -43,7 +44,6 @@ from gevrm_cli.train.distributed import (
     is_fsdp,
     rank_seed,
     setup_distributed,
-    strip_prefixes,
     unwrap_model,
     wrap_model,
 )

@@ -18,12 +18,12 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
+from gevrm_cli import checkpoint as ckpt
 from gevrm_cli.config import from_dict, to_dict
 from gevrm_cli.errors import ConfigError
 from gevrm_cli.models.vae2d import DiagonalGaussian
 from gevrm_cli.models.vae3d import VideoAutoencoder, VideoVAEConfig, check_frame_count
 from gevrm_cli.progress import Progress
-from gevrm_cli.train import checkpoint as ckpt
 from gevrm_cli.train.clips import ClipsConfig, VideoClips
 from gevrm_cli.train.trainer import TrainConfig, TrainResult, train
 

@@ -8,12 +8,13 @@ import torch
 
 from evaluation.evalfakes import FakeEnv
 from gevrm_cli.config import to_dict
+from gevrm_cli.evaluation.oracle_goals import OracleGoals
 from gevrm_cli.evaluation.rollout import run_chain
 from gevrm_cli.models.alignment import AlignmentConfig
-from gevrm_cli.models.diffusion_policy import DiffusionPolicy
-from gevrm_cli.models.gevrm_policy import GevrmPolicy, GevrmPolicyConfig
-from gevrm_cli.models.policy_base import PolicyModelConfig, ScoreNetConfig
 from gevrm_cli.models.resnet import ResNetConfig
+from gevrm_cli.policies.gevrm.agent import GevrmPolicy, PlannerGoals
+from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig, PolicyModelConfig, ScoreNetConfig
+from gevrm_cli.policies.gevrm.diffusion import DiffusionPolicy
 
 CONDITION = {
     "led": 0,
@@ -80,6 +81,11 @@ class FakePlanner:
         return torch.from_numpy(clip)
 
 
+def planned(model, cfg: GevrmPolicyConfig, planner) -> GevrmPolicy:
+    """The closed loop with planner goals (what factory.load_agent builds for goals=planner)."""
+    return GevrmPolicy(model, cfg, PlannerGoals(planner, cfg))
+
+
 def _obs(value: int, size: int = 16) -> dict:
     return {"rgb_obs": {"rgb_static": np.full((size, size, 3), value, np.uint8)}}
 
@@ -91,7 +97,7 @@ def _goal_index(mean: float, condition_frames: int) -> int:
 def test_chunks_are_executed_open_loop_in_order_and_goals_follow_algorithm_1():
     model, planner = ScriptedModel(tiny_model_config()), FakePlanner()
     cfg = GevrmPolicyConfig(replan_every=6, action_chunk=3, condition_frames=5, goal_frames=17)
-    pol = GevrmPolicy(model, cfg, planner=planner)
+    pol = planned(model, cfg, planner)
     actions = [pol.step(_obs(t), "open the drawer") for t in range(9)]
     assert [a[0] for a in actions] == [0, 1, 2, 10, 11, 12, 20, 21, 22]  # first 3 of each chunk, in order
     assert [a[6] for a in actions] == [1, 1, 1, -1, -1, -1, 1, 1, 1]  # gripper binarised to ±1
@@ -106,7 +112,7 @@ def test_chunks_are_executed_open_loop_in_order_and_goals_follow_algorithm_1():
 
 def test_reset_drops_queued_actions_and_goals():
     model, planner = ScriptedModel(tiny_model_config()), FakePlanner()
-    pol = GevrmPolicy(model, GevrmPolicyConfig(action_chunk=4), planner=planner)
+    pol = planned(model, GevrmPolicyConfig(action_chunk=4), planner)
     pol.step(_obs(0), "a")
     pol.reset()
     assert pol.step(_obs(0), "b")[0] == 10  # a fresh query, not the queued action 1
@@ -133,7 +139,7 @@ def test_a_plan_too_short_for_the_replan_interval_is_refused():
 def test_goal_select_picks_the_documented_frame_of_each_plan(select, expected):
     model, planner = ScriptedModel(tiny_model_config(horizon=1)), FakePlanner()
     cfg = GevrmPolicyConfig(replan_every=4, goal_select=select, condition_frames=5, goal_frames=17)
-    pol = GevrmPolicy(model, cfg, planner=planner)
+    pol = planned(model, cfg, planner)
     for t in range(6):
         pol.step(_obs(t), "a")
     assert [_goal_index(m, 5) for m in model.goal_means] == expected
@@ -151,7 +157,7 @@ def test_goal_select_is_validated():
 def test_temporal_ensembling_averages_overlapping_chunk_predictions():
     model, planner = ScriptedModel(tiny_model_config(horizon=3)), FakePlanner()
     cfg = GevrmPolicyConfig(replan_every=4, ensemble=0.0, condition_frames=5, goal_frames=17)
-    pol = GevrmPolicy(model, cfg, planner=planner)
+    pol = planned(model, cfg, planner)
     got = [pol.step(_obs(t), "a")[0] for t in range(4)]
     # query q predicts 10q + i for step q + i; with m = 0 the weights are equal:
     # t0: 0; t1: mean(1, 10); t2: mean(2, 11, 20); t3: mean(12, 21, 30) (chunk 0 no longer covers t3)
@@ -164,25 +170,25 @@ def test_temporal_ensembling_averages_overlapping_chunk_predictions():
 def test_invalid_settings_are_refused():
     model = ScriptedModel(tiny_model_config(horizon=2))
     with pytest.raises(ValueError, match="action_chunk"):
-        GevrmPolicy(model, GevrmPolicyConfig(action_chunk=3), planner=FakePlanner())
+        planned(model, GevrmPolicyConfig(action_chunk=3), FakePlanner())
     with pytest.raises(ValueError, match="planner"):
         GevrmPolicy(model, GevrmPolicyConfig())
     with pytest.raises(ValueError, match="goal_frames"):
         GevrmPolicyConfig(condition_frames=5, goal_frames=5)
     with pytest.raises(ValueError, match="rgb_static"):
-        GevrmPolicy(model, GevrmPolicyConfig(), planner=FakePlanner()).step({"rgb_obs": {}}, "a")
+        planned(model, GevrmPolicyConfig(), FakePlanner()).step({"rgb_obs": {}}, "a")
 
 
 def test_a_chain_on_the_fake_env_runs_all_five_subtasks():
     model, planner = ScriptedModel(tiny_model_config()), FakePlanner()
-    pol = GevrmPolicy(model, GevrmPolicyConfig(replan_every=4, action_chunk=2), planner=planner)
+    pol = planned(model, GevrmPolicyConfig(replan_every=4, action_chunk=2), planner)
     res = run_chain(FakeEnv(), pol, chain=0, condition=CONDITION, tasks=TASKS, ep_len=20)
     assert res.error is None and res.completed == 5
     assert len({c[1][0] for c in planner.calls}) == 5  # one instruction per subtask reached the planner
 
 
 def _save_tiny_checkpoint(tmp_path):
-    from gevrm_cli.train.checkpoint import save_checkpoint
+    from gevrm_cli.checkpoint import save_checkpoint
 
     torch.manual_seed(0)
     model = DiffusionPolicy(tiny_model_config(image_size=32))
@@ -194,7 +200,7 @@ def test_closed_loop_on_the_embedded_benchmark_with_tiny_planner_and_oracle(tmp_
     from gevrm_cli.evaluation.policies import load_policy
     from gevrm_cli.evaluation.rollout import BuiltinEvalEnv
     from gevrm_cli.models.planner import Planner, PlannerConfig
-    from gevrm_cli.train.policy import load_policy_model
+    from gevrm_cli.policies.gevrm.factory import load_policy_model
 
     folder, model = _save_tiny_checkpoint(tmp_path)
     loaded = load_policy_model(folder)
@@ -203,7 +209,7 @@ def test_closed_loop_on_the_embedded_benchmark_with_tiny_planner_and_oracle(tmp_
     a = model.eval().sample(x, x, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(loaded.sample(x, x, generator=g), a)  # save → load → same actions
 
-    from gevrm_cli.train.checkpoint import save_checkpoint
+    from gevrm_cli.checkpoint import save_checkpoint
 
     torch.manual_seed(0)
     planner_cfg = {"kind": "planner", "planner": to_dict(PlannerConfig.tiny()), "clips": {"size": 32}}
@@ -233,25 +239,46 @@ def test_closed_loop_on_the_embedded_benchmark_with_tiny_planner_and_oracle(tmp_
     oracle.bind(env.raw, TASKS[0])
     after = env.raw.get_obs()
     np.testing.assert_allclose(after["robot_obs"], before["robot_obs"], atol=1e-4)  # env restored
-    assert len(oracle._oracle) == 7
+    assert len(oracle.goals.frames) == 7
     res = run_chain(env, oracle, chain=0, condition=CONDITION, tasks=TASKS, ep_len=4)
     assert res.error is None, res.error
 
 
 def test_oracle_goals_follow_the_policys_progress_along_the_recorded_rollout():
-    from gevrm_cli.models.gevrm_policy import _small
-
     model = ScriptedModel(tiny_model_config(horizon=1))
-    pol = GevrmPolicy(model, GevrmPolicyConfig(goals="oracle", replan_every=1, goal_select="offset:2"))
+    cfg = GevrmPolicyConfig(goals="oracle", replan_every=1, goal_select="offset:2")
+    pol = GevrmPolicy(model, cfg, OracleGoals(cfg))
     frames = [np.full((16, 16, 3), 12 * i, np.uint8) for i in range(20)]  # a distinct frame per step
-    pol._oracle, pol._oracle_small = frames, np.stack([_small(f) for f in frames])
+    pol.goals.record(frames)
     for seen in (7, 7, 3, 15):  # the policy's image: where it is along the demonstration
         pol.step(_obs(12 * seen), "a")
     # goal = 2 frames past the nearest recorded frame; progress never moves backwards (3 -> stays at 7)
     assert [round(m * 255 / 12) for m in model.goal_means] == [9, 9, 9, 17]
-    final = GevrmPolicy(
-        ScriptedModel(tiny_model_config(horizon=1)), GevrmPolicyConfig(goals="oracle", goal_select="final")
-    )
-    final._oracle, final._oracle_small = frames, np.stack([_small(f) for f in frames])
+    cfg = GevrmPolicyConfig(goals="oracle", goal_select="final")
+    final = GevrmPolicy(ScriptedModel(tiny_model_config(horizon=1)), cfg, OracleGoals(cfg))
+    final.goals.record(frames)
     final.step(_obs(0), "a")
     assert round(final.model.goal_means[0] * 255 / 12) == 19  # the subtask's final frame
+    final.reset()
+    with pytest.raises(RuntimeError, match="bind"):  # reset forgets the rollout of the last subtask
+        final.step(_obs(0), "a")
+
+
+def test_the_goal_source_must_match_the_goals_setting_and_task_inputs_need_task_vector():
+    model = ScriptedModel(tiny_model_config())
+    oracle_cfg = GevrmPolicyConfig(goals="oracle")
+    with pytest.raises(ValueError, match="gives oracle goals"):
+        GevrmPolicy(model, GevrmPolicyConfig(), OracleGoals(oracle_cfg))
+    with pytest.raises(ValueError, match="task_vector"):
+        GevrmPolicy(ScriptedModel(tiny_model_config(lowdim=["task"])), oracle_cfg, OracleGoals(oracle_cfg))
+
+
+def test_forks_share_the_planner_but_not_the_oracle_rollout():
+    model = ScriptedModel(tiny_model_config())
+    pol = planned(model, GevrmPolicyConfig(), FakePlanner())
+    assert pol.fork().goals is pol.goals and pol.fork().planner is pol.planner
+    cfg = GevrmPolicyConfig(goals="oracle")
+    oracle = GevrmPolicy(model, cfg, OracleGoals(cfg))
+    oracle.goals.record([np.zeros((16, 16, 3), np.uint8)] * 3)
+    twin = oracle.fork()
+    assert twin.goals is not oracle.goals and twin.goals.frames is None and twin.planner is None

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import torch
 
-from gevrm_cli.models.diffusion_policy import DiffusionPolicy
-from gevrm_cli.models.gevrm_policy import GevrmPolicy, GevrmPolicyConfig
+from gevrm_cli.policies.gevrm.agent import GevrmPolicy, PlannerGoals
+from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig
+from gevrm_cli.policies.gevrm.diffusion import DiffusionPolicy
 
 
 def make() -> GevrmPolicy:
@@ -15,4 +16,4 @@ def make() -> GevrmPolicy:
     torch.manual_seed(0)
     model = DiffusionPolicy(tiny_model_config())
     cfg = GevrmPolicyConfig(replan_every=3, condition_frames=2, goal_frames=6, action_chunk=2)
-    return GevrmPolicy(model, cfg, planner=FakePlanner())
+    return GevrmPolicy(model, cfg, PlannerGoals(FakePlanner(), cfg))

@@ -52,7 +52,7 @@ def test_check_planner_condition_units_and_refusal() -> None:
 
 def test_paper_recipe_plans_51_frames_and_validates() -> None:
     from gevrm_cli.config import load_config
-    from gevrm_cli.models.gevrm_policy import GevrmPolicyConfig
+    from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig
     from gevrm_cli.train.planner import PlannerTrainConfig
 
     c = load_config(GevrmPolicyConfig, "recipes/calvin_abc_d/gevrm.yaml")

@@ -59,7 +59,7 @@ def sa_forwards(rank: int, world: int, gather: bool = True) -> dict[str, torch.T
     import dataclasses
 
     from gevrm_cli.config import load_config
-    from gevrm_cli.models.policy_base import build_policy_model
+    from gevrm_cli.policies.gevrm.factory import build_policy_model
     from gevrm_cli.train.policy import PolicyTrainConfig
 
     model_cfg = load_config(

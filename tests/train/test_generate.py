@@ -11,7 +11,7 @@ import pytest
 
 from gevrm_cli.cli.app import run
 from gevrm_cli.data import schema as S
-from gevrm_cli.train.generate import load_planner
+from gevrm_cli.policies.gevrm.factory import load_planner, planner_clips
 
 
 def test_generate_writes_contract_file(tiny_h5: Path, tiny_planner, tmp_path: Path) -> None:
@@ -70,7 +70,7 @@ def test_generate_writes_contract_file(tiny_h5: Path, tiny_planner, tmp_path: Pa
 def test_load_planner_api(tiny_planner) -> None:
     ckpt_dir, _ = tiny_planner
     planner = load_planner(ckpt_dir)
-    assert planner.train_clips.frames == 9 and planner.train_clips.size == 32
+    assert planner_clips(ckpt_dir) == (32, 1)  # the recipe's clips.size and frame_interval
     obs = np.zeros((1, 1, 32, 32, 3), np.uint8)
     clip = planner.generate(obs, ["open the drawer"], num_frames=9, steps=2, cfg_scale=1.0)
     assert tuple(clip.shape) == (1, 9, 32, 32, 3)

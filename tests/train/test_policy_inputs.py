@@ -11,18 +11,19 @@ import torch
 
 from gevrm_cli.config import load_config
 from gevrm_cli.data.writer import DatasetWriter
-from gevrm_cli.models.gevrm_policy import GevrmPolicy, GevrmPolicyConfig
-from gevrm_cli.models.policy_base import PolicyModelConfig, ScoreNetConfig, build_policy_model
-from gevrm_cli.sim.lang import TRAIN_INSTRUCTIONS, VAL_INSTRUCTIONS, task_for_instruction
-from gevrm_cli.sim.tasks import TASK_NAMES
-from gevrm_cli.train.policy import (
-    PolicyDataConfig,
-    PolicyDataset,
-    PolicyTrainConfig,
-    robot_delta,
+from gevrm_cli.policies.gevrm.agent import GevrmPolicy
+from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig, PolicyModelConfig, ScoreNetConfig
+from gevrm_cli.policies.gevrm.factory import build_policy_model, load_policy_model
+from gevrm_cli.policies.gevrm.modeling import robot_delta
+from gevrm_cli.sim.lang import (
+    TRAIN_INSTRUCTIONS,
+    VAL_INSTRUCTIONS,
+    instruction_one_hot,
+    task_for_instruction,
     task_one_hot,
-    train_policy,
 )
+from gevrm_cli.sim.tasks import TASK_NAMES
+from gevrm_cli.train.policy import PolicyDataConfig, PolicyDataset, PolicyTrainConfig, train_policy
 from tests.train.conftest import one_thread
 
 RECIPES = Path(__file__).resolve().parents[2] / "recipes" / "minicalvin"
@@ -135,11 +136,11 @@ def test_state_baseline_learns_the_task_to_action_map_and_runs_closed_loop(
     with one_thread():
         res = train_policy(cfg)
     assert res.final_loss < res.first_loss / 20, (res.first_loss, res.final_loss)
-    from gevrm_cli.train.policy import load_policy_model
-
     model = load_policy_model(res.checkpoint)
     assert model.encoder is None and model.alignment is None  # no images at all
-    agent = GevrmPolicy(model, GevrmPolicyConfig(goals="oracle", temperature=0.0))
+    agent = GevrmPolicy(
+        model, GevrmPolicyConfig(goals="oracle", temperature=0.0), task_vector=instruction_one_hot
+    )
     from gevrm_cli.data.reader import GevrmFile
 
     with GevrmFile(state_h5) as f:
@@ -161,7 +162,9 @@ def test_the_agent_builds_the_lowdim_vector_training_saw(state_h5: Path) -> None
     with GevrmFile(state_h5) as f:
         robot, scene = f.read("robot_obs"), f.read("scene_obs")
     cfg = PolicyModelConfig(kind="state", lowdim=keys, score=ScoreNetConfig(hidden_dim=8, num_blocks=1))
-    agent = GevrmPolicy(build_policy_model(cfg), GevrmPolicyConfig(goals="oracle"))
+    agent = GevrmPolicy(
+        build_policy_model(cfg), GevrmPolicyConfig(goals="oracle"), task_vector=instruction_one_hot
+    )
     agent.reset()
     for row in range(24, 30):  # the second episode, from its first frame, as a closed loop sees it
         obs = {"robot_obs": robot[row].astype(np.float64), "scene_obs": scene[row].astype(np.float64)}

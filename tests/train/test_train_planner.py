@@ -7,10 +7,10 @@ from pathlib import Path
 import pytest
 import torch
 
+from gevrm_cli import checkpoint as ckpt
 from gevrm_cli.config import load_config
 from gevrm_cli.errors import ConfigError
 from gevrm_cli.models.masks import MaskConfig
-from gevrm_cli.train import checkpoint as ckpt
 from gevrm_cli.train.planner import PlannerTrainConfig, train_planner
 
 from .conftest import RECIPE, one_thread, planner_cfg

@@ -10,8 +10,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from gevrm_cli import checkpoint as ckpt
 from gevrm_cli.errors import ConfigError, GevrmError
-from gevrm_cli.train import checkpoint as ckpt
 from gevrm_cli.train.trainer import TrainConfig, lr_lambda, train
 
 from ._ddp_worker import mse, toy_data

@@ -1,5 +1,8 @@
 """Checkpoints: safetensors weights + config.json + a weights-only training state, written atomically.
 
+Training writes them (``train/trainer.py``); the policy factory, the planner loader and evaluation
+read them, so the format lives here, below both ``train/`` and ``evaluation/``.
+
 Layout (the Trainer contract in the brief)::
 
     OUT/checkpoints/00000500/model.safetensors   weights (DDP/compile prefixes stripped)
@@ -28,7 +31,6 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from gevrm_cli.errors import DatasetFormatError
-from gevrm_cli.train.distributed import strip_prefixes
 from gevrm_cli.utils import write_json
 
 log = logging.getLogger(__name__)
@@ -39,6 +41,20 @@ CONFIG_FILE = "config.json"
 STATE_FILE = "train_state.pt"
 LAST = "last"
 INDEX_FILE = "index.json"
+
+
+def strip_prefixes(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Remove ``module.`` / ``_orig_mod.`` key prefixes from a state dict saved by someone else."""
+    out = {}
+    for k, v in state.items():
+        changed = True
+        while changed:
+            changed = False
+            for p in ("module.", "_orig_mod.", "_fsdp_wrapped_module."):
+                if k.startswith(p):
+                    k, changed = k[len(p) :], True
+        out[k.replace("._fsdp_wrapped_module", "").replace("._orig_mod", "")] = v
+    return out
 
 
 def _for_safetensors(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

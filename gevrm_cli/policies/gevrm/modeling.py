@@ -1,4 +1,4 @@
-"""What the goal-guided policies share: config, state encoders f_ψ / f_ψ', state alignment, action normaliser.
+"""The networks of the GEVRM goal-guided policy: encoders, state alignment, normaliser, action heads.
 
 GEVRM paper §4.2: the current static-camera RGB image ``x`` and the goal image ``x_goal`` go through
 *separate* ResNet-34 encoders ``f_ψ`` and ``f_ψ'`` (late fusion; the bridge policy instead stacks
@@ -6,165 +6,27 @@ obs and goal into one 6-channel input), are L2-normalised to ``z`` and ``ẑ`` (
 prototype contrastive learning (Eq. 3), and decoded into an action chunk. The training objective
 is ``J = J_φ + λ J_ψ`` (Eq. 5); ``sa_lambda = 0`` is the "no SA" ablation (no prototypes built).
 
+:class:`GoalConditionedPolicy` holds what every head shares; :class:`MLPPolicy` is the deterministic
+head (the paper's Table 7 "MLP" baseline, and with ``kind="state"`` the privileged-state baseline: no
+encoders, the head sees only the normalised lowdim vector); the DDPM head is ``diffusion.py``.
+
 Actions: CALVIN relative actions are used as they are (``action_norm="none"``, gripper ±1, the sign
 taken at execution); Bridge/teleop actions are normalised by the dataset statistics
-(``action_norm="normal"``), which are stored in this config and therefore travel in the checkpoint.
+(``action_norm="normal"``), which are stored in the config and therefore travel in the checkpoint.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from gevrm_cli.models.alignment import AlignmentConfig, StateAlignment
-from gevrm_cli.models.resnet import ResNetConfig, ResNetEncoder
-
-
-@dataclass
-class ScoreNetConfig:
-    """DDPM and score network (GEVRM appendix "Goal-guided policy training hyperparameters")."""
-
-    diffusion_steps: int = 20
-    """K, the number of diffusion steps."""
-    beta_schedule: Literal["cosine", "linear"] = "cosine"
-    """Noise schedule (cosine: Nichol & Dhariwal 2021, s = 0.008)."""
-    time_dim: int = 32
-    """Learnable Fourier time features."""
-    num_blocks: int = 3
-    """MLP-ResNet blocks."""
-    hidden_dim: int = 256
-    """MLP-ResNet width (each block expands to 4x inside)."""
-    dropout: float = 0.1
-    """Dropout at the start of each block."""
-    use_layer_norm: bool = True
-    """LayerNorm inside each block."""
-    clip_sample: float = 2.0
-    """Clip the sample to ±this after every reverse step (jaxrl_m: ±2)."""
-    clip_target: Literal["sample", "x0"] = "sample"
-    """What the sampler clips to ±clip_sample: sample (jaxrl_m: x_{k-1} after every step) or x0 (the
-    predicted clean chunk, then the posterior mean; DDPM/diffusers). With the cosine schedule's last
-    β = 0.999 the first reverse step divides ε̂'s error by √0.001; x0 clipping damps it by √ᾱ_{k-1}."""
-    noise_samples: int = 1
-    """Noise draws (k, ε) per training sample, sharing one encoder pass (jaxrl_m: 1). More draws give
-    the score network more gradient signal per (costly) image encoding: short CPU runs need it."""
-
-    def __post_init__(self) -> None:
-        if self.diffusion_steps < 1:
-            raise ValueError(f"diffusion_steps={self.diffusion_steps}: must be >= 1")
-        if self.time_dim < 2 or self.time_dim % 2:
-            raise ValueError(f"time_dim={self.time_dim}: must be even and >= 2")
-        if self.clip_target not in ("sample", "x0"):
-            raise ValueError(f"clip_target={self.clip_target!r}: must be sample or x0")
-        if self.noise_samples < 1:
-            raise ValueError(f"noise_samples={self.noise_samples}: must be >= 1")
-        if self.num_blocks < 0 or self.hidden_dim < 1 or not 0.0 <= self.dropout < 1.0:
-            raise ValueError("num_blocks >= 0, hidden_dim >= 1 and 0 <= dropout < 1 required")
-
-
-@dataclass
-class PolicyModelConfig:
-    """Architecture + action handling of a goal-guided policy; saved as config.json in checkpoints."""
-
-    kind: Literal["diffusion", "mlp", "state"] = "diffusion"
-    """diffusion (GEVRM), mlp (the deterministic baseline of the paper's Table 7), or state: a
-    privileged-state behaviour-cloning baseline (no images: an MLP on the ``lowdim`` vectors, e.g.
-    robot_obs + scene_obs + task id). It tells in minutes whether data and closed loop are sound."""
-    encoder: ResNetConfig = field(default_factory=ResNetConfig)
-    """Architecture of f_ψ and f_ψ'."""
-    shared_encoder: bool = False
-    """Use one encoder for current and goal state (the paper uses two)."""
-    alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
-    """State alignment (prototypes, Sinkhorn)."""
-    sa_lambda: float = 1.0
-    """λ in J = J_φ + λ J_ψ (Eq. 5); 0 is the "no SA" ablation."""
-    score: ScoreNetConfig = field(default_factory=ScoreNetConfig)
-    """Score network / MLP head (the MLP reuses the MLP-ResNet trunk without time or noise inputs)."""
-    action_dim: int = 7
-    """Action size (CALVIN: 6 relative EE + gripper)."""
-    horizon: int = 4
-    """Predicted action chunk length (SuSIE CALVIN act_pred_horizon 4; 1 for Bridge)."""
-    image_size: int = 200
-    """Square input resolution of the static camera (CALVIN rgb_static 200)."""
-    action_norm: Literal["none", "normal"] = "none"
-    """none: CALVIN relative actions as they are; normal: (a - mean) / std with the dataset stats."""
-    action_mean: list[float] | None = None
-    """Per-dimension action mean (from the dataset stats at ingest) for action_norm=normal."""
-    action_std: list[float] | None = None
-    """Per-dimension action std for action_norm=normal."""
-    gripper_index: int | None = 6
-    """Which action dimension is the gripper (None: no gripper)."""
-    gripper_binarize: bool = True
-    """At execution, snap the gripper to ``gripper_open`` / ``gripper_closed`` at ``gripper_threshold``."""
-    gripper_from_dataset: bool = True
-    """Training takes open/closed/threshold from the dataset's ``action_space`` gripper convention and
-    refuses binarisation when the dataset states none; false: use the three values below as given."""
-    gripper_open: float = 1.0
-    """Gripper value meaning open (CALVIN +1; Bridge 1; UR5 teleop 0). Stored in the checkpoint."""
-    gripper_closed: float = -1.0
-    """Gripper value meaning closed (CALVIN -1; Bridge 0; UR5 teleop 1)."""
-    gripper_threshold: float = 0.0
-    """Values on the open side of this (inclusive) become ``gripper_open`` (CALVIN: >= 0 is open)."""
-    lowdim: list[str] = field(default_factory=list)
-    """Vector inputs concatenated to [z, ẑ] (the paper: none, one static image). Any of
-    robot_obs (15-d proprioception), robot_delta (robot_obs[t] - robot_obs[t-1], first 7 dims: the
-    arm's last move, which exposes the unobserved target-pose lag of relative control), and the
-    privileged scene_obs (24-d) and task (one-hot over the 34 CALVIN tasks, from the instruction)."""
-    lowdim_mean: list[float] | None = None
-    """Per-dimension mean of the concatenated lowdim vector (training fills it from the dataset)."""
-    lowdim_std: list[float] | None = None
-    """Per-dimension std of the concatenated lowdim vector."""
-
-    def __post_init__(self) -> None:
-        self.lowdim = list(self.lowdim)
-        for key in self.lowdim:
-            if key not in LOWDIM_DIMS:
-                raise ValueError(f"lowdim={self.lowdim!r}: {key!r} is not one of {', '.join(LOWDIM_DIMS)}")
-        if len(set(self.lowdim)) != len(self.lowdim):
-            raise ValueError(f"lowdim={self.lowdim!r}: an input is listed twice")
-        if self.kind == "state" and not self.lowdim:
-            raise ValueError("kind=state needs lowdim inputs, e.g. [robot_obs, scene_obs, task]")
-        n_low = sum(LOWDIM_DIMS[k] for k in self.lowdim)
-        for name in ("lowdim_mean", "lowdim_std"):
-            v = getattr(self, name)
-            if v is not None and len(v) != n_low:
-                raise ValueError(f"{name}: needs {n_low} values for lowdim={self.lowdim!r}, got {len(v)}")
-        if self.horizon < 1 or self.action_dim < 1 or self.image_size < 8:
-            raise ValueError(
-                f"horizon={self.horizon}, action_dim={self.action_dim}, image_size={self.image_size}"
-            )
-        if self.sa_lambda < 0:
-            raise ValueError(f"sa_lambda={self.sa_lambda}: must be >= 0")
-        # action_norm=normal with no stats yet is allowed: training fills them from the dataset.
-        if (self.action_mean is None) != (self.action_std is None):
-            raise ValueError("action_mean and action_std must be given together")
-        for name in ("action_mean", "action_std"):
-            v = getattr(self, name)
-            if v is not None and len(v) != self.action_dim:
-                raise ValueError(f"{name}={v!r}: needs {self.action_dim} values")
-        if self.action_std is not None and min(self.action_std) <= 0:
-            raise ValueError(f"action_std={self.action_std!r}: must be > 0")
-        if self.gripper_index is not None and not 0 <= self.gripper_index < self.action_dim:
-            raise ValueError(f"gripper_index={self.gripper_index}: outside 0..{self.action_dim - 1}")
-        lo, hi = sorted((self.gripper_open, self.gripper_closed))
-        if self.gripper_binarize and not lo < self.gripper_threshold < hi:
-            raise ValueError(
-                f"gripper_threshold={self.gripper_threshold}: must lie strictly between gripper_open "
-                f"{self.gripper_open} and gripper_closed {self.gripper_closed}"
-            )
-
-
-LOWDIM_DIMS = {"robot_obs": 15, "robot_delta": 7, "scene_obs": 24, "task": 34}
-"""Size of each lowdim input (CALVIN layouts, calvin.md §1.3; 34 tasks)."""
-
-
-def lowdim_dim(keys: list[str]) -> int:
-    return sum(LOWDIM_DIMS[k] for k in keys)
+from gevrm_cli.models.alignment import StateAlignment
+from gevrm_cli.models.resnet import ResNetEncoder
+from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig, ScoreNetConfig, lowdim_dim
 
 
 def robot_delta(robot_obs: np.ndarray, prev: np.ndarray) -> np.ndarray:
@@ -172,16 +34,6 @@ def robot_delta(robot_obs: np.ndarray, prev: np.ndarray) -> np.ndarray:
     d = np.asarray(robot_obs[:7], dtype=np.float64) - np.asarray(prev[:7], dtype=np.float64)
     d[3:6] = (d[3:6] + np.pi) % (2 * np.pi) - np.pi
     return d.astype(np.float32)
-
-
-def task_one_hot(task: str) -> np.ndarray:
-    """One-hot over the 34 CALVIN tasks (zeros for an unknown or empty task)."""
-    from gevrm_cli.sim.tasks import TASK_NAMES
-
-    v = np.zeros(len(TASK_NAMES), np.float32)
-    if task in TASK_NAMES:
-        v[TASK_NAMES.index(task)] = 1.0
-    return v
 
 
 class ActionNormalizer(nn.Module):
@@ -380,25 +232,47 @@ class GoalConditionedPolicy(nn.Module):
                 raise ValueError(f"actions: expected {want}, got {tuple(actions.shape)}")
 
 
-def build_policy_model(config: PolicyModelConfig) -> GoalConditionedPolicy:
-    """The model class for ``config.kind`` (plain mapping, no registry)."""
-    from gevrm_cli.models.diffusion_policy import DiffusionPolicy
-    from gevrm_cli.models.mlp_policy import MLPPolicy
+class MLPPolicy(GoalConditionedPolicy):
+    """a = MLP([z, ẑ, lowdim]), trained by regression (+ λ J_ψ).
 
-    # the state baseline is the MLP head without image encoders (a deterministic BC regressor)
-    return {"diffusion": DiffusionPolicy, "mlp": MLPPolicy, "state": MLPPolicy}[config.kind](config)
+    Same encoders and state alignment as the diffusion policy; the head is the same MLP-ResNet trunk
+    regressing the (normalised) action chunk with a squared error summed over action dimensions (the
+    scale of J_φ). One forward per query, no denoising loop. The "no SA" ablation is not this class:
+    it is the diffusion policy with ``sa_lambda = 0``.
+    """
+
+    def __init__(self, config: PolicyModelConfig) -> None:
+        super().__init__(config)
+        self.head = MLPResNet(self.cond_dim, config.horizon * config.action_dim, config.score)
+
+    def _predict(self, cond: torch.Tensor) -> torch.Tensor:
+        return self.head(cond).view(cond.shape[0], self.config.horizon, self.config.action_dim)
+
+    def forward(
+        self,
+        obs: torch.Tensor | None,
+        goal: torch.Tensor | None,
+        actions: torch.Tensor,
+        lowdim: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        self._check(obs, goal, actions, lowdim=lowdim)
+        cond, z, z_hat = self.condition(obs, goal, lowdim)
+        sa, info = self.alignment_loss(z, z_hat)
+        bc = ((self._predict(cond) - self.normalizer.normalize(actions)) ** 2).sum(-1).mean()
+        return bc + self.config.sa_lambda * sa, {"bc_loss": bc.detach(), **info}
+
+    @torch.no_grad()
+    def sample_from_cond(self, cond: torch.Tensor, *args: object, **kwargs: object) -> torch.Tensor:
+        """Deterministic: ``steps``/``temperature``/``generator`` of ``sample`` are ignored."""
+        clip = self.config.score.clip_sample
+        return self.normalizer.unnormalize(self._predict(cond).clamp(-clip, clip))
 
 
 __all__ = [
-    "LOWDIM_DIMS",
     "ActionNormalizer",
     "GoalConditionedPolicy",
+    "MLPPolicy",
     "MLPResNet",
-    "PolicyModelConfig",
-    "ScoreNetConfig",
-    "build_policy_model",
-    "lowdim_dim",
     "preprocess_images",
     "robot_delta",
-    "task_one_hot",
 ]

@@ -7,9 +7,10 @@ import torch
 
 from gevrm_cli.config import from_dict, to_dict
 from gevrm_cli.models.alignment import AlignmentConfig
-from gevrm_cli.models.mlp_policy import MLPPolicy
-from gevrm_cli.models.policy_base import PolicyModelConfig, ScoreNetConfig, build_policy_model
 from gevrm_cli.models.resnet import ResNetConfig
+from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig, ScoreNetConfig
+from gevrm_cli.policies.gevrm.factory import build_policy_model
+from gevrm_cli.policies.gevrm.modeling import MLPPolicy
 
 
 @pytest.fixture(autouse=True)

@@ -1,4 +1,4 @@
-"""Goal-guided diffusion policy π_φ(a | z, ẑ): DDPM with ε-prediction over action chunks.
+"""GEVRM's goal-guided diffusion policy π_φ(a | z, ẑ): DDPM with ε-prediction over action chunks.
 
 GEVRM paper §4.2, Eqs. 4–6, with the constants of jaxrl_m's ``GCDDPMBCAgent`` that GEVRM's appendix
 reproduces (bridge_policy.md B.2): cosine β schedule with 20 steps; score network = learnable
@@ -17,7 +17,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from gevrm_cli.models.policy_base import GoalConditionedPolicy, MLPResNet, PolicyModelConfig, ScoreNetConfig
+from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig, ScoreNetConfig
+from gevrm_cli.policies.gevrm.modeling import GoalConditionedPolicy, MLPResNet
 
 
 def cosine_beta_schedule(steps: int, s: float = 0.008) -> torch.Tensor:

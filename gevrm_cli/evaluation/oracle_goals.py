@@ -1,0 +1,90 @@
+"""Oracle goals for GEVRM's closed loop: frames of the scripted expert solving the same subtask.
+
+``goals: oracle`` in a gevrm YAML replaces the planner by a recorded expert rollout of the subtask
+from the same start state (recorded in ``bind(env, task)``, then the env is restored): the frames
+the expert saw become the goals, which bounds what the goal-guided policy alone can do. A plan
+starts at the policy's *progress* along that rollout (the recorded frame nearest to the current
+image, never moving backwards), not at the policy's clock. It drives ``sim.expert``, so it lives
+here with evaluation and not in the policy package (which knows no simulator).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from gevrm_cli.policies.gevrm.agent import static_image
+from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig, parse_goal_select
+
+
+def small_frame(img: np.ndarray) -> np.ndarray:
+    """A 16x16 float copy of a frame, for the nearest-frame progress search."""
+    import cv2
+
+    return cv2.resize(img, (16, 16), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+
+
+class OracleGoals:
+    """A :class:`~gevrm_cli.policies.gevrm.agent.GoalSource` replaying the scripted expert's frames."""
+
+    kind = "oracle"
+    stride = 1  # a recorded frame per control step
+
+    def __init__(self, config: GevrmPolicyConfig) -> None:
+        self.config = config
+        self.frames: list[np.ndarray] | None = None
+        self.small: np.ndarray | None = None
+        self.progress = 0
+
+    def reset(self) -> None:
+        self.frames, self.small, self.progress = None, None, 0
+
+    def fork(self) -> OracleGoals:
+        return OracleGoals(self.config)
+
+    def record(self, frames: list[np.ndarray]) -> None:
+        """Use ``frames`` (the rollout, start frame first) as this subtask's demonstration."""
+        self.frames = frames
+        self.small = np.stack([small_frame(f) for f in frames])
+        self.progress = 0
+
+    def bind(self, env: Any, task: str) -> None:
+        """Record the scripted expert solving ``task`` from the env's current state, then restore it."""
+        from gevrm_cli.sim.expert import ScriptedExpert
+
+        start = env.get_obs()
+        robot, scene = np.array(start["robot_obs"], copy=True), np.array(start["scene_obs"], copy=True)
+        expert = ScriptedExpert(env)
+        expert.reset(task)
+        frames, obs = [static_image(start).copy()], start
+        for _ in range(self.config.oracle_max_steps):
+            obs = env.step(expert.act(obs))[0]
+            frames.append(static_image(obs).copy())
+            if expert.done:
+                break
+        env.reset(robot_obs=robot, scene_obs=scene)
+        self.record(frames)
+
+    def plan(
+        self, history: Sequence[np.ndarray], instruction: str, generator: torch.Generator
+    ) -> torch.Tensor:
+        if self.frames is None or self.small is None:
+            raise RuntimeError("goals=oracle needs bind(env, task) before the first step")
+        c = self.config
+        n_future = c.goal_frames - c.condition_frames
+        # progress: the nearest recorded frame at or after the last one (monotone, so a policy
+        # that hovers does not jump back along the demonstration)
+        d = ((self.small[self.progress :] - small_frame(history[-1])) ** 2).mean(axis=(1, 2, 3))
+        self.progress += int(np.argmin(d))
+        last = len(self.frames) - 1
+        if parse_goal_select(c.goal_select)[0] == "final":
+            idx = [last] * n_future
+        else:
+            idx = [min(self.progress + 1 + m, last) for m in range(n_future)]
+        return torch.from_numpy(np.stack([self.frames[i] for i in idx]))  # (M, H, W, 3)
+
+
+__all__ = ["OracleGoals", "small_frame"]

@@ -1,0 +1,277 @@
+"""Configuration of the GEVRM goal-guided policy: the network (saved in checkpoints) and the closed loop.
+
+* :class:`PolicyModelConfig` (with :class:`ScoreNetConfig`) is the architecture and action handling of
+  the goal-guided policy; training writes it as ``model`` into the checkpoint's config.json and
+  :func:`gevrm_cli.policies.gevrm.factory.load_policy_model` rebuilds the network from it.
+* :class:`GevrmPolicyConfig` is the test-time setting of Algorithm 1 (the ``gevrm eval --policy gevrm
+  --checkpoint X.yaml`` file): which checkpoints, where goals come from, how often to re-plan.
+
+GEVRM paper §4.2 (policy) and §4.3 / appendix "GEVRM test hyperparameters" (closed loop).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from gevrm_cli.models.alignment import AlignmentConfig
+from gevrm_cli.models.resnet import ResNetConfig
+
+
+@dataclass
+class ScoreNetConfig:
+    """DDPM and score network (GEVRM appendix "Goal-guided policy training hyperparameters")."""
+
+    diffusion_steps: int = 20
+    """K, the number of diffusion steps."""
+    beta_schedule: Literal["cosine", "linear"] = "cosine"
+    """Noise schedule (cosine: Nichol & Dhariwal 2021, s = 0.008)."""
+    time_dim: int = 32
+    """Learnable Fourier time features."""
+    num_blocks: int = 3
+    """MLP-ResNet blocks."""
+    hidden_dim: int = 256
+    """MLP-ResNet width (each block expands to 4x inside)."""
+    dropout: float = 0.1
+    """Dropout at the start of each block."""
+    use_layer_norm: bool = True
+    """LayerNorm inside each block."""
+    clip_sample: float = 2.0
+    """Clip the sample to ±this after every reverse step (jaxrl_m: ±2)."""
+    clip_target: Literal["sample", "x0"] = "sample"
+    """What the sampler clips to ±clip_sample: sample (jaxrl_m: x_{k-1} after every step) or x0 (the
+    predicted clean chunk, then the posterior mean; DDPM/diffusers). With the cosine schedule's last
+    β = 0.999 the first reverse step divides ε̂'s error by √0.001; x0 clipping damps it by √ᾱ_{k-1}."""
+    noise_samples: int = 1
+    """Noise draws (k, ε) per training sample, sharing one encoder pass (jaxrl_m: 1). More draws give
+    the score network more gradient signal per (costly) image encoding: short CPU runs need it."""
+
+    def __post_init__(self) -> None:
+        if self.diffusion_steps < 1:
+            raise ValueError(f"diffusion_steps={self.diffusion_steps}: must be >= 1")
+        if self.time_dim < 2 or self.time_dim % 2:
+            raise ValueError(f"time_dim={self.time_dim}: must be even and >= 2")
+        if self.clip_target not in ("sample", "x0"):
+            raise ValueError(f"clip_target={self.clip_target!r}: must be sample or x0")
+        if self.noise_samples < 1:
+            raise ValueError(f"noise_samples={self.noise_samples}: must be >= 1")
+        if self.num_blocks < 0 or self.hidden_dim < 1 or not 0.0 <= self.dropout < 1.0:
+            raise ValueError("num_blocks >= 0, hidden_dim >= 1 and 0 <= dropout < 1 required")
+
+
+@dataclass
+class PolicyModelConfig:
+    """Architecture + action handling of a goal-guided policy; saved as config.json in checkpoints."""
+
+    kind: Literal["diffusion", "mlp", "state"] = "diffusion"
+    """diffusion (GEVRM), mlp (the deterministic baseline of the paper's Table 7), or state: a
+    privileged-state behaviour-cloning baseline (no images: an MLP on the ``lowdim`` vectors, e.g.
+    robot_obs + scene_obs + task id). It tells in minutes whether data and closed loop are sound."""
+    encoder: ResNetConfig = field(default_factory=ResNetConfig)
+    """Architecture of f_ψ and f_ψ'."""
+    shared_encoder: bool = False
+    """Use one encoder for current and goal state (the paper uses two)."""
+    alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
+    """State alignment (prototypes, Sinkhorn)."""
+    sa_lambda: float = 1.0
+    """λ in J = J_φ + λ J_ψ (Eq. 5); 0 is the "no SA" ablation."""
+    score: ScoreNetConfig = field(default_factory=ScoreNetConfig)
+    """Score network / MLP head (the MLP reuses the MLP-ResNet trunk without time or noise inputs)."""
+    action_dim: int = 7
+    """Action size (CALVIN: 6 relative EE + gripper)."""
+    horizon: int = 4
+    """Predicted action chunk length (SuSIE CALVIN act_pred_horizon 4; 1 for Bridge)."""
+    image_size: int = 200
+    """Square input resolution of the static camera (CALVIN rgb_static 200)."""
+    action_norm: Literal["none", "normal"] = "none"
+    """none: CALVIN relative actions as they are; normal: (a - mean) / std with the dataset stats."""
+    action_mean: list[float] | None = None
+    """Per-dimension action mean (from the dataset stats at ingest) for action_norm=normal."""
+    action_std: list[float] | None = None
+    """Per-dimension action std for action_norm=normal."""
+    gripper_index: int | None = 6
+    """Which action dimension is the gripper (None: no gripper)."""
+    gripper_binarize: bool = True
+    """At execution, snap the gripper to ``gripper_open`` / ``gripper_closed`` at ``gripper_threshold``."""
+    gripper_from_dataset: bool = True
+    """Training takes open/closed/threshold from the dataset's ``action_space`` gripper convention and
+    refuses binarisation when the dataset states none; false: use the three values below as given."""
+    gripper_open: float = 1.0
+    """Gripper value meaning open (CALVIN +1; Bridge 1; UR5 teleop 0). Stored in the checkpoint."""
+    gripper_closed: float = -1.0
+    """Gripper value meaning closed (CALVIN -1; Bridge 0; UR5 teleop 1)."""
+    gripper_threshold: float = 0.0
+    """Values on the open side of this (inclusive) become ``gripper_open`` (CALVIN: >= 0 is open)."""
+    lowdim: list[str] = field(default_factory=list)
+    """Vector inputs concatenated to [z, ẑ] (the paper: none, one static image). Any of
+    robot_obs (15-d proprioception), robot_delta (robot_obs[t] - robot_obs[t-1], first 7 dims: the
+    arm's last move, which exposes the unobserved target-pose lag of relative control), and the
+    privileged scene_obs (24-d) and task (one-hot over the 34 CALVIN tasks, from the instruction)."""
+    lowdim_mean: list[float] | None = None
+    """Per-dimension mean of the concatenated lowdim vector (training fills it from the dataset)."""
+    lowdim_std: list[float] | None = None
+    """Per-dimension std of the concatenated lowdim vector."""
+
+    def __post_init__(self) -> None:
+        self.lowdim = list(self.lowdim)
+        for key in self.lowdim:
+            if key not in LOWDIM_DIMS:
+                raise ValueError(f"lowdim={self.lowdim!r}: {key!r} is not one of {', '.join(LOWDIM_DIMS)}")
+        if len(set(self.lowdim)) != len(self.lowdim):
+            raise ValueError(f"lowdim={self.lowdim!r}: an input is listed twice")
+        if self.kind == "state" and not self.lowdim:
+            raise ValueError("kind=state needs lowdim inputs, e.g. [robot_obs, scene_obs, task]")
+        n_low = sum(LOWDIM_DIMS[k] for k in self.lowdim)
+        for name in ("lowdim_mean", "lowdim_std"):
+            v = getattr(self, name)
+            if v is not None and len(v) != n_low:
+                raise ValueError(f"{name}: needs {n_low} values for lowdim={self.lowdim!r}, got {len(v)}")
+        if self.horizon < 1 or self.action_dim < 1 or self.image_size < 8:
+            raise ValueError(
+                f"horizon={self.horizon}, action_dim={self.action_dim}, image_size={self.image_size}"
+            )
+        if self.sa_lambda < 0:
+            raise ValueError(f"sa_lambda={self.sa_lambda}: must be >= 0")
+        # action_norm=normal with no stats yet is allowed: training fills them from the dataset.
+        if (self.action_mean is None) != (self.action_std is None):
+            raise ValueError("action_mean and action_std must be given together")
+        for name in ("action_mean", "action_std"):
+            v = getattr(self, name)
+            if v is not None and len(v) != self.action_dim:
+                raise ValueError(f"{name}={v!r}: needs {self.action_dim} values")
+        if self.action_std is not None and min(self.action_std) <= 0:
+            raise ValueError(f"action_std={self.action_std!r}: must be > 0")
+        if self.gripper_index is not None and not 0 <= self.gripper_index < self.action_dim:
+            raise ValueError(f"gripper_index={self.gripper_index}: outside 0..{self.action_dim - 1}")
+        lo, hi = sorted((self.gripper_open, self.gripper_closed))
+        if self.gripper_binarize and not lo < self.gripper_threshold < hi:
+            raise ValueError(
+                f"gripper_threshold={self.gripper_threshold}: must lie strictly between gripper_open "
+                f"{self.gripper_open} and gripper_closed {self.gripper_closed}"
+            )
+
+
+LOWDIM_DIMS = {"robot_obs": 15, "robot_delta": 7, "scene_obs": 24, "task": 34}
+"""Size of each lowdim input (CALVIN layouts, calvin.md §1.3; 34 tasks)."""
+
+
+def lowdim_dim(keys: list[str]) -> int:
+    """Width of the concatenated lowdim vector for ``keys``."""
+    return sum(LOWDIM_DIMS[k] for k in keys)
+
+
+@dataclass
+class GevrmPolicyConfig:
+    """Test-time settings of GEVRM (appendix "GEVRM test hyperparameters")."""
+
+    checkpoint: str = ""
+    """Policy checkpoint (a `gevrm train policy` checkpoint or run folder)."""
+    planner: str | None = None
+    """Planner checkpoint (needed for goals=planner)."""
+    goals: Literal["planner", "oracle"] = "planner"
+    """planner: generated goals (GEVRM); oracle: frames of a recorded expert rollout (upper bound)."""
+    replan_every: int = 20
+    """L_test: control steps between goal generations (fixed_interval_number 20)."""
+    condition_frames: int = 5
+    """History frames given to the planner (condition_frame_length 5)."""
+    goal_frames: int = 51
+    """Frames the planner generates in total, condition frames included (paper: 51, 15 latents)."""
+    planner_steps: int | None = None
+    """Planner sampling steps (None: the planner checkpoint's default; paper 50)."""
+    cfg_scale: float | None = None
+    """Planner text guidance scale (None: the planner's default)."""
+    planner_size: int | None = None
+    """Resize observations to this square size for the planner (None: the planner's training size;
+    ``factory.load_agent`` fills it in from the planner checkpoint's ``clips.size``)."""
+    plan_stride: int | None = None
+    """Control steps between consecutive planner frames (None: the planner's training clips'
+    ``frame_interval``, which ``factory.load_agent`` fills in; 1 for a planner that states none).
+    Condition frames are taken this far apart and goal offsets (counted in control steps, as the policy
+    was trained) are converted to generated-frame indices with it."""
+    goal_offset: int = 0
+    """Local step l tracks generated frame l + goal_offset (Algorithm 1: 0), for goal_select=next."""
+    goal_select: str = "next"
+    """Which frame of a plan is the goal: next | hold | final | offset:k (see ``agent``'s docstring)."""
+    ensemble: float | None = None
+    """Temporal ensembling weight m (ACT: 0.01; weights exp(-m·i), i = 0 the oldest prediction);
+    None executes ``action_chunk`` actions of each chunk open loop. Needs action_chunk = 1."""
+    sampling_steps: int | None = None
+    """Reverse diffusion steps of the policy (None: all K = 20 training steps)."""
+    temperature: float = 1.0
+    """Noise scale inside the policy sampler (Eq. 6: 1; SuSIE's CALVIN eval: 0)."""
+    action_chunk: int = 1
+    """Actions executed open loop per policy query (1–4, at most the model's horizon)."""
+    oracle_max_steps: int = 360
+    """Longest expert rollout recorded for goals=oracle (CALVIN EP_LEN)."""
+    seed: int = 0
+    """Seed of the planner and policy samplers (reset per chain by seed())."""
+    device: str = "cpu"
+    """torch device of both networks."""
+
+    def __post_init__(self) -> None:
+        if self.replan_every < 1 or self.action_chunk < 1 or self.oracle_max_steps < 1:
+            raise ValueError("replan_every, action_chunk and oracle_max_steps must be >= 1")
+        if self.condition_frames < 1 or self.goal_frames <= self.condition_frames:
+            raise ValueError(
+                f"goal_frames={self.goal_frames}, condition_frames={self.condition_frames}: "
+                "need 1 <= condition_frames < goal_frames"
+            )
+        if self.goal_offset < 0 or self.temperature < 0:
+            raise ValueError("goal_offset and temperature must be >= 0")
+        select, k = parse_goal_select(self.goal_select)
+        if self.ensemble is not None and (self.ensemble < 0 or self.action_chunk != 1):
+            raise ValueError(f"ensemble={self.ensemble}: needs ensemble >= 0 and action_chunk=1")
+        # Algorithm 1 must never run past its plan: every local step of the re-plan interval needs its
+        # own generated frame (else the goal is clamped at, or behind, the present).
+        future = self.goal_frames - self.condition_frames
+        need = {"next": self.replan_every + self.goal_offset, "offset": self.replan_every - 1 + k}.get(
+            select, self.replan_every if select == "hold" else 1
+        )
+        if self.plan_stride is not None and self.plan_stride < 1:
+            raise ValueError(f"plan_stride={self.plan_stride}: must be >= 1")
+        stride = self.plan_stride or 1
+        if self.goals == "planner" and future * stride < need:
+            raise ValueError(
+                f"goal_frames={self.goal_frames} - condition_frames={self.condition_frames} = {future} "
+                f"generated frames (x plan_stride {stride} steps), but goal_select={self.goal_select} "
+                f"with replan_every={self.replan_every} needs {need} steps: raise goal_frames or lower replan_every"
+            )
+
+    def goal_steps_ahead(self, since_plan: int) -> int | None:
+        """Control steps after the plan's start whose frame is the goal at local step ``since_plan``
+        (None: the plan's last frame)."""
+        select, k = parse_goal_select(self.goal_select)
+        return {
+            "next": since_plan + 1 + self.goal_offset,
+            "offset": since_plan + k,
+            "hold": self.replan_every,
+            "final": None,
+        }[select]
+
+    def goal_index(self, since_plan: int, n_future: int, stride: int = 1) -> int:
+        """Index into the plan's future frames of the goal at local step ``since_plan`` (clamped)."""
+        ahead = self.goal_steps_ahead(since_plan)
+        if ahead is None:
+            return n_future - 1
+        j = -(-ahead // stride) - 1  # the first generated frame at or after that step
+        return max(0, min(j, n_future - 1))
+
+
+def parse_goal_select(text: str) -> tuple[str, int]:
+    """``next`` | ``hold`` | ``final`` | ``offset:k`` → (kind, k)."""
+    if text in ("next", "hold", "final"):
+        return text, 0
+    kind, _, k = text.partition(":")
+    if kind == "offset" and k.isdigit() and int(k) >= 1:
+        return "offset", int(k)
+    raise ValueError(f"goal_select={text!r}: expected next, hold, final or offset:k with k >= 1")
+
+
+__all__ = [
+    "LOWDIM_DIMS",
+    "GevrmPolicyConfig",
+    "PolicyModelConfig",
+    "ScoreNetConfig",
+    "lowdim_dim",
+    "parse_goal_select",
+]

@@ -1,0 +1,160 @@
+"""Build and load GEVRM: the goal-guided policy network, the behavior planner, and the closed loop.
+
+    model = build_policy_model(PolicyModelConfig(kind="mlp"))          # a fresh network
+    model = load_policy_model("runs/policy")                           # a trained one (EMA weights)
+    planner = load_planner("runs/planner", device="cuda")              # `gevrm train planner` output
+    agent = load_agent("gevrm.yaml", oracle=OracleGoals)               # what `gevrm eval --policy gevrm` runs
+
+Checkpoints are read through ``gevrm_cli.checkpoint`` (the format shared with training), so
+evaluation loads a policy without importing ``train/``. Oracle goals drive the simulator's scripted
+expert, so the oracle source is passed in by evaluation (``evaluation.oracle_goals.OracleGoals``);
+this package knows no simulator.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gevrm_cli import checkpoint as ckpt
+from gevrm_cli.config import from_dict, load_config
+from gevrm_cli.errors import ConfigError
+from gevrm_cli.models.planner import Planner, PlannerConfig
+from gevrm_cli.models.text import TextEncoder
+from gevrm_cli.policies.gevrm.agent import GevrmPolicy, GoalSource, PlannerGoals
+from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig, PolicyModelConfig
+from gevrm_cli.policies.gevrm.diffusion import DiffusionPolicy
+from gevrm_cli.policies.gevrm.modeling import GoalConditionedPolicy, MLPPolicy
+from gevrm_cli.utils import resolve_device
+
+# the state baseline is the MLP head without image encoders (a deterministic BC regressor)
+POLICY_CLASSES: dict[str, type[GoalConditionedPolicy]] = {
+    "diffusion": DiffusionPolicy,
+    "mlp": MLPPolicy,
+    "state": MLPPolicy,
+}
+"""The network class of each ``PolicyModelConfig.kind`` (a plain mapping, no registry)."""
+
+
+def build_policy_model(config: PolicyModelConfig) -> GoalConditionedPolicy:
+    """A fresh network for ``config.kind``."""
+    return POLICY_CLASSES[config.kind](config)
+
+
+def _device(device: str | torch.device) -> torch.device:
+    return resolve_device(device) if isinstance(device, str) else device
+
+
+def load_policy_model(
+    path: str | Path, device: str | torch.device = "cpu", ema: bool = True
+) -> GoalConditionedPolicy:
+    """A trained policy (eval mode; EMA weights when present) from a checkpoint or run folder."""
+    device = _device(device)
+    state, stored = ckpt.load_weights(path, ema=ema)
+    if stored.get("kind") not in (None, "policy") or "model" not in stored:
+        raise ConfigError("--checkpoint", str(path), f"is a {stored.get('kind')} checkpoint, not a policy")
+    model = build_policy_model(from_dict(PolicyModelConfig, stored["model"], prefix="model."))
+    model.load_state_dict(state)
+    return model.to(device).eval()
+
+
+def load_planner(
+    path: str | Path,
+    device: str | torch.device = "cpu",
+    ema: bool = True,
+    text_encoder: TextEncoder | None = None,
+) -> Planner:
+    """A trained planner (eval mode) from a `gevrm train planner` checkpoint or run folder.
+
+    The EMA weights are used when present (Open-Sora samples from the EMA). The clips it was trained
+    on are in the checkpoint's config (``planner_clips`` reads what the closed loop needs of them).
+    """
+    state, stored = ckpt.load_weights(path, ema=ema)
+    if stored.get("kind") != "planner":
+        raise ConfigError(
+            "--planner", str(path), f"is a {stored.get('kind') or 'non-gevrm'} checkpoint, not a planner"
+        )
+    pcfg = from_dict(PlannerConfig, stored["planner"], prefix="planner.")
+    planner = Planner(pcfg, text_encoder=text_encoder)
+    planner.load_state_dict(state)
+    return planner.to(_device(device)).eval()
+
+
+def planner_clips(path: str | Path) -> tuple[int | None, int]:
+    """(frame size, frame interval) of the clips a planner checkpoint was trained on.
+
+    They come from its config.json's ``clips`` (``train.clips.ClipsConfig``, which every `gevrm train
+    planner` checkpoint records in full); (None, 1) for a checkpoint that records none.
+    """
+    clips = ckpt.read_checkpoint_config(path).get("clips") or {}
+    size = clips.get("size")
+    return (int(size) if size is not None else None), int(clips.get("frame_interval") or 1)
+
+
+def load_agent_config(checkpoint: str | None, device: str = "cpu") -> GevrmPolicyConfig:
+    """The closed-loop settings for ``checkpoint``: a YAML of :class:`GevrmPolicyConfig` fields
+    (``checkpoint:``, ``planner:``, ``goals:``, ``replan_every:``…), or a policy checkpoint folder,
+    which then runs with oracle goals. Relative paths in a YAML may be relative to the YAML file."""
+    if not checkpoint:
+        raise ConfigError(
+            "--checkpoint", checkpoint, "the gevrm policy needs a policy checkpoint or a gevrm YAML"
+        )
+    path = Path(checkpoint)
+    if path.suffix not in (".yaml", ".yml"):
+        return GevrmPolicyConfig(checkpoint=str(path), goals="oracle", device=device)
+    cfg = load_config(GevrmPolicyConfig, path, device=device)
+
+    def near_yaml(p: str | None) -> str | None:
+        return str(path.parent / p) if p and not Path(p).is_absolute() and not Path(p).exists() else p
+
+    return dataclasses.replace(
+        cfg, checkpoint=near_yaml(cfg.checkpoint) or "", planner=near_yaml(cfg.planner)
+    )
+
+
+def load_agent(
+    checkpoint: str | None,
+    device: str = "cpu",
+    oracle: Callable[[GevrmPolicyConfig], GoalSource] | None = None,
+    task_vector: Callable[[str], np.ndarray] | None = None,
+) -> GevrmPolicy:
+    """The closed-loop GEVRM policy for `gevrm eval --policy gevrm --checkpoint X` (see
+    :func:`load_agent_config` for X). ``oracle(config)`` makes the goal source for goals=oracle and
+    ``task_vector`` the ``task`` lowdim input; evaluation passes both (they need the simulator)."""
+    cfg = load_agent_config(checkpoint, str(resolve_device(device)))
+    model = load_policy_model(cfg.checkpoint, device=cfg.device)
+    goals: GoalSource | None = None
+    if cfg.goals == "planner":
+        if not cfg.planner:
+            raise ConfigError(
+                "planner", None, f"{checkpoint}: goals=planner needs `planner:` (a planner checkpoint)"
+            )
+        planner = load_planner(cfg.planner, device=cfg.device)
+        size, interval = planner_clips(cfg.planner)
+        # the planner's training geometry becomes typed config: resize to its size, space its frames
+        cfg = dataclasses.replace(
+            cfg, planner_size=cfg.planner_size or size, plan_stride=cfg.plan_stride or interval
+        )
+        goals = PlannerGoals(planner, cfg)
+    elif model.uses_images:
+        if oracle is None:
+            raise ConfigError(
+                "goals", "oracle", f"{checkpoint}: oracle goals need the simulator (gevrm eval)"
+            )
+        goals = oracle(cfg)
+    return GevrmPolicy(model, cfg, goals, task_vector=task_vector)
+
+
+__all__ = [
+    "POLICY_CLASSES",
+    "build_policy_model",
+    "load_agent",
+    "load_agent_config",
+    "load_planner",
+    "load_policy_model",
+    "planner_clips",
+]

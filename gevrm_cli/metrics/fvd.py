@@ -387,8 +387,3 @@ class TorchScriptI3D:
         x = videos.to(self.device).permute(0, 4, 1, 2, 3).contiguous()  # (B, 3, T, H, W) uint8
         feats = self.model(x, rescale=True, resize=True, return_features=True)
         return feats.float().reshape(videos.shape[0], -1).cpu()
-
-
-def min_frames_for_own_i3d() -> int:
-    """Smallest T our I3D accepts: after three stride-2 stages (SAME padding) T′ = ⌈T/8⌉ must be ≥ 2."""
-    return next(t for t in range(1, 64) if math.ceil(math.ceil(math.ceil(t / 2) / 2) / 2) >= 2)

@@ -15,8 +15,6 @@ identical frames give a finite number (CLOVER returns 100 for MSE < 1e-10; torch
 
 from __future__ import annotations
 
-import math
-
 import torch
 
 SSIM_SIGMA = 1.5
@@ -74,15 +72,18 @@ def ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return s.reshape(bsz, c, -1).mean(dim=2).mean(dim=1)
 
 
+def _psnr_from_mse(mse: torch.Tensor, cap_db: float) -> torch.Tensor:
+    """min(10·log10(1 / MSE), cap) per image: the one PSNR formula of both entry points."""
+    return (10.0 * torch.log10(1.0 / mse.clamp(min=10.0 ** (-cap_db / 10.0)))).clamp(max=cap_db)
+
+
 def psnr(a: torch.Tensor, b: torch.Tensor, cap_db: float = PSNR_CAP_DB) -> torch.Tensor:
     """PSNR per image for float (B, ...) batches in [0, 1]; returns (B,) float64, capped at ``cap_db``."""
     if a.shape != b.shape:
         raise ValueError(f"psnr: shapes differ: {tuple(a.shape)} vs {tuple(b.shape)}")
     d = a.to(torch.float64) - b.to(torch.float64)
-    mse = d.reshape(d.shape[0], -1).pow(2).mean(dim=1)
     with torch.no_grad():
-        val = 10.0 * torch.log10(1.0 / mse.clamp(min=10.0 ** (-cap_db / 10.0)))
-    return val.clamp(max=cap_db)
+        return _psnr_from_mse(d.reshape(d.shape[0], -1).pow(2).mean(dim=1), cap_db)
 
 
 def ssim_uint8(gen: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
@@ -97,9 +98,4 @@ def psnr_uint8(gen: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     # Exact integer differences first, then one float64 scale: MSE on [0, 1] = MSE on [0, 255] / 255².
     d = gen.to(torch.int16) - ref.to(torch.int16)
     mse = d.reshape(d.shape[0], -1).to(torch.float64).pow_(2).mean(dim=1) / (255.0 * 255.0)
-    return (10.0 * torch.log10(1.0 / mse.clamp(min=10.0 ** (-PSNR_CAP_DB / 10.0)))).clamp(max=PSNR_CAP_DB)
-
-
-def psnr_closed_form(mse: float, cap_db: float = PSNR_CAP_DB) -> float:
-    """The scalar formula, for documentation and tests: min(10·log10(1/MSE), cap)."""
-    return cap_db if mse <= 0 else min(10.0 * math.log10(1.0 / mse), cap_db)
+    return _psnr_from_mse(mse, PSNR_CAP_DB)

@@ -26,13 +26,12 @@ deviations are listed in ``SAMPLER_DEVIATIONS``, which `gevrm generate` records 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
 import torch
 from torch import nn
-
-from gevrm_cli.progress import Progress, ensure
 
 PLANNER_NUM_TIMESTEPS = 1000
 SAMPLER_DEVIATIONS = (
@@ -207,7 +206,7 @@ class RectifiedFlow:
         y_null: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
         pixel_size: tuple[int, int] | None = None,
-        progress: Progress | None = None,
+        on_step: Callable[[int, int], None] | None = None,
     ) -> torch.Tensor:
         """Euler-integrate from the noise ``z`` (B, C, T, H, W) to t = 0.
 
@@ -217,6 +216,8 @@ class RectifiedFlow:
                 0 < e < 1 = SDEdit-style partial regeneration (frame joins once t <= e·1000).
             y_null: null caption (B, L, C); default ``model.null_caption``. CFG is on text only:
                 ``v = v_null + cfg·(v_cond - v_null)``; ``cfg_scale == 1`` skips the null pass.
+            on_step: called as ``on_step(done, steps)`` after each Euler step (the caller's
+                progress display; the model itself reports nothing).
         """
         steps = steps or self.cfg.num_sampling_steps
         cfg_scale = self.cfg.cfg_scale if cfg_scale is None else cfg_scale
@@ -226,8 +227,6 @@ class RectifiedFlow:
         if cfg_scale != 1.0 and y_null is None:
             y_null = model.null_caption(b, y.shape[1]).to(y)
         ts = self.timesteps(steps, z, pixel_size)
-        prog = ensure(progress)
-        prog.start(steps, "sampling")
 
         z = z.clone()
         x0 = None
@@ -265,5 +264,6 @@ class RectifiedFlow:
             z = z + v.to(z.dtype) * dt.to(z.dtype)
             if cond_mask is not None:
                 z = torch.where(x_mask[:, None, :, None, None], z, x0)  # re-impose clean frames
-            prog.advance(1)
+            if on_step is not None:
+                on_step(i + 1, len(ts))
         return z

@@ -29,7 +29,7 @@ not bit-equal to the observation), matching the generated-goals file contract.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -165,9 +165,9 @@ def pixels_to_frames(x: torch.Tensor) -> torch.Tensor:
 class Planner(nn.Module):
     """Behavior planner P(τ_{t:T} | g, τ_{0:t}) (GEVRM paper §4.1). Submodules ``vae`` and ``stdit``.
 
-    The text encoder is held as a plain attribute (not a submodule), so it is never in the
-    planner's state dict (T5-XXL is 4.7 B frozen parameters) and is not moved by ``.to()``;
-    its outputs are moved to the planner's device.
+    The text encoder is an ordinary attribute: every ``TextEncoder`` is a plain object, not an
+    ``nn.Module``, so it is never in the planner's state dict, parameters or ``.to()`` (T5-XXL is
+    4.7 B frozen parameters on its own device); its outputs are moved to the planner's device.
     """
 
     def __init__(self, cfg: PlannerConfig, text_encoder: TextEncoder | None = None) -> None:
@@ -178,7 +178,12 @@ class Planner(nn.Module):
         self.stdit = STDiT3(cfg.stdit)
         self.flow = RectifiedFlow(cfg.flow, spatial_downsample=cfg.vae.spatial_downsample)
         self.mask_generator = MaskGenerator(cfg.masks)
-        object.__setattr__(self, "text_encoder", text_encoder or build_text_encoder(cfg.text))
+        encoder = text_encoder or build_text_encoder(cfg.text)
+        if isinstance(encoder, nn.Module):  # it would join state_dict(), DDP's buffers and the optimiser
+            raise TypeError(
+                f"{type(encoder).__name__}: a text encoder must be a plain object, not an nn.Module"
+            )
+        self.text_encoder = encoder
 
     @property
     def device(self) -> torch.device:
@@ -236,7 +241,7 @@ class Planner(nn.Module):
         cfg_scale: float | None = None,
         generator: torch.Generator | None = None,
         fps: float | None = None,
-        progress=None,
+        on_step: Callable[[int, int], None] | None = None,
     ) -> torch.Tensor:
         """Predict a clip of ``num_frames`` frames that starts with ``cond_frames``.
 
@@ -247,6 +252,7 @@ class Planner(nn.Module):
             num_frames: total pixel frames, legal (e.g. 17 or 51).
             steps, cfg_scale: Euler steps / text CFG (defaults: ``cfg.flow``).
             generator: on the planner's device; seeds VAE sampling and the initial noise.
+            on_step: ``on_step(done, steps)`` after each sampler step (for a caller's progress bar).
 
         Returns:
             (B, num_frames, H, W, 3) uint8 on the CPU.
@@ -269,6 +275,6 @@ class Planner(nn.Module):
         y, y_mask = self.encode_text(instructions)
         z = self.flow.sample(
             self.stdit, z, y, y_mask, fps=self._fps(b, fps), steps=steps, cfg_scale=cfg_scale,
-            cond_latents=cond, cond_mask=cond_mask, generator=generator, pixel_size=(H, W), progress=progress,
+            cond_latents=cond, cond_mask=cond_mask, generator=generator, pixel_size=(H, W), on_step=on_step,
         )  # fmt: skip
         return pixels_to_frames(self.vae.decode(z, num_frames)).cpu()

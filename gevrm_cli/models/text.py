@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import torch
-from torch import nn
 
 from gevrm_cli.errors import DatasetFormatError, MissingWeightsError, require_package
 
@@ -82,11 +81,15 @@ def hash_tokenize(text: str, vocab_size: int, max_length: int) -> list[int]:
     return [*ids[: max_length - 1], 1]  # EOS always present, like T5's tokenizer
 
 
-class HashTextEncoder(nn.Module):
-    """Deterministic stand-in for T5: (B, L, D) embeddings of hashed tokens, zeros at padding."""
+class HashTextEncoder:
+    """Deterministic stand-in for T5: (B, L, D) embeddings of hashed tokens, zeros at padding.
+
+    A plain object like every text encoder here, not an ``nn.Module``: it has nothing to train,
+    its tables are rebuilt from the seed (checkpoints never carry them), and the planner holds
+    its encoder as an ordinary attribute (``models.planner.Planner``).
+    """
 
     def __init__(self, cfg: HashTextConfig | None = None) -> None:
-        super().__init__()
         self.cfg = cfg or HashTextConfig()
         self.output_dim, self.model_max_length = self.cfg.dim, self.cfg.max_length
         g = torch.Generator().manual_seed(self.cfg.seed)
@@ -98,9 +101,8 @@ class HashTextEncoder(nn.Module):
         pe = torch.zeros(self.cfg.max_length, self.cfg.dim)
         pe[:, 0::2] = torch.sin(pos * freq)
         pe[:, 1::2] = torch.cos(pos * freq)[:, : pe[:, 1::2].shape[1]]
-        # Fixed (non-persistent) buffers: rebuilt from the seed, so checkpoints never carry them.
-        self.register_buffer("table", table, persistent=False)
-        self.register_buffer("pos", pe * (0.1 / math.sqrt(self.cfg.dim)), persistent=False)
+        self.table = table  # (vocab, D)
+        self.pos = pe * (0.1 / math.sqrt(self.cfg.dim))  # (L, D)
 
     def tokenize(self, texts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
         ids = torch.zeros(len(texts), self.cfg.max_length, dtype=torch.long)

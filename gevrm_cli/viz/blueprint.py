@@ -77,29 +77,4 @@ def perturb_blueprint(kinds: list[str]) -> Any:
     )
 
 
-def rollout_blueprint() -> Any:
-    """Live eval: what the policy sees, the clean frame, the goal, actions and subtask outcomes."""
-    rrb = _rrb()
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(
-                rrb.Horizontal(
-                    rrb.Spatial2DView(origin="rollout/obs/perturbed", name="policy input"),
-                    rrb.Spatial2DView(origin="rollout/obs/clean", name="clean"),
-                    rrb.Spatial2DView(origin="rollout/goal", name="goal"),
-                ),
-                rrb.TimeSeriesView(origin="rollout/action", name="action"),
-            ),
-            rrb.Vertical(
-                rrb.TextDocumentView(origin="rollout/instruction", name="instruction"),
-                rrb.TimeSeriesView(origin="rollout/completed", name="subtasks completed"),
-                rrb.TextLogView(origin="rollout/events", name="events"),
-            ),
-            column_shares=[3, 1],
-        ),
-        rrb.TimePanel(timeline="step"),
-        collapse_panels=True,
-    )
-
-
-__all__ = ["dataset_blueprint", "goals_blueprint", "perturb_blueprint", "rollout_blueprint", "tsne_blueprint"]
+__all__ = ["dataset_blueprint", "goals_blueprint", "perturb_blueprint", "tsne_blueprint"]

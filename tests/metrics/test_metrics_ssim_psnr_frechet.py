@@ -12,7 +12,7 @@ from metrics_helpers import add_noise, natural_images
 from skimage.metrics import structural_similarity
 
 from gevrm_cli.metrics.frechet import FeatureStats, frechet_distance
-from gevrm_cli.metrics.ssim_psnr import PSNR_CAP_DB, psnr, psnr_closed_form, psnr_uint8, ssim, ssim_uint8
+from gevrm_cli.metrics.ssim_psnr import PSNR_CAP_DB, psnr, psnr_uint8, ssim, ssim_uint8
 
 
 def _skimage_ssim(a: np.ndarray, b: np.ndarray) -> float:
@@ -61,7 +61,8 @@ def test_psnr_closed_form_per_image(rng):
     ours = psnr_uint8(torch.from_numpy(a), torch.from_numpy(b)).numpy()
     mse = ((a / 255.0 - b / 255.0) ** 2).reshape(4, -1).mean(1)
     np.testing.assert_allclose(ours, 10 * np.log10(1 / mse), rtol=1e-12)
-    assert [psnr_closed_form(m) for m in mse] == pytest.approx(list(ours))
+    floats = psnr(torch.from_numpy(a / 255.0), torch.from_numpy(b / 255.0)).numpy()
+    np.testing.assert_allclose(floats, ours, rtol=1e-12)  # the float and the uint8 entry points agree
     # Per-image values, not the batch-pooled MSE (which would be much lower, metrics.md §4.5).
     assert ours.mean() > 10 * math.log10(1 / mse.mean()) + 1
 
@@ -70,7 +71,8 @@ def test_psnr_reference_values_and_cap():
     z = torch.zeros(2, 3, 8, 8, dtype=torch.float64)
     assert psnr(z, z + 1).tolist() == [0.0, 0.0]
     assert psnr(z, z).tolist() == [PSNR_CAP_DB, PSNR_CAP_DB]  # identical frames: the stated cap, not inf
-    assert psnr_closed_form(0.0) == PSNR_CAP_DB
+    same = torch.zeros(1, 8, 8, 3, dtype=torch.uint8)
+    assert psnr_uint8(same, same).tolist() == [PSNR_CAP_DB]
 
 
 def _scipy_fd(mu1, s1, mu2, s2):

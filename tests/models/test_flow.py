@@ -50,9 +50,12 @@ def test_sampler_is_exact_for_the_true_velocity() -> None:
     g = torch.Generator().manual_seed(0)
     x0 = torch.randn(2, 4, 3, 4, 4, generator=g)
     flow = RectifiedFlow(FlowConfig())
+    calls: list[tuple[int, int]] = []
     z = flow.sample(Oracle(x0), torch.randn(2, 4, 3, 4, 4, generator=g), torch.zeros(2, 3, 5), torch.ones(2, 3),
-                    fps=torch.tensor([30.0]), steps=7, cfg_scale=1.0)  # fmt: skip
+                    fps=torch.tensor([30.0]), steps=7, cfg_scale=1.0,
+                    on_step=lambda done, total: calls.append((done, total)))  # fmt: skip
     torch.testing.assert_close(z, x0)
+    assert calls == [(i, 7) for i in range(1, 8)]  # the caller's progress hook: once per Euler step
 
 
 def test_conditioning_frames_are_reimposed_and_flagged() -> None:

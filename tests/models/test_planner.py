@@ -63,6 +63,13 @@ def test_training_loss_backprops_into_stdit_only(planner: Planner) -> None:
     planner.eval()
 
 
+def test_the_text_encoder_is_a_plain_attribute_not_a_submodule(planner: Planner) -> None:
+    assert "text_encoder" not in dict(planner.named_modules())  # nor in .to(), parameters, DDP buffers
+    assert planner.encode_text(["open the drawer"])[0].shape[:2] == (1, 16)
+    with pytest.raises(TypeError, match="plain object"):
+        Planner(PlannerConfig.tiny(), text_encoder=torch.nn.Linear(1, 1))  # type: ignore[arg-type]
+
+
 def test_pixel_conversions_roundtrip() -> None:
     u8 = torch.randint(0, 256, (1, 2, 4, 4, 3), dtype=torch.uint8)
     assert torch.equal(pixels_to_frames(frames_to_pixels(u8)), u8)

@@ -13,6 +13,7 @@ from gevrm_cli.cli.app import run
 from gevrm_cli.config import load_config
 from gevrm_cli.data.reader import GevrmFile
 from gevrm_cli.errors import ConfigError
+from gevrm_cli.policies.gevrm.factory import load_policy_model
 from gevrm_cli.train.policy import (
     AugmentConfig,
     GoalRelabelConfig,
@@ -21,7 +22,6 @@ from gevrm_cli.train.policy import (
     PolicyTrainConfig,
     augment_pair,
     build_policy,
-    load_policy_model,
 )
 
 RECIPE = Path(__file__).resolve().parents[2] / "recipes" / "minicalvin" / "policy.yaml"

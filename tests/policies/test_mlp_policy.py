@@ -4,46 +4,17 @@ from __future__ import annotations
 
 import pytest
 import torch
+from policy_helpers import tiny_config as base_config
+from policy_helpers import tiny_data
 
 from gevrm_cli.config import from_dict, to_dict
-from gevrm_cli.models.alignment import AlignmentConfig
-from gevrm_cli.models.resnet import ResNetConfig
-from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig, ScoreNetConfig
+from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig
 from gevrm_cli.policies.gevrm.factory import build_policy_model
 from gevrm_cli.policies.gevrm.modeling import MLPPolicy
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # 2 shared cores: intra-op threads only oversubscribe them for these tiny models.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def tiny_config(**kw) -> PolicyModelConfig:
-    base = dict(
-        kind="mlp",
-        encoder=ResNetConfig(depths=(1,), base_width=8),
-        alignment=AlignmentConfig(num_prototypes=8, freeze_prototypes_steps=0),
-        image_size=16,
-        horizon=2,
-        score=ScoreNetConfig(hidden_dim=64, num_blocks=2, dropout=0.0),
-        sa_lambda=0.1,
-        gripper_index=None,
-    )
-    base.update(kw)
-    return PolicyModelConfig(**base)
-
-
-def tiny_data(n: int = 8, s: int = 16, h: int = 2):
-    g = torch.Generator().manual_seed(0)
-    return (
-        torch.rand(n, 3, s, s, generator=g),
-        torch.rand(n, 3, s, s, generator=g),
-        torch.rand(n, h, 7, generator=g) * 2 - 1,
-    )
+    return base_config(hidden=64, kind="mlp", **kw)
 
 
 def test_mlp_overfits_normalised_actions_and_roundtrips():

@@ -109,9 +109,7 @@ class DiffusionPolicy(GoalConditionedPolicy):
         lowdim: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """J = J_φ + λ J_ψ (Eq. 5) for a batch; obs/goal (B, 3, S, S), actions (B, H, A) raw."""
-        self._check(obs, goal, actions, lowdim=lowdim)
-        cond, z, z_hat = self.condition(obs, goal, lowdim)
-        sa, info = self.alignment_loss(z, z_hat)
+        cond, sa, info = self.training_condition(obs, goal, actions, lowdim)
         a = self.normalizer.normalize(actions)
         n = self.config.score.noise_samples
         if n > 1:  # n (k, ε) draws per sample on the same features: the encoder runs once

@@ -171,6 +171,19 @@ class GoalConditionedPolicy(nn.Module):
             return self.lowdim_mean.new_zeros(()), {}
         return self.alignment(z, z_hat)
 
+    def training_condition(
+        self,
+        obs: torch.Tensor | None,
+        goal: torch.Tensor | None,
+        actions: torch.Tensor,
+        lowdim: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """What every head's ``forward`` starts with: check the batch, then (head input, J_ψ, its info)."""
+        self._check(obs, goal, actions, lowdim=lowdim)
+        cond, z, z_hat = self.condition(obs, goal, lowdim)
+        sa, info = self.alignment_loss(z, z_hat)
+        return cond, sa, info
+
     def postprocess(self, actions: torch.Tensor) -> torch.Tensor:
         """Execution-time action rule: snap the gripper to the dataset's open/closed values
         (CALVIN: calvin_agent's sign rule, < 0 -> -1 else +1)."""
@@ -255,9 +268,7 @@ class MLPPolicy(GoalConditionedPolicy):
         actions: torch.Tensor,
         lowdim: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        self._check(obs, goal, actions, lowdim=lowdim)
-        cond, z, z_hat = self.condition(obs, goal, lowdim)
-        sa, info = self.alignment_loss(z, z_hat)
+        cond, sa, info = self.training_condition(obs, goal, actions, lowdim)
         bc = ((self._predict(cond) - self.normalizer.normalize(actions)) ** 2).sum(-1).mean()
         return bc + self.config.sa_lambda * sa, {"bc_loss": bc.detach(), **info}
 

@@ -1,4 +1,4 @@
-"""Goal-guided diffusion policy π_φ(a | z, ẑ): DDPM with ε-prediction over action chunks.
+"""GEVRM's goal-guided diffusion policy π_φ(a | z, ẑ): DDPM with ε-prediction over action chunks.
 
 GEVRM paper §4.2, Eqs. 4–6, with the constants of jaxrl_m's ``GCDDPMBCAgent`` that GEVRM's appendix
 reproduces (bridge_policy.md B.2): cosine β schedule with 20 steps; score network = learnable
@@ -17,7 +17,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from gevrm_cli.models.policy_base import GoalConditionedPolicy, MLPResNet, PolicyModelConfig, ScoreNetConfig
+from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig, ScoreNetConfig
+from gevrm_cli.policies.gevrm.modeling import GoalConditionedPolicy, MLPResNet
 
 
 def cosine_beta_schedule(steps: int, s: float = 0.008) -> torch.Tensor:
@@ -108,9 +109,7 @@ class DiffusionPolicy(GoalConditionedPolicy):
         lowdim: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """J = J_φ + λ J_ψ (Eq. 5) for a batch; obs/goal (B, 3, S, S), actions (B, H, A) raw."""
-        self._check(obs, goal, actions, lowdim=lowdim)
-        cond, z, z_hat = self.condition(obs, goal, lowdim)
-        sa, info = self.alignment_loss(z, z_hat)
+        cond, sa, info = self.training_condition(obs, goal, actions, lowdim)
         a = self.normalizer.normalize(actions)
         n = self.config.score.noise_samples
         if n > 1:  # n (k, ε) draws per sample on the same features: the encoder runs once

@@ -22,7 +22,8 @@ from gevrm_cli.models.planner import Planner, PlannerConfig
 from gevrm_cli.models.stdit import STDiTConfig
 from gevrm_cli.models.text import HashTextConfig
 from gevrm_cli.models.vae3d import VideoVAEConfig
-from gevrm_cli.train.trainer import TrainConfig, train
+from gevrm_cli.train.config import TrainConfig
+from gevrm_cli.train.trainer import train
 from gevrm_cli.train.vae import TrainableVAE
 
 PAPER_TABLE6 = {50: 0.598, 40: 0.501, 30: 0.379, 20: 0.260, 10: 0.135}

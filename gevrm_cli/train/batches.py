@@ -4,16 +4,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from gevrm_cli.errors import GevrmError
+from gevrm_cli.train.config import TrainConfig
 from gevrm_cli.train.distributed import DistInfo
-
-if TYPE_CHECKING:
-    from gevrm_cli.train.trainer import TrainConfig
 
 
 class Batches:

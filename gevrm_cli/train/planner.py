@@ -31,7 +31,8 @@ from gevrm_cli.models.vae3d import VideoVAEConfig, check_frame_count
 from gevrm_cli.progress import Progress
 from gevrm_cli.train import checkpoint as ckpt
 from gevrm_cli.train.clips import ClipsConfig, VideoClips
-from gevrm_cli.train.trainer import TrainConfig, TrainResult, train
+from gevrm_cli.train.config import TrainConfig, TrainResult
+from gevrm_cli.train.trainer import train
 from gevrm_cli.train.vae import collate_clips
 from gevrm_cli.utils import sha256_file
 

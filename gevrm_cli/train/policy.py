@@ -41,8 +41,9 @@ from gevrm_cli.models.policy_base import (
 from gevrm_cli.models.resnet import load_torchvision_file
 from gevrm_cli.progress import Progress
 from gevrm_cli.train import checkpoint as ckpt
+from gevrm_cli.train.config import TrainConfig, TrainResult
 from gevrm_cli.train.distributed import resolve_device
-from gevrm_cli.train.trainer import TrainConfig, TrainResult, train
+from gevrm_cli.train.trainer import train
 
 log = logging.getLogger(__name__)
 

@@ -16,6 +16,7 @@ Numbers (TrainConfig's defaults): lr 1e-4, eps 1e-15, warm-up 1000, EMA 0.99, ba
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
@@ -25,7 +26,7 @@ import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import torch
 from torch import nn
@@ -36,6 +37,7 @@ from gevrm_cli.errors import ConfigError, GevrmError
 from gevrm_cli.progress import Progress, ensure
 from gevrm_cli.train import checkpoint as ckpt
 from gevrm_cli.train.batches import Batches, batch_len, to_device
+from gevrm_cli.train.config import TrainConfig, TrainResult
 from gevrm_cli.train.distributed import (
     DistInfo,
     all_reduce_mean,
@@ -54,106 +56,6 @@ from gevrm_cli.utils import run_metadata, write_json
 log = logging.getLogger(__name__)
 
 LossFn = Callable[[nn.Module, Any], tuple[torch.Tensor, dict[str, float]]]
-
-
-@dataclasses.dataclass
-class TrainConfig:
-    """The `train:` section shared by every stage recipe."""
-
-    steps: int = 1000
-    """Optimizer steps to run (in total, counting the steps of a resumed run)."""
-    batch_size: int = 6
-    """Samples per step per process (the global batch is batch_size · world_size · grad_accum; GEVRM planner: 6)."""
-    grad_accum: int = 1
-    """Micro-batches accumulated per optimizer step."""
-    lr: float = 1e-4
-    """Peak learning rate (GEVRM planner: 1e-4)."""
-    weight_decay: float = 0.0
-    """AdamW weight decay (Open-Sora: 0)."""
-    betas: tuple[float, float] = (0.9, 0.999)
-    """AdamW betas."""
-    eps: float = 1e-15
-    """AdamW epsilon (GEVRM planner / Open-Sora: 1e-15; Adam's usual 1e-8 for the policy)."""
-    warmup_steps: int = 1000
-    """Linear warm-up length: lr·(step+1)/(warmup+1) (Open-Sora's LinearWarmupLR; GEVRM planner: 1000)."""
-    schedule: Literal["constant", "cosine"] = "constant"
-    """After warm-up: keep lr (Open-Sora) or cosine-decay it to min_lr at the last step."""
-    min_lr: float = 0.0
-    """Final learning rate of the cosine schedule."""
-    grad_clip: float | None = 1.0
-    """Max global gradient norm (None = no clipping)."""
-    ema_decay: float | None = 0.99
-    """EMA decay per step (GEVRM planner: 0.99); None turns EMA off."""
-    stop_after: int | None = None
-    """Stop (with a checkpoint) at this step although the schedule spans `steps`; resume later."""
-    log_every: int = 10
-    """Steps between rows of metrics.jsonl / metrics.csv."""
-    ckpt_every: int = 500
-    """Steps between checkpoints (the last step is always saved)."""
-    keep_last: int = 2
-    """Newest checkpoints to keep (besides `last`)."""
-    keep_top_k: int = 0
-    """Also keep the k checkpoints with the lowest mean training loss since the previous one."""
-    seed: int = 0
-    """Base seed; each torchrun rank uses seed·world_size + rank."""
-    device: str = "auto"
-    """auto, cpu, cuda, cuda:N."""
-    precision: Literal["fp32", "bf16"] = "fp32"
-    """bf16 = autocast to bfloat16 (fp32 master weights), as Open-Sora trains."""
-    sharding: Literal["ddp", "fsdp"] = "ddp"
-    """Multi-process wrapping: DDP, or FSDP (ZeRO-2 style, CUDA only) for XL models."""
-    num_workers: int = 0
-    """DataLoader worker processes."""
-    shuffle: bool = True
-    """Shuffle the samples each epoch (a fixed permutation per (seed, epoch))."""
-    out: str = "runs/train"
-    """Output folder: checkpoints/, metrics.jsonl, metrics.csv, config.yaml, run.json."""
-    resume: bool = False
-    """Continue from out/checkpoints/last."""
-    overwrite: bool = False
-    """Delete existing checkpoints and metrics in `out` before starting."""
-
-    def __post_init__(self) -> None:
-        positive = {"steps": self.steps, "batch_size": self.batch_size, "grad_accum": self.grad_accum}
-        positive |= {"log_every": self.log_every, "ckpt_every": self.ckpt_every}
-        for name, v in positive.items():
-            if v < 1:
-                raise ConfigError(f"train.{name}", v, "must be >= 1")
-        if not self.lr > 0:
-            raise ConfigError("train.lr", self.lr, "must be > 0")
-        if self.warmup_steps < 0:
-            raise ConfigError("train.warmup_steps", self.warmup_steps, "must be >= 0")
-        if self.ema_decay is not None and not 0.0 <= self.ema_decay < 1.0:
-            raise ConfigError("train.ema_decay", self.ema_decay, "must be in [0, 1) or null")
-        if self.grad_clip is not None and self.grad_clip <= 0:
-            raise ConfigError("train.grad_clip", self.grad_clip, "must be > 0 or null")
-        if self.resume and self.overwrite:
-            raise ConfigError("train.resume", True, "cannot be combined with overwrite")
-        if self.stop_after is not None and self.stop_after < 1:
-            raise ConfigError("train.stop_after", self.stop_after, "must be >= 1 or null")
-        if self.keep_last < 1:
-            raise ConfigError("train.keep_last", self.keep_last, "must be >= 1")
-
-
-@dataclasses.dataclass
-class TrainResult:
-    """Plain numbers and paths from one run."""
-
-    out: str
-    checkpoint: str | None
-    steps: int
-    start_step: int
-    first_loss: float | None
-    final_loss: float | None
-    samples_per_s: float
-    elapsed_s: float
-    world_size: int
-    history: list[dict[str, float]]
-
-    def summary(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d.pop("history")
-        return d
 
 
 def lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
@@ -217,7 +119,7 @@ class _MetricsLog:
         self._csv_row(row)
 
 
-# --- the loop ---------------------------------------------------------------------------------
+# --- the run ----------------------------------------------------------------------------------
 
 
 def _config_dict(config: Any) -> dict[str, Any]:
@@ -281,6 +183,245 @@ def _prepare_out(out: Path, cfg: TrainConfig, info: DistInfo) -> Path | None:
     return None
 
 
+@dataclasses.dataclass
+class StepStats:
+    """What one optimizer step measured: means over its micro-batches, and the lr it used."""
+
+    loss: float
+    infos: dict[str, float]
+    lr: float
+    grad_norm: float | None
+
+
+class Trainer:
+    """One training run, read top to bottom: ``__init__`` builds, ``fit`` loops ``step → log → checkpoint``.
+
+    Construction prepares ``cfg.out`` (refusing to mix runs), seeds this rank, moves the model to the
+    device, wraps it (DDP/FSDP) and builds AdamW and the schedule; with ``cfg.resume`` it continues the
+    run in ``checkpoints/last`` (``restore``). ``config`` (the stage config: a dataclass or dict with the
+    architecture and normalizer stats) is written to ``config.yaml`` and to every checkpoint's
+    ``config.json``, so a checkpoint rebuilds its model. ``loss_fn`` runs under autocast and receives the
+    batch already on the training device.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        loss_fn: LossFn,
+        data: Dataset | DataLoader,
+        cfg: TrainConfig,
+        *,
+        config: Any = None,
+        collate_fn: Callable[[list[Any]], Any] | None = None,
+        progress: Progress | None = None,
+        info: DistInfo | None = None,
+    ) -> None:
+        self.cfg, self.loss_fn = cfg, loss_fn
+        self.info = info = info or setup_distributed(cfg.device)
+        self.out = Path(cfg.out)
+        if info.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+        resume_from = _prepare_out(self.out, cfg, info)
+        self.run_config = {**_config_dict(config), "train": to_dict(cfg)}  # saved with every checkpoint
+        if info.is_main:
+            if config is not None:
+                _write_yaml(self.out / "config.yaml", self.run_config)
+            write_json(
+                self.out / "run.json",
+                {**run_metadata(), "world_size": info.world_size, "train": to_dict(cfg)},
+            )
+
+        seed_all(rank_seed(cfg.seed, info))
+        self.base = unwrap_model(model).to(info.device)
+        self.batches = Batches(data, cfg, info, collate_fn)
+        if resume_from is not None:
+            # Weights go in before wrapping (FSDP shards what it wraps) and before the EMA copies them.
+            weights, _ = ckpt.load_weights(resume_from, ema=False)
+            self.base.load_state_dict(weights)
+        self.ema = EMA(self.base, cfg.ema_decay) if cfg.ema_decay is not None else None
+        self.model = wrap_model(self.base, info, cfg.sharding)
+        self.params = [p for p in self.model.parameters() if p.requires_grad]
+        if not self.params:
+            raise ConfigError("model", type(self.base).__name__, "has no trainable parameters")
+        self.opt = torch.optim.AdamW(
+            self.params, lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, weight_decay=cfg.weight_decay
+        )
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lr_lambda(cfg))
+        self.start_step = self.step_num = 0
+        if resume_from is not None:
+            self.restore(resume_from)
+        self.end_step = min(cfg.steps, cfg.stop_after or cfg.steps)
+
+        self.metrics = _MetricsLog(
+            self.out, info.is_main, self.start_step if resume_from is not None else None
+        )
+        self.bar = ensure(progress)
+        self.autocast = torch.autocast(
+            device_type=info.device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"
+        )
+        self.data = iter(self.batches)  # a generator: reads the (restored) data position at its first batch
+        self.history: list[dict[str, float]] = []
+        self.first_loss: float | None = None
+        self.final_loss: float | None = None
+        self.last_saved: Path | None = None
+        self.samples = 0  # over all ranks, since this process started
+        self._window: dict[str, list[float]] = {}  # per-key values since the last metrics row
+        self._since_ckpt: list[float] = []  # losses since the last checkpoint (its keep_top_k metric)
+        self._samples_logged = 0
+        self._t0 = self._t_log = time.perf_counter()
+
+    def restore(self, path: Path) -> None:
+        """Continue the run saved at ``path``: its step, data position, EMA, optimizer, schedule and RNG
+        streams (its weights went into the model in ``__init__``, before wrapping)."""
+        state = ckpt.load_train_state(path)
+        self.start_step = self.step_num = int(state["step"])
+        self.batches.epoch, self.batches.offset = int(state["data_epoch"]), int(state["data_offset"])
+        log.info("resuming from %s at step %d", Path(path).resolve(), self.start_step)
+        ema_file = ckpt.resolve_checkpoint(path) / ckpt.EMA_FILE
+        if self.ema is not None and ema_file.is_file():
+            from safetensors.torch import load_file
+
+            self.ema.load(load_file(str(ema_file)), self.info.device)
+            self.ema.num_updates = int(state["ema_updates"])
+        if is_fsdp(self.model):
+            from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
+
+            set_optimizer_state_dict(
+                self.model, self.opt, state["optimizer"], options=StateDictOptions(full_state_dict=True)
+            )
+        else:
+            self.opt.load_state_dict(state["optimizer"])
+        self.sched.load_state_dict(state["scheduler"])
+        rngs = state["rng"]
+        if len(rngs) == self.info.world_size:
+            set_rng_state(rngs[self.info.rank])
+        else:  # a different world size cannot continue the same random streams
+            seed_all(rank_seed(self.cfg.seed + self.start_step, self.info))
+
+    def step(self) -> StepStats:
+        """One optimizer step over ``grad_accum`` micro-batches (gradients all-reduced on the last)."""
+        cfg, model = self.cfg, self.model
+        self.opt.zero_grad(set_to_none=True)
+        loss_sum, infos = 0.0, {}
+        for micro in range(cfg.grad_accum):
+            batch = to_device(next(self.data), self.info.device)
+            n = batch_len(batch, cfg.batch_size)
+            sync = micro == cfg.grad_accum - 1 or not hasattr(model, "no_sync")
+            with contextlib.nullcontext() if sync else model.no_sync():
+                with self.autocast:
+                    loss, step_info = self.loss_fn(model, batch)
+                if not torch.isfinite(loss.detach()):
+                    raise GevrmError(
+                        f"training loss is {loss.item()} at step {self.step_num + 1}; lower train.lr "
+                        "(or set train.grad_clip) and check the data"
+                    )
+                (loss / cfg.grad_accum).backward()
+            loss_sum += float(loss.detach()) / cfg.grad_accum
+            for k, v in (step_info or {}).items():
+                infos[k] = infos.get(k, 0.0) + float(v) / cfg.grad_accum
+            self.samples += n * self.info.world_size
+        grad_norm = None
+        if cfg.grad_clip is not None:
+            if is_fsdp(model):
+                grad_norm = float(model.clip_grad_norm_(cfg.grad_clip))  # type: ignore[operator]
+            else:
+                grad_norm = float(torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip))
+        lr = self.opt.param_groups[0]["lr"]
+        self.opt.step()
+        self.sched.step()
+        if self.ema is not None:
+            self.ema.update(model)
+        self.step_num += 1
+        return StepStats(loss_sum, infos, lr, grad_norm)
+
+    def log(self, stats: StepStats) -> None:
+        """The progress bar every step; a metrics row (means over ranks) every ``log_every`` steps, at
+        the first step of this process and at the last."""
+        step = self.step_num
+        if self.first_loss is None:
+            self.first_loss = stats.loss
+        self.final_loss = stats.loss
+        self._since_ckpt.append(stats.loss)
+        for k, v in {"loss": stats.loss, **stats.infos}.items():
+            self._window.setdefault(k, []).append(v)
+        now = time.perf_counter()
+        self.bar.advance(1, loss=stats.loss, samples_s=round(self.samples / max(now - self._t0, 1e-9), 1))
+        if not (step % self.cfg.log_every == 0 or step == self.end_step or step == self.start_step + 1):
+            return
+        row: dict[str, float] = {"step": step}
+        for k, vals in self._window.items():
+            row[k] = all_reduce_mean(sum(vals) / len(vals), self.info)
+        row["lr"] = stats.lr
+        if stats.grad_norm is not None:
+            row["grad_norm"] = stats.grad_norm
+        row["samples_per_s"] = (self.samples - self._samples_logged) / max(now - self._t_log, 1e-9)
+        row["elapsed_s"] = now - self._t0
+        self.history.append(row)
+        self.metrics.write(row)
+        self._window, self._t_log, self._samples_logged = {}, now, self.samples
+
+    def checkpoint(self) -> None:
+        """Save ``checkpoints/{step}`` and point ``last`` at it. Every rank takes part (the state
+        gathers are collective); rank 0 writes."""
+        losses, self._since_ckpt = self._since_ckpt, []
+        metric = all_reduce_mean(sum(losses) / len(losses), self.info) if losses else None
+        model_sd = _model_state(self.model)
+        train_state = {
+            "step": self.step_num,
+            "optimizer": _optim_state(self.model, self.opt),
+            "scheduler": self.sched.state_dict(),
+            "rng": gather_rng(self.info),
+            "data_epoch": self.batches.epoch,
+            "data_offset": self.batches.offset,
+            "ema_updates": self.ema.num_updates if self.ema else 0,
+        }
+        if self.info.is_main:
+            self.last_saved = ckpt.save_checkpoint(
+                self.out / "checkpoints",
+                self.step_num,
+                model_sd,
+                self.run_config,
+                train_state,
+                ema_state=self.ema.state_dict(model_sd) if self.ema else None,
+                metric=metric,
+                keep_last=self.cfg.keep_last,
+                keep_top_k=self.cfg.keep_top_k,
+            )
+        barrier(self.info)
+
+    def fit(self) -> TrainResult:
+        """Train until ``cfg.steps`` (or ``cfg.stop_after``), checkpointing every ``ckpt_every`` and at the end."""
+        self.bar.start(self.cfg.steps, "train")
+        if self.start_step:
+            self.bar.advance(self.start_step)
+        self._t0 = self._t_log = time.perf_counter()
+        self.model.train()
+        while self.step_num < self.end_step:
+            stats = self.step()
+            self.log(stats)
+            if self.step_num % self.cfg.ckpt_every == 0 or self.step_num == self.end_step:
+                self.checkpoint()
+        return self.result()
+
+    def result(self) -> TrainResult:
+        elapsed = time.perf_counter() - self._t0
+        last = self.last_saved
+        if last is None and (self.out / "checkpoints" / ckpt.LAST).exists():
+            last = self.out / "checkpoints" / ckpt.LAST
+        return TrainResult(
+            out=str(self.out),
+            checkpoint=str(last) if last else None,
+            steps=self.step_num,
+            start_step=self.start_step,
+            first_loss=self.first_loss,
+            final_loss=self.final_loss,
+            samples_per_s=self.samples / max(elapsed, 1e-9),
+            elapsed_s=elapsed,
+            world_size=self.info.world_size,
+            history=self.history,
+        )
+
+
 def train(
     model: nn.Module,
     loss_fn: LossFn,
@@ -292,192 +433,9 @@ def train(
     progress: Progress | None = None,
     info: DistInfo | None = None,
 ) -> TrainResult:
-    """Train ``model`` for ``cfg.steps`` optimizer steps; checkpoints and metrics go to ``cfg.out``.
-
-    ``config`` (the stage config: a dataclass or dict with architecture and normalizer stats) is written
-    to ``config.yaml`` and to every checkpoint's ``config.json``, so a checkpoint rebuilds its model.
-    ``loss_fn`` runs under autocast and receives the batch already on the training device.
-    """
-    info = info or setup_distributed(cfg.device)
-    out = Path(cfg.out)
-    if info.is_main:
-        out.mkdir(parents=True, exist_ok=True)
-    resume_from = _prepare_out(out, cfg, info)
-    cfg_dict = _config_dict(config)
-    if info.is_main:
-        if config is not None:
-            _write_yaml(out / "config.yaml", {**cfg_dict, "train": to_dict(cfg)})
-        write_json(out / "run.json", {**run_metadata(), "world_size": info.world_size, "train": to_dict(cfg)})
-
-    seed_all(rank_seed(cfg.seed, info))
-    base = unwrap_model(model).to(info.device)
-    batches = Batches(data, cfg, info, collate_fn)
-    start_step = 0
-    state: dict[str, Any] | None = None
-    if resume_from is not None:
-        weights, _ = ckpt.load_weights(resume_from, ema=False)
-        base.load_state_dict(weights)
-        state = ckpt.load_train_state(resume_from)
-        start_step = int(state["step"])
-        batches.epoch, batches.offset = int(state["data_epoch"]), int(state["data_offset"])
-        log.info("resuming from %s at step %d", resume_from.resolve(), start_step)
-
-    ema = EMA(base, cfg.ema_decay) if cfg.ema_decay is not None else None
-    if ema is not None and resume_from is not None:
-        ema_file = ckpt.resolve_checkpoint(resume_from) / ckpt.EMA_FILE
-        if ema_file.is_file():
-            from safetensors.torch import load_file
-
-            ema.load(load_file(str(ema_file)), info.device)
-            ema.num_updates = int(state["ema_updates"]) if state else 0
-
-    wrapped = wrap_model(base, info, cfg.sharding)
-    params = [p for p in wrapped.parameters() if p.requires_grad]
-    if not params:
-        raise ConfigError("model", type(base).__name__, "has no trainable parameters")
-    opt = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
-    if state is not None:
-        if is_fsdp(wrapped):
-            from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
-
-            set_optimizer_state_dict(
-                wrapped, opt, state["optimizer"], options=StateDictOptions(full_state_dict=True)
-            )
-        else:
-            opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        rngs = state["rng"]
-        if len(rngs) == info.world_size:
-            set_rng_state(rngs[info.rank])
-        else:  # a different world size cannot continue the same random streams
-            seed_all(rank_seed(cfg.seed + start_step, info))
-
-    metrics = _MetricsLog(out, info.is_main, start_step if resume_from is not None else None)
-    bar = ensure(progress)
-    bar.start(cfg.steps, "train")
-    if start_step:
-        bar.advance(start_step)
-    autocast = torch.autocast(
-        device_type=info.device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"
+    """Train ``model`` for ``cfg.steps`` optimizer steps; checkpoints and metrics go to ``cfg.out``
+    (see :class:`Trainer`, which this builds and runs)."""
+    trainer = Trainer(
+        model, loss_fn, data, cfg, config=config, collate_fn=collate_fn, progress=progress, info=info
     )
-    history: list[dict[str, float]] = []
-    window: dict[str, list[float]] = {}
-    since_ckpt: list[float] = []
-    first_loss = final_loss = None
-    last_saved: Path | None = None
-    t0 = time.perf_counter()
-    t_log = t0
-    samples = samples_log = 0
-    step = start_step
-    data_iter = iter(batches)
-    wrapped.train()
-
-    end = min(cfg.steps, cfg.stop_after or cfg.steps)
-    while step < end:
-        opt.zero_grad(set_to_none=True)
-        step_loss = 0.0
-        infos: dict[str, float] = {}
-        for micro in range(cfg.grad_accum):
-            batch = to_device(next(data_iter), info.device)
-            n = batch_len(batch, cfg.batch_size)
-            sync = micro == cfg.grad_accum - 1 or not hasattr(wrapped, "no_sync")
-            ctx = wrapped.no_sync() if not sync else _nullctx()
-            with ctx:
-                with autocast:
-                    loss, step_info = loss_fn(wrapped, batch)
-                if not torch.isfinite(loss.detach()):
-                    raise GevrmError(
-                        f"training loss is {loss.item()} at step {step + 1}; lower train.lr "
-                        "(or set train.grad_clip) and check the data"
-                    )
-                (loss / cfg.grad_accum).backward()
-            step_loss += float(loss.detach()) / cfg.grad_accum
-            for k, v in (step_info or {}).items():
-                infos[k] = infos.get(k, 0.0) + float(v) / cfg.grad_accum
-            samples += n * info.world_size
-        grad_norm = None
-        if cfg.grad_clip is not None:
-            if is_fsdp(wrapped):
-                grad_norm = float(wrapped.clip_grad_norm_(cfg.grad_clip))  # type: ignore[operator]
-            else:
-                grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
-        lr_now = opt.param_groups[0]["lr"]
-        opt.step()
-        sched.step()
-        if ema is not None:
-            ema.update(wrapped)
-        step += 1
-
-        first_loss = step_loss if first_loss is None else first_loss
-        final_loss = step_loss
-        since_ckpt.append(step_loss)
-        window.setdefault("loss", []).append(step_loss)
-        for k, v in infos.items():
-            window.setdefault(k, []).append(v)
-        now = time.perf_counter()
-        bar.advance(1, loss=step_loss, samples_s=round(samples / max(now - t0, 1e-9), 1))
-
-        if step % cfg.log_every == 0 or step == end or step == start_step + 1:
-            row: dict[str, float] = {"step": step}
-            for k, vals in window.items():
-                row[k] = all_reduce_mean(sum(vals) / len(vals), info)
-            row["lr"] = lr_now
-            if grad_norm is not None:
-                row["grad_norm"] = grad_norm
-            row["samples_per_s"] = (samples - samples_log) / max(now - t_log, 1e-9)
-            row["elapsed_s"] = now - t0
-            history.append(row)
-            metrics.write(row)
-            window, t_log, samples_log = {}, now, samples
-
-        if step % cfg.ckpt_every == 0 or step == end:
-            metric = all_reduce_mean(sum(since_ckpt) / len(since_ckpt), info)
-            since_ckpt = []
-            model_sd = _model_state(wrapped)
-            train_state = {
-                "step": step,
-                "optimizer": _optim_state(wrapped, opt),
-                "scheduler": sched.state_dict(),
-                "rng": gather_rng(info),
-                "data_epoch": batches.epoch,
-                "data_offset": batches.offset,
-                "ema_updates": ema.num_updates if ema else 0,
-            }
-            if info.is_main:
-                last_saved = ckpt.save_checkpoint(
-                    out / "checkpoints",
-                    step,
-                    model_sd,
-                    {**cfg_dict, "train": to_dict(cfg)},
-                    train_state,
-                    ema_state=ema.state_dict(model_sd) if ema else None,
-                    metric=metric,
-                    keep_last=cfg.keep_last,
-                    keep_top_k=cfg.keep_top_k,
-                )
-            barrier(info)
-
-    elapsed = time.perf_counter() - t0
-    if last_saved is None and (out / "checkpoints" / ckpt.LAST).exists():
-        last_saved = out / "checkpoints" / ckpt.LAST
-    return TrainResult(
-        out=str(out),
-        checkpoint=str(last_saved) if last_saved else None,
-        steps=step,
-        start_step=start_step,
-        first_loss=first_loss,
-        final_loss=final_loss,
-        samples_per_s=samples / max(elapsed, 1e-9),
-        elapsed_s=elapsed,
-        world_size=info.world_size,
-        history=history,
-    )
-
-
-class _nullctx:  # noqa: N801
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, *exc: object) -> None:
-        return None
+    return trainer.fit()

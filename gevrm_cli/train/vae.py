@@ -25,7 +25,8 @@ from gevrm_cli.models.vae3d import VideoAutoencoder, VideoVAEConfig, check_frame
 from gevrm_cli.progress import Progress
 from gevrm_cli.train import checkpoint as ckpt
 from gevrm_cli.train.clips import ClipsConfig, VideoClips
-from gevrm_cli.train.trainer import TrainConfig, TrainResult, train
+from gevrm_cli.train.config import TrainConfig, TrainResult
+from gevrm_cli.train.trainer import train
 
 log = logging.getLogger(__name__)
 

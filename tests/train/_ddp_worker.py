@@ -31,7 +31,8 @@ def torchrun_env(rank: int, world: int, port: int) -> dict[str, str]:
 
 
 def run(rank: int, world: int, port: int, out: str, batch_size: int, set_env: bool = True) -> None:
-    from gevrm_cli.train.trainer import TrainConfig, train
+    from gevrm_cli.train.config import TrainConfig
+    from gevrm_cli.train.trainer import train
 
     if set_env:  # in a spawned child; the test process sets them with monkeypatch instead
         os.environ.update(torchrun_env(rank, world, port))

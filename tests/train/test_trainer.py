@@ -12,7 +12,8 @@ from safetensors.torch import load_file
 
 from gevrm_cli.errors import ConfigError, GevrmError
 from gevrm_cli.train import checkpoint as ckpt
-from gevrm_cli.train.trainer import TrainConfig, lr_lambda, train
+from gevrm_cli.train.config import TrainConfig
+from gevrm_cli.train.trainer import lr_lambda, train
 
 from ._ddp_worker import mse, toy_data
 

@@ -61,14 +61,12 @@ def check_packages() -> dict[str, Any]:
 def check_render(renderer: str, frames: int = 3) -> dict[str, Any]:
     """Build the builtin env headless with ``renderer`` and time a static + gripper frame."""
     try:
-        import pybullet as pb
-
         from gevrm_cli.sim.env import TabletopEnv
 
         env = TabletopEnv(static_size=200, gripper_size=84, renderer=renderer)
         try:
             env.reset()
-            used = "tiny" if env._renderer == pb.ER_TINY_RENDERER else "egl"
+            used = env.renderer
             t0 = time.perf_counter()
             for _ in range(frames):
                 env.render_static()
@@ -150,7 +148,7 @@ def check_weights(weights_dir: Path | None) -> dict[str, Any]:
 def check_calvin(calvin_python: Path | None, calvin_root: Path | None = None) -> dict[str, Any]:
     """Build a calvin_env env (importing is not enough: e.g. a non-git copy fails only at construction)
     in this Python when it has calvin_env, and in ``calvin_python``; each failure is one line."""
-    from gevrm_cli.evaluation.calvin_env_adapter import probe
+    from gevrm_cli.evaluation.envs.calvin import probe
 
     res: dict[str, Any] = {"in_process": False}
     if importlib.util.find_spec("calvin_env") is not None:

@@ -2,8 +2,12 @@
 
 * `sequences`: CALVIN's 1000 chains of 5 instructions and initial conditions, reproduced exactly.
 * `policies`: the policy interface and the built-in policies (expert, random; module:Class plug-ins).
+* `envs`: the `EvalEnv` interface and its adapters: `envs.builtin` (gevrm's pybullet mimic), `envs.calvin`
+  (the real calvin_env, in process or via `envs.calvin_server` over a pickle-free pipe protocol).
 * `rollout`: one chain (reset once, 5 subtasks of 360 steps, stop at the first failure).
-* `runner`: `run_eval(EvalConfig) -> EvalResult` over arms, workers, torchrun ranks and --resume.
+* `config`: `EvalConfig`, what an evaluation runs.
+* `worker`: one (arm, chain) unit and the `Worker` that runs units in one process.
+* `store`: the records (chains*.jsonl), what --resume reuses, and the config key they are matched by.
+* `runner`: `run_eval(EvalConfig) -> EvalResult`: orchestration over arms, workers and torchrun ranks.
 * `report`: CALVIN's aggregation with Wilson intervals, paired deltas and the paper's tables.
-* `calvin_env_adapter`: the real calvin_env, in process or over a pickle-free pipe protocol.
 """

@@ -1,7 +1,7 @@
 """``--envs-per-worker K``: K environments stepped in lockstep in one process, one batched policy call per step.
 
 Each of K slots owns an environment and a *member* policy (``policy.fork()``: its own episode state,
-the weights shared) and runs the same ``runner.run_unit`` as the unbatched evaluation, in its own
+the weights shared) and runs the same ``worker.run_unit`` as the unbatched evaluation, in its own
 thread. Whenever a slot's rollout asks its policy for an action, the request waits until every busy
 slot has asked too; then the last to ask makes one call ``type(member).step_batch(members, obs,
 instructions) -> (B, 7)`` (one batched forward for GEVRM's policy) and hands each slot its row. A
@@ -9,7 +9,7 @@ policy without ``step_batch`` is stepped row by row. The envs never run concurre
 take turns around the batched call), so this is lockstep, not parallelism.
 
 Results equal the unbatched run's: a chain's initial state, policy seed and perturbation seed come
-from its index (``runner.seed_for``), each member keeps its own sampler seeded per chain, and which
+from its index (``worker.seed_for``), each member keeps its own sampler seeded per chain, and which
 slot runs which chain does not enter any result. The exceptions, documented: a policy that samples
 with torch's *global* generator instead of the one ``seed()`` gives it (batched chains share it); a
 learned policy's batched forward, equal to its one-row forwards up to float rounding (~1e-7) rather
@@ -34,10 +34,10 @@ _BUILD_LOCK = threading.Lock()
 
 
 def _build(cfg: Any, primary: Any) -> tuple[Any, Any]:
-    from gevrm_cli.evaluation.runner import _make_env
+    from gevrm_cli.evaluation.envs import make_env
 
     with _BUILD_LOCK:
-        return _make_env(cfg), fork_policy(primary, cfg)
+        return make_env(cfg), fork_policy(primary, cfg)
 
 
 def fork_policy(policy: Any, cfg: Any) -> Any:
@@ -140,8 +140,10 @@ def run_units(cfg: Any, units: Sequence[tuple[str, int]], on_result: Callable[[d
     Returns the number of batched policy calls.
     """
     from gevrm_cli.evaluation.policies import load_policy, policy_identity
-    from gevrm_cli.evaluation.runner import run_unit
+    from gevrm_cli.evaluation.store import config_key
+    from gevrm_cli.evaluation.worker import run_unit
 
+    key = config_key(cfg)
     primary = load_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.action_chunk)
     ident = policy_identity(primary, cfg.policy, cfg.checkpoint)
     k = max(1, min(cfg.envs_per_worker, len(units)))
@@ -160,8 +162,7 @@ def run_units(cfg: Any, units: Sequence[tuple[str, int]], on_result: Callable[[d
                     unit = None if fatal else next(feed, None)
                 if unit is None:
                     return
-                st = {"env": env, "policy": _SlotPolicy(member, slot, batcher), "policy_id": ident}
-                record = run_unit(cfg, unit[0], unit[1], st=st)
+                record = run_unit(cfg, *unit, env, _SlotPolicy(member, slot, batcher), ident, key)
                 with result_lock:
                     on_result(record)
                 if record.get("error") is not None:  # the env or the member may be broken: rebuild both
@@ -194,7 +195,7 @@ def run_units(cfg: Any, units: Sequence[tuple[str, int]], on_result: Callable[[d
 def _group_star(args: tuple[dict[str, Any], list[tuple[str, int]]]) -> list[dict[str, Any]]:
     cfg_dict, units = args
     from gevrm_cli.config import from_dict
-    from gevrm_cli.evaluation.runner import EvalConfig
+    from gevrm_cli.evaluation.config import EvalConfig
 
     records: list[dict[str, Any]] = []
     run_units(from_dict(EvalConfig, cfg_dict), [tuple(u) for u in units], records.append)

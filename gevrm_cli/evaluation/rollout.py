@@ -5,7 +5,7 @@ additions: perturbations of the pixels the policy sees (never the instruction, t
 the oracle judges, user_needs.md §6 #2), an optional side-by-side video, and exceptions recorded as a
 failed chain instead of ending the evaluation.
 
-    env = BuiltinEvalEnv(scene="D", static_size=200)
+    env = make_env(cfg)                                  # evaluation.envs
     result = run_chain(env, policy, chain=0, condition=cond, tasks=seq, arm="rotation",
                        perturber=Perturber("rotation", seed=123), policy_seed=7)
 """
@@ -18,124 +18,15 @@ import time
 import traceback
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
 from gevrm_cli.errors import GevrmError
+from gevrm_cli.evaluation.envs import EvalEnv
 from gevrm_cli.evaluation.sequences import EP_LEN, VALIDATION_INSTRUCTIONS
 
 log = logging.getLogger(__name__)
-
-
-class EvalEnv(Protocol):
-    """What the rollout needs from an environment (builtin pybullet or the real calvin_env)."""
-
-    raw: Any  # handed to a privileged policy's bind(env, task)
-
-    def reset_to(self, condition: dict[str, Any]) -> dict[str, Any]: ...
-
-    def step(self, action: np.ndarray) -> dict[str, Any]: ...
-
-    def start_subtask(self) -> None: ...
-
-    def solved(self, task: str) -> bool: ...
-
-    def describe(self) -> dict[str, Any]: ...
-
-    def close(self) -> None: ...
-
-
-class BuiltinEvalEnv:
-    """`sim.env.TabletopEnv` + `sim.tasks.Tasks` oracle + `sim.scene` initial conditions."""
-
-    def __init__(
-        self,
-        scene: str = "D",
-        static_size: int = 200,
-        gripper_size: int = 84,
-        renderer: str = "tiny",
-        seed: int = 0,
-        button_bug: bool = False,
-    ) -> None:
-        from gevrm_cli.sim.env import TabletopEnv
-        from gevrm_cli.sim.tasks import Tasks
-
-        self.scene = scene
-        self.raw = TabletopEnv(
-            scene=scene,
-            static_size=static_size,
-            gripper_size=gripper_size,
-            renderer=renderer,
-            seed=seed,
-            button_bug=button_bug,
-        )
-        self.oracle = Tasks()
-        import pybullet as pb
-
-        # What actually renders: the EGL plugin falls back to TinyRenderer when it cannot load.
-        self.renderer = "tiny" if self.raw._renderer == pb.ER_TINY_RENDERER else "egl"
-        self.render_fingerprint = self._fingerprint()
-        self._start_info: dict[str, Any] | None = None
-        self._info: dict[str, Any] | None = None
-
-    def _fingerprint(self) -> dict[str, Any]:
-        """Hash and mean colour of a fixed reference frame (chain 0's start, 64 px), so a result shows
-        when the pixels differ from another run's (renderer, GL stack, scene textures; user_needs.md §7.2)."""
-        import hashlib
-
-        from gevrm_cli.evaluation.sequences import get_sequences
-
-        self.reset_to(get_sequences()[0][0])
-        img = self.raw.render_static(size=64)
-        return {
-            "frame": "chain 0 start, static camera, 64x64",
-            "sha256": hashlib.sha256(img.tobytes()).hexdigest()[:16],
-            "mean_rgb": [round(float(v), 3) for v in img.reshape(-1, 3).mean(axis=0)],
-        }
-
-    def reset_to(self, condition: dict[str, Any]) -> dict[str, Any]:
-        from gevrm_cli.sim.scene import state_for_initial_condition
-
-        # rng=None: CALVIN's own FNV-1 seeding of the block slots and yaws (calvin.md §2.4).
-        robot_obs, scene_obs = state_for_initial_condition(self.scene, condition, None)
-        obs = self.raw.reset(robot_obs=robot_obs, scene_obs=scene_obs)
-        self._info = None
-        return obs
-
-    def step(self, action: np.ndarray) -> dict[str, Any]:
-        obs, _, _, info = self.raw.step(action)
-        self._info = info
-        return obs
-
-    def start_subtask(self) -> None:
-        self._start_info = self.raw.get_info() if self._info is None else self._info
-
-    def solved(self, task: str) -> bool:
-        if self._start_info is None or self._info is None:
-            return False
-        return bool(self.oracle.get_task_info_for_set(self._start_info, self._info, {task}))
-
-    def describe(self) -> dict[str, Any]:
-        import importlib.metadata
-
-        import pybullet
-
-        return {
-            "env": "builtin",
-            "env_class": "gevrm_cli.sim.env.TabletopEnv",
-            "scene": self.scene,
-            "renderer": self.renderer,
-            "static_size": self.raw.static_size,
-            "gripper_size": self.raw.gripper_size,
-            "button_bug": self.raw.button_bug,
-            "render_fingerprint": self.render_fingerprint,
-            "pybullet": importlib.metadata.version("pybullet"),
-            "pybullet_api_version": getattr(pybullet, "getAPIVersion", lambda: None)(),
-        }
-
-    def close(self) -> None:
-        self.raw.close()
 
 
 @dataclass

@@ -47,7 +47,7 @@ MAX_MESSAGE_BYTES = 64 * 2**20  # a 200 px frame is 120 kB; this only stops a ru
 
 
 def _seed_policy(policy: Any, seed: int) -> None:
-    """What `evaluation.runner.run_unit` does at a chain start, so served chains match in-process ones."""
+    """What `evaluation.worker.Worker.run` does at a chain start, so served chains match in-process ones."""
     fn = getattr(policy, "seed", None)
     if callable(fn):
         fn(seed)

@@ -105,6 +105,12 @@ class TabletopEnv:
         self._tmp = tempfile.TemporaryDirectory(prefix="gevrm_sim_")
         self._build()
 
+    @property
+    def renderer(self) -> str:
+        """What actually renders: ``egl``, or ``tiny`` (also when ``egl`` was asked for and its plugin
+        did not load)."""
+        return "tiny" if self._renderer == pb.ER_TINY_RENDERER else "egl"
+
     # ------------------------------------------------------------------ construction
 
     def _load_egl(self) -> int:

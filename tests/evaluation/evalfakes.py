@@ -1,6 +1,6 @@
 """Deterministic stand-ins for the evaluator's env and policies (importable by spawned workers).
 
-``FakeEnv`` obeys the EvalEnv contract of `evaluation.rollout`: a subtask counts as solved once the
+``FakeEnv`` obeys the EvalEnv contract of `evaluation.envs`: a subtask counts as solved once the
 policy's x-actions since the subtask started sum past ``THRESHOLD``; images depend on the step count,
 state vectors on the step count and the last action, so tests can see exactly what a policy was shown.
 """

@@ -12,14 +12,15 @@ import numpy as np
 import pytest
 
 from gevrm_cli.errors import ConfigError, GevrmError, MissingPackageError
-from gevrm_cli.evaluation import calvin_env_adapter as ad
+from gevrm_cli.evaluation.envs import calvin as ad
+from gevrm_cli.evaluation.envs import calvin_server as server
 from gevrm_cli.evaluation.runner import EvalConfig, run_eval
 from gevrm_cli.evaluation.sequences import calvin_scene_state, get_sequences
 
 FAKE_SERVER = """
 import os, sys
 import numpy as np
-from gevrm_cli.evaluation.calvin_env_adapter import serve_stdio
+from gevrm_cli.evaluation.envs.calvin_server import serve_stdio
 
 class FakeCore:
     def __init__(self):
@@ -69,23 +70,23 @@ def test_wire_format_roundtrip_without_pickle() -> None:
         "x": np.linspace(0, 1, 5),
         "b": np.array([True]),
     }
-    ad.send_message(buf, {"cmd": "step", "k": 3}, arrays)
+    server.send_message(buf, {"cmd": "step", "k": 3}, arrays)
     buf.seek(0)
-    header, got = ad.recv_message(buf)
+    header, got = server.recv_message(buf)
     assert header == {"cmd": "step", "k": 3}
     for k, v in arrays.items():
         np.testing.assert_array_equal(got[k], v)
         assert got[k].dtype == v.dtype and got[k].flags.writeable
     with pytest.raises(TypeError, match="dtype"):
-        ad.send_message(io.BytesIO(), {}, {"o": np.array([object()], dtype=object)})
+        server.send_message(io.BytesIO(), {}, {"o": np.array([object()], dtype=object)})
     evil = io.BytesIO()
     raw = b'{"arrays": [{"name": "o", "dtype": "object", "shape": [1]}]}'
     evil.write(len(raw).to_bytes(4, "big") + raw + b"\0" * 8)
     evil.seek(0)
     with pytest.raises(ValueError, match="not allowed"):
-        ad.recv_message(evil)
+        server.recv_message(evil)
     with pytest.raises(EOFError):
-        ad.recv_message(io.BytesIO(b"\0\0"))
+        server.recv_message(io.BytesIO(b"\0\0"))
 
 
 def test_subprocess_env_speaks_to_a_fake_server(fake_server: Path) -> None:
@@ -147,7 +148,7 @@ def test_make_calvin_env_errors(tmp_path: Path) -> None:
     if importlib.util.find_spec("calvin_env") is None:
         with pytest.raises(MissingPackageError, match="calvin-python"):
             ad.make_calvin_env(EvalConfig(env="calvin", calvin_root=tmp_path, out=tmp_path))
-    assert ad.server_command("py", tmp_path)[2] == os.path.abspath(ad.__file__)
+    assert ad.server_command("py", tmp_path)[2] == os.path.abspath(server.__file__)
 
 
 def test_calvin_root_forms_and_scene_check(tmp_path: Path) -> None:

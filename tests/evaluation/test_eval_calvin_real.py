@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gevrm_cli.evaluation import calvin_env_adapter as ad
+from gevrm_cli.evaluation.envs import calvin as ad
+from gevrm_cli.evaluation.envs import calvin_server
 from gevrm_cli.evaluation.runner import EvalConfig, run_eval
 
 PYTHON = os.environ.get("GEVRM_CALVIN_PYTHON") or (
@@ -40,7 +41,7 @@ def test_probe_builds_an_env_and_says_what_ran(described: dict) -> None:
 
 
 def test_no_destructor_noise_on_stderr() -> None:
-    p = subprocess.run([PYTHON, ad.__file__, "probe", "--static-size", "0", "--gripper-size", "0"],
+    p = subprocess.run([PYTHON, calvin_server.__file__, "probe", "--static-size", "0", "--gripper-size", "0"],
                        capture_output=True, text=True, timeout=300)  # fmt: skip
     assert p.returncode == 0, p.stdout + p.stderr
     assert "Not connected to physics server" not in p.stderr and "Exception ignored" not in p.stderr

@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 
 from gevrm_cli.errors import ConfigError
-from gevrm_cli.evaluation.runner import EvalConfig, run_eval, seed_for
+from gevrm_cli.evaluation.runner import EvalConfig, run_eval
+from gevrm_cli.evaluation.worker import seed_for
 
 TESTS = Path(__file__).resolve().parents[1]
 FAKE_ENV = "evaluation.evalfakes:make_env"

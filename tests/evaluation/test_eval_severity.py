@@ -16,7 +16,8 @@ from gevrm_cli.errors import ConfigError
 from gevrm_cli.evaluation import arms as arms_mod
 from gevrm_cli.evaluation import robustness
 from gevrm_cli.evaluation.report import build_report
-from gevrm_cli.evaluation.runner import EvalConfig, run_eval, seed_for
+from gevrm_cli.evaluation.runner import EvalConfig, run_eval
+from gevrm_cli.evaluation.worker import seed_for
 from gevrm_cli.perturb import apply_params
 
 FAKE_ENV = "evaluation.evalfakes:make_env"

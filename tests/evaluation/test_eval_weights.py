@@ -55,7 +55,7 @@ def test_results_hash_both_models_and_resume_refuses_retrained_weights(tmp_path:
 
 
 def test_records_of_other_weights_are_never_reused(tmp_path: Path) -> None:
-    from gevrm_cli.evaluation.runner import config_key
+    from gevrm_cli.evaluation.store import config_key
 
     _save(tmp_path / "policy", 0.0)
     yaml = tmp_path / "oracle.yaml"

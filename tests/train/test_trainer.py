@@ -255,3 +255,30 @@ def test_two_process_sa_targets_equal_single_process_on_the_concatenated_batch(
         assert q.shape[0] == 8
         torch.testing.assert_close(torch.cat([ranks[0][key], ranks[1][key]]), q, rtol=1e-5, atol=1e-7)
         assert not torch.allclose(local[key], q[:4], atol=1e-4), key
+
+
+def test_trainer_driven_by_hand_equals_train(tmp_path: Path) -> None:
+    from gevrm_cli.train.trainer import Trainer
+
+    data = toy_data(10)
+    torch.manual_seed(0)
+    ref = Noisy()
+    train(ref, mse, data, _cfg(tmp_path / "ref", steps=5, ckpt_every=100))
+
+    torch.manual_seed(0)
+    model = Noisy()
+    trainer = Trainer(model, mse, data, _cfg(tmp_path / "hand", steps=5, ckpt_every=100))
+    trainer.model.train()
+    losses = []
+    for _ in range(5):
+        stats = trainer.step()
+        trainer.log(stats)
+        losses.append(stats.loss)
+    trainer.checkpoint()
+    assert trainer.step_num == 5 and stats.lr > 0 and stats.grad_norm is not None
+    assert trainer.history[0]["loss"] == losses[0]  # the first step always gets a row
+    for (k, a), b in zip(ref.state_dict().items(), model.state_dict().values()):
+        assert torch.equal(a, b), k
+    # restore() puts a fresh trainer where the checkpoint left off
+    again = Trainer(Noisy(), mse, data, _cfg(tmp_path / "hand", steps=6, ckpt_every=100, resume=True))
+    assert again.start_step == again.step_num == 5 and again.fit().steps == 6

@@ -1,24 +1,20 @@
-"""``--env calvin``: drive the real ``calvin_env`` in process, or out of process in its own Python.
+"""The calvin_env side of ``--env calvin``: calvin_env and its oracle behind `CalvinCore`, and a server
+that speaks the pipe protocol on stdin/stdout.
 
-CALVIN's env needs its own (often numpy-1, hydra-pinned) environment. When ``calvin_env`` imports here it
-runs in process; with ``--calvin-python PATH`` this file is started under that interpreter as a server
-(``python calvin_env_adapter.py serve --root ROOT``) and spoken to over stdin/stdout pipes. Nothing is
-pickled: each message is a 4-byte big-endian length, a JSON header, then the raw bytes of the arrays the
-header lists (name, dtype from a fixed allow-list, shape). The server half imports only the standard
-library, numpy and calvin_env, so gevrm need not be installed there.
+CALVIN's env needs its own (often numpy-1, hydra-pinned) environment, so this file is also a script,
+started under that interpreter (``python calvin_server.py serve --root ROOT``) by `envs.calvin`.
+It imports only the standard library, numpy and calvin_env, so gevrm need not be installed there.
+Nothing is pickled: each message is a 4-byte big-endian length, a JSON header, then the raw bytes of
+the arrays the header lists (name, dtype from a fixed allow-list, shape).
 
 The oracle is calvin_env's own ``Tasks`` configured with ``CALVIN_TASKS`` (calvin.md §2.5, the table of
-``new_playtable_tasks.yaml``), and initial states come from `sequences.calvin_scene_state` (CALVIN's
-``get_env_state_for_initial_condition``, scene D), so the chain protocol is CALVIN's exactly.
+``new_playtable_tasks.yaml``). Every chain starts from exactly its initial state whatever ran before
+(`CalvinCore.reset` clears what calvin_env's own reset keeps), so paired arms and any ``--workers`` see
+bit-identical chains. ``describe`` reports what ran, from the process that ran it (calvin_env commit,
+that Python's numpy/pybullet).
 
-Every chain starts from exactly its initial state whatever ran before (`CalvinCore.reset` clears what
-calvin_env's own reset keeps), so paired arms and any ``--workers`` see bit-identical chains. ``--renderer``
-and the camera sizes are applied to calvin_env's config; ``describe`` reports what ran, from the process
-that ran it (calvin_env commit, that Python's numpy/pybullet).
-
-    gevrm eval --env calvin --calvin-root ~/calvin/dataset/task_ABC_D/validation --policy mypkg:Policy
-    gevrm eval --env calvin --calvin-root ~/calvin/dataset/task_D_D \\
-        --calvin-python ~/calvin/.venv/bin/python --policy mypkg:Policy
+    python calvin_server.py serve --root ~/calvin/dataset/task_D_D/validation   # what envs.calvin starts
+    python calvin_server.py probe                                               # what gevrm doctor runs
 """
 
 from __future__ import annotations
@@ -36,10 +32,6 @@ import numpy as np
 PROTOCOL_VERSION = 1
 ALLOWED_DTYPES = {"uint8", "int32", "int64", "float32", "float64", "bool"}
 MAX_HEADER = 1 << 20
-INSTALL_HINT = (
-    "git clone --recurse-submodules https://github.com/mees/calvin_env && pip install -e calvin_env "
-    "(into this Python), or point --calvin-python at a Python where `import calvin_env` works"
-)
 
 # calvin_env Tasks config (new_playtable_tasks.yaml, calvin.md §2.5): task -> [method, *args], in id order.
 _C = ("red", "blue", "pink")
@@ -165,7 +157,7 @@ def _package_conf() -> Path:
     return Path(calvin_env.__file__).resolve().parents[1] / "conf"
 
 
-def _one_line(e: BaseException) -> str:
+def one_line(e: BaseException) -> str:
     """The innermost cause of ``e`` as one line (hydra wraps constructor errors in multi-line text)."""
     while e.__cause__ is not None or (e.__context__ is not None and not e.__suppress_context__):
         e = e.__cause__ or e.__context__  # type: ignore[assignment]
@@ -227,7 +219,7 @@ class CalvinCore:
                 "calvin_env could not load pybullet's EGL renderer plugin; use --renderer tiny"
             ) from None
         except Exception as e:
-            msg = _one_line(e)
+            msg = one_line(e)
             if "InvalidGitRepositoryError" in msg or "not a repo" in msg:
                 raise RuntimeError(
                     f"calvin_env at {_package_conf().parent} is not a git checkout (it reads its own commit "
@@ -402,225 +394,9 @@ def serve_stdio(core_factory: Any) -> None:
     try:
         core = core_factory()
     except Exception as e:
-        send_message(out, {"ok": False, "error": _one_line(e)})
+        send_message(out, {"ok": False, "error": one_line(e)})
         return
     serve(core, sys.stdin.buffer, out)
-
-
-# ----------------------------------------------------------------------------------------- gevrm side
-
-
-def render_fingerprint(obs: dict[str, Any]) -> dict[str, Any]:
-    """Hash and mean colour of chain 0's first clean static frame, as the builtin env records it."""
-    import hashlib
-
-    img = obs.get("rgb_obs", {}).get("rgb_static")
-    if img is None:
-        return {"frame": None, "reason": "no static camera (--static-size 0)"}
-    return {
-        "frame": f"chain 0 start, static camera, {img.shape[1]}x{img.shape[0]}",
-        "sha256": hashlib.sha256(np.ascontiguousarray(img).tobytes()).hexdigest()[:16],
-        "mean_rgb": [round(float(v), 3) for v in img.reshape(-1, 3).mean(axis=0)],
-    }
-
-
-class _CalvinEvalEnv:
-    """The EvalEnv half shared by both modes: CALVIN's initial states and the render fingerprint."""
-
-    def _reset_state(self, robot_obs: np.ndarray, scene_obs: np.ndarray) -> dict[str, Any]:
-        raise NotImplementedError
-
-    def reset_to(self, condition: dict[str, Any]) -> dict[str, Any]:
-        from gevrm_cli.evaluation.sequences import calvin_scene_state
-
-        return self._reset_state(*calvin_scene_state(condition))
-
-    def _fingerprint(self) -> dict[str, Any]:
-        # harmless for what follows: every reset starts from a cleared simulator (CalvinCore.reset)
-        from gevrm_cli.evaluation.sequences import get_sequences
-
-        return render_fingerprint(self.reset_to(get_sequences()[0][0]))
-
-
-class CalvinSubprocessEnv(_CalvinEvalEnv):
-    """EvalEnv speaking the pipe protocol to a server process (``command``)."""
-
-    raw = None  # nothing privileged crosses the process boundary
-
-    def __init__(self, command: list[str]) -> None:
-        from gevrm_cli.errors import GevrmError
-
-        self.command = command
-        try:
-            self.proc = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
-        except OSError as e:
-            raise GevrmError(f"{command[0]}: cannot start the calvin_env server: {e}") from None
-        self._call({"cmd": "hello"})
-        self.render_fingerprint = self._fingerprint()
-
-    def _call(self, header: dict[str, Any], arrays: dict[str, np.ndarray] | None = None) -> tuple[dict, dict]:
-        from gevrm_cli.errors import GevrmError
-
-        try:
-            send_message(self.proc.stdin, header, arrays)
-            reply, out = recv_message(self.proc.stdout)
-        except (EOFError, BrokenPipeError, OSError) as e:
-            code = self.proc.poll()
-            raise GevrmError(
-                f"{self.command[0]}: calvin_env server stopped (exit code {code}, {e}); "
-                f"its stderr is above. Install hint: {INSTALL_HINT}"
-            ) from None
-        if not reply.get("ok"):
-            if header["cmd"] == "hello":
-                raise GevrmError(
-                    f"{self.command[0]}: calvin_env server failed to start: {reply.get('error')}"
-                )
-            raise RuntimeError(f"calvin_env server: {reply.get('error')}")
-        return reply, out
-
-    def _reset_state(self, robot_obs: np.ndarray, scene_obs: np.ndarray) -> dict[str, Any]:
-        return unflatten_obs(
-            self._call({"cmd": "reset"}, {"robot_obs": robot_obs, "scene_obs": scene_obs})[1]
-        )
-
-    def step(self, action: np.ndarray) -> dict[str, Any]:
-        return unflatten_obs(self._call({"cmd": "step"}, {"action": np.asarray(action, dtype=np.float64)})[1])
-
-    def start_subtask(self) -> None:
-        self._call({"cmd": "start_subtask"})
-
-    def solved(self, task: str) -> bool:
-        return bool(self._call({"cmd": "solved", "task": task})[0]["solved"])
-
-    def describe(self) -> dict[str, Any]:
-        info = self._call({"cmd": "describe"})[0]["describe"]
-        return {**info, "mode": "out-of-process", "render_fingerprint": self.render_fingerprint}
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                self._call({"cmd": "close"})
-            except Exception:
-                pass
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-
-
-class CalvinInProcessEnv(_CalvinEvalEnv):
-    """EvalEnv on calvin_env imported into this process."""
-
-    def __init__(self, root: str | Path, **options: Any) -> None:
-        from gevrm_cli.errors import GevrmError
-
-        try:
-            self.core = CalvinCore(root, **options)
-        except Exception as e:
-            raise GevrmError(f"{root}: {_one_line(e)}") from None
-        self.raw = self.core.env
-        self.render_fingerprint = self._fingerprint()
-
-    def _reset_state(self, robot_obs: np.ndarray, scene_obs: np.ndarray) -> dict[str, Any]:
-        return self.core.reset(robot_obs, scene_obs)
-
-    def step(self, action: np.ndarray) -> dict[str, Any]:
-        return self.core.step(action)
-
-    def start_subtask(self) -> None:
-        self.core.start_subtask()
-
-    def solved(self, task: str) -> bool:
-        return self.core.solved(task)
-
-    def describe(self) -> dict[str, Any]:
-        return {**self.core.describe(), "mode": "in-process", "render_fingerprint": self.render_fingerprint}
-
-    def close(self) -> None:
-        self.core.close()
-
-
-def server_command(python: str | Path, root: str | Path, **options: Any) -> list[str]:
-    """The server's command line; ``options`` are CalvinCore's keyword arguments (None: its default)."""
-    cmd = [str(python), "-u", str(Path(__file__).resolve()), "serve", "--root", str(root)]
-    for k, v in options.items():
-        if v is not None:
-            cmd += [f"--{k.replace('_', '-')}", str(v)]
-    return cmd
-
-
-def core_options(cfg: Any) -> dict[str, Any]:
-    """CalvinCore's keyword arguments from an EvalConfig: every camera/renderer flag is honoured."""
-    return {
-        "renderer": cfg.renderer,
-        "static_size": cfg.static_size,
-        "gripper_size": cfg.gripper_size,
-        "conf_repo": getattr(cfg, "calvin_env_repo", None),
-    }
-
-
-def check_root(root: str | Path) -> None:
-    """Refuse, here and in one line, a ``--calvin-root`` calvin_env could not evaluate on."""
-    from gevrm_cli.errors import ConfigError
-
-    try:
-        kind, path = find_split(Path(root))
-    except FileNotFoundError as e:
-        raise ConfigError("calvin_root", str(root), str(e).split(": ", 1)[-1]) from None
-    info = path / "scene_info.npy"
-    if kind == "bare" and info.is_file():
-        from gevrm_cli.data.safe_pickle import load_npy
-
-        scenes = load_npy(info)
-        if isinstance(scenes, dict) and scenes and EVAL_SCENE not in scenes:
-            raise ConfigError(
-                "calvin_root", str(path), f"holds {', '.join(map(str, scenes))}; CALVIN evaluates on "
-                f"{EVAL_SCENE} (pass the validation split of task_D_D or task_ABC_D)",
-            )  # fmt: skip
-
-
-def make_calvin_env(cfg: Any) -> Any:
-    """The EvalEnv for ``--env calvin``: out of process with --calvin-python, else in process."""
-    import importlib.util
-
-    from gevrm_cli.errors import ConfigError, MissingPackageError
-
-    if cfg.scene != "D":
-        raise ConfigError(
-            "scene", cfg.scene, "CALVIN's initial conditions exist for scene D only (mees/calvin#79)"
-        )
-    if cfg.button_bug is False:
-        raise ConfigError(
-            "button_bug",
-            cfg.button_bug,
-            "applies to the builtin env; calvin_env resets its button its own way",
-        )
-    check_root(cfg.calvin_root)
-    if cfg.calvin_python is not None:
-        return CalvinSubprocessEnv(server_command(cfg.calvin_python, cfg.calvin_root, **core_options(cfg)))
-    if importlib.util.find_spec("calvin_env") is None:
-        raise MissingPackageError("calvin_env", INSTALL_HINT)
-    return CalvinInProcessEnv(cfg.calvin_root, **core_options(cfg))
-
-
-def probe(python: str | Path, root: str | Path | None = None, timeout: float = 300) -> dict[str, Any]:
-    """Build a calvin_env env in ``python`` (as an evaluation would) and describe it; never raises.
-
-    Importing is not enough: calvin_env fails at construction when, e.g., it is not a git checkout."""
-    cmd = [str(python), "-u", str(Path(__file__).resolve()), "probe"] + (
-        [] if root is None else ["--root", str(root)]
-    )
-    try:
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
-    except (OSError, subprocess.SubprocessError) as e:
-        return {"ok": False, "error": f"{python}: {e}"}
-    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
-    if p.returncode == 0 and lines:
-        return {"ok": True, "describe": json.loads(lines[-1])}
-    err = next((ln for ln in reversed(p.stdout.splitlines()) if ln.startswith("error: ")), None)
-    if err is None:
-        err = "error: " + ((p.stderr.strip().splitlines() or [f"exit code {p.returncode}"])[-1])
-    return {"ok": False, "error": err[len("error: ") :]}
 
 
 def _main(argv: list[str]) -> int:
@@ -648,7 +424,7 @@ def _main(argv: list[str]) -> int:
             desc = core.describe()
             core.close()
         except Exception as e:
-            out.write(f"error: {_one_line(e)}\n")
+            out.write(f"error: {one_line(e)}\n")
             out.flush()
             return 1
         out.write(json.dumps(desc) + "\n")

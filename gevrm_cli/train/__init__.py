@@ -1,1 +1,2 @@
-"""Training stages: one common loop (trainer.py) used by the VAE, planner and policy stages."""
+"""Training stages: one common loop (trainer.py, `Trainer`; its `TrainConfig` in config.py) used by the VAE,
+planner and policy stages."""

@@ -117,6 +117,7 @@ class Worker:
         return record
 
     def close(self) -> None:
+        """Close the env and the policy's connection; the next ``run`` builds new ones."""
         env, self.env = self.env, None
         if env is not None:
             env.close()

@@ -37,7 +37,8 @@ from gevrm_cli.policies.gevrm.factory import build_policy_model
 from gevrm_cli.policies.gevrm.modeling import GoalConditionedPolicy, robot_delta
 from gevrm_cli.progress import Progress
 from gevrm_cli.sim.lang import task_one_hot
-from gevrm_cli.train.trainer import TrainConfig, TrainResult, train
+from gevrm_cli.train.config import TrainConfig, TrainResult
+from gevrm_cli.train.trainer import train
 
 log = logging.getLogger(__name__)
 

@@ -209,7 +209,10 @@ def test_sample_datasets_stay_out_of_the_commands() -> None:
 
 # The README's Development map, as data: what each folder of gevrm_cli may import besides itself and
 # the shared top-level modules. cli/ may import everything.
-SHARED = {"gevrm_cli", "errors", "utils", "progress", "config", "task_table", "perturb", "locks", "children"}
+SHARED = {
+    "gevrm_cli", "errors", "utils", "progress", "config", "task_table", "instructions", "checkpoint", "perturb",
+    "locks", "children",
+}  # fmt: skip
 MAY_IMPORT: dict[str, set[str]] = {
     "models": {"errors", "utils", "task_table"},  # pure nn.Modules: no progress bars, no I/O layers
     "policies": SHARED | {"models", "data"},

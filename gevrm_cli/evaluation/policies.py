@@ -105,8 +105,8 @@ def _gevrm_policy(checkpoint: str | None = None, device: str = "cpu") -> Any:
     """GEVRM's closed loop (Algorithm 1); ``checkpoint`` is a policy checkpoint or a gevrm YAML.
     Evaluation supplies what needs the simulator: oracle goals and the privileged task input."""
     from gevrm_cli.evaluation.oracle_goals import OracleGoals
+    from gevrm_cli.instructions import instruction_one_hot
     from gevrm_cli.policies.gevrm.factory import load_agent
-    from gevrm_cli.sim.lang import instruction_one_hot
 
     return load_agent(checkpoint, device, oracle=OracleGoals, task_vector=instruction_one_hot)
 

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from gevrm_cli.sim.lang import VAL_INSTRUCTIONS
+from gevrm_cli.instructions import VAL_INSTRUCTIONS
 from gevrm_cli.sim.scene import calvin_initial_states
 
 NUM_SEQUENCES = 1000  # calvin evaluate_policy.py

@@ -36,9 +36,9 @@ import numpy as np
 import yaml
 
 from gevrm_cli.errors import ConfigError, DatasetFormatError
+from gevrm_cli.instructions import TRAIN_INSTRUCTIONS
 from gevrm_cli.progress import Progress, ensure
 from gevrm_cli.sim import scene as sc
-from gevrm_cli.sim.lang import TRAIN_INSTRUCTIONS
 from gevrm_cli.sim.tasks import Tasks
 from gevrm_cli.task_table import TASK_NAMES
 from gevrm_cli.utils import atomic_path, run_metadata, write_json

@@ -31,12 +31,12 @@ from gevrm_cli.data import schema as S
 from gevrm_cli.data.loader import GoalSpec, WindowDataset
 from gevrm_cli.data.reader import GevrmFile
 from gevrm_cli.errors import ConfigError, DatasetFormatError
+from gevrm_cli.instructions import task_one_hot
 from gevrm_cli.models.resnet import load_torchvision_file
 from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig
 from gevrm_cli.policies.gevrm.factory import build_policy_model
 from gevrm_cli.policies.gevrm.modeling import GoalConditionedPolicy, robot_delta
 from gevrm_cli.progress import Progress
-from gevrm_cli.sim.lang import task_one_hot
 from gevrm_cli.train.config import TrainConfig, TrainResult
 from gevrm_cli.train.trainer import train
 

@@ -11,17 +11,17 @@ import torch
 
 from gevrm_cli.config import load_config
 from gevrm_cli.data.writer import DatasetWriter
-from gevrm_cli.policies.gevrm.agent import GevrmPolicy
-from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig, PolicyModelConfig, ScoreNetConfig
-from gevrm_cli.policies.gevrm.factory import build_policy_model, load_policy_model
-from gevrm_cli.policies.gevrm.modeling import robot_delta
-from gevrm_cli.sim.lang import (
+from gevrm_cli.instructions import (
     TRAIN_INSTRUCTIONS,
     VAL_INSTRUCTIONS,
     instruction_one_hot,
     task_for_instruction,
     task_one_hot,
 )
+from gevrm_cli.policies.gevrm.agent import GevrmPolicy
+from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig, PolicyModelConfig, ScoreNetConfig
+from gevrm_cli.policies.gevrm.factory import build_policy_model, load_policy_model
+from gevrm_cli.policies.gevrm.modeling import robot_delta
 from gevrm_cli.task_table import TASK_NAMES
 from gevrm_cli.train.policy import PolicyDataConfig, PolicyDataset, PolicyTrainConfig, train_policy
 from tests.train.conftest import one_thread

@@ -149,7 +149,7 @@ class GevrmPolicy:
 
     ``goals`` may be None only for a policy without images (the privileged-state baseline).
     ``task_vector(instruction)`` gives the ``task`` lowdim input (evaluation passes
-    ``sim.lang.instruction_one_hot``); needed only when the model has that input.
+    ``instructions.instruction_one_hot``); needed only when the model has that input.
     """
 
     def __init__(

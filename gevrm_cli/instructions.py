@@ -1,5 +1,8 @@
 """Instructions for the 34 tasks: training paraphrases (collected play data) and one validation string.
 
+Shared by the benchmark (collection), training (the task one-hot of the privileged `task` input)
+and evaluation (CALVIN's prompts), so it lives beside `task_table`, not inside `sim/`.
+
 The validation instruction of each task is CALVIN's (calvin.md §2.6, ``new_playtable_validation.yaml``,
 element [0]) so `gevrm eval` prompts a policy exactly as the CALVIN protocol does. The training
 paraphrases are our own, written in CALVIN's style, and never contain the validation string (as in

@@ -13,12 +13,15 @@ frame as the goal (goal relabelling, bridge_policy.md A.4).
     s["instruction"], s["task"], s["episode"], s["row"]
 
 The file is opened lazily inside each DataLoader worker (h5py handles cannot cross processes).
-A window costs one hyperslab read per camera into a reused buffer (through a chunk cache sized
-for the window) and one channel split into the (T, 3, H, W) output; low-dim keys come from RAM.
+A window costs, per camera, one pass over the chunks it touches: each chunk is read from a memory
+map of the file, Blosc-decompressed into a reused chunk-sized buffer and split straight into the
+(T, 3, H, W) output (:mod:`gevrm_cli.data.chunks`; other codecs go through one hyperslab read per
+camera with a chunk cache sized for the window). Low-dim keys come from RAM.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -93,6 +96,7 @@ class WindowDataset(torch.utils.data.Dataset):
         self.lang_only, self.seed, self.epoch = lang_only, int(seed), 0
         self.span = (self.window - 1) * self.stride + 1
         self._f: GevrmFile | None = None
+        self._pid = os.getpid()
         self._cams: dict[str, h5py.Dataset] = {}
         self.cache_lowdim_mb = cache_lowdim_mb
         # Blosc threads per chunk (None: leave Blosc's default, one thread or $BLOSC_NTHREADS).
@@ -188,10 +192,15 @@ class WindowDataset(torch.utils.data.Dataset):
 
     # ---------------------------------------------------------------- reading
     def _file(self) -> GevrmFile:
+        if self._f is not None and self._pid != os.getpid():
+            # A forked DataLoader worker inherited the parent's handles (the parent read a sample
+            # first): HDF5 state must not be shared across processes, so this worker opens its own.
+            self._f, self._cams, self._lowdim = None, {}, None
         if self._f is None:
             if self.decode_threads is not None:
                 set_blosc_threads(self.decode_threads)
-            self._f = GevrmFile(self.path)
+            self._pid = os.getpid()
+            self._f = GevrmFile(self.path, decode_threads=self.decode_threads)
             self._cams = {c: self._f.open_camera(c, self.span) for c in self.cameras}
             # Low-dim arrays are small next to images: hold them in RAM (per worker) when they fit,
             # so a window costs one read per camera.

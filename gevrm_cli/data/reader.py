@@ -19,6 +19,7 @@ import numpy as np
 
 from gevrm_cli.data import codecs as _codecs  # noqa: F401  (registers hdf5plugin filters)
 from gevrm_cli.data import schema as S
+from gevrm_cli.data.chunks import DirectCamera, FileMap, direct_camera
 from gevrm_cli.data.codecs import decode_image, split_channels
 from gevrm_cli.errors import DatasetFormatError
 
@@ -86,8 +87,12 @@ def check_format(f: h5py.File, path: str | Path) -> int:
 class GevrmFile:
     """A read-only handle. Open lazily per DataLoader worker (h5py handles must not cross processes)."""
 
-    def __init__(self, path: str | Path, rdcc_nbytes: int = 64 * 2**20) -> None:
+    def __init__(
+        self, path: str | Path, rdcc_nbytes: int = 64 * 2**20, decode_threads: int | None = None
+    ) -> None:
         self.path = Path(path)
+        # Blosc threads per chunk for direct reads (None: $BLOSC_NTHREADS, as the HDF5 filter does).
+        self.decode_threads = decode_threads
         if not self.path.exists():
             raise DatasetFormatError(self.path, "file not found")
         partial = self.path.with_name(self.path.name + ".partial")
@@ -103,6 +108,8 @@ class GevrmFile:
                 self.path, f"not a readable HDF5 file{hint}: {str(e).splitlines()[0]}"
             ) from None
         self._slabs: dict[tuple[int, int], _Hyperslab] = {}
+        self._map = FileMap(self.path)
+        self._direct: dict[str, DirectCamera | None] = {}
         try:
             self.version = check_format(self.f, self.path)
         except DatasetFormatError:
@@ -224,6 +231,9 @@ class GevrmFile:
         ds = self._cam(camera)
         if ds.dtype == np.uint8:
             start, stop, step = slice(start, stop, step).indices(ds.shape[0])  # numpy slice rules
+            direct = self.direct(ds) if step > 0 else None
+            if direct is not None:
+                return direct.read_hwc(start, len(range(start, stop, step)), step)
             out = np.empty((len(range(start, stop, step)), *ds.shape[1:]), np.uint8)
             if len(out):
                 ds.read_direct(out, np.s_[start:stop:step])  # one hyperslab read, no temporaries
@@ -256,7 +266,22 @@ class GevrmFile:
         if ds.dtype != np.uint8:  # per-frame JPEG/PNG bytes: one read, then decode each frame
             frames = [decode_image(b) for b in ds[start:stop:step]]
             return split_channels(np.stack(frames) if frames else np.zeros((0, 1, 1, 3), np.uint8), size)
-        return split_channels(self._slab(ds, len(range(start, stop, step))).read(start, step), size)
+        count = len(range(start, stop, step))
+        direct = self.direct(ds)
+        if direct is not None:
+            if size is None or tuple(size) == direct.frame[:2]:
+                return direct.read_chw(start, count, step)
+            return split_channels(direct.read_hwc(start, count, step), size)
+        return split_channels(self._slab(ds, count).read(start, step), size)
+
+    def direct(self, ds: h5py.Dataset) -> DirectCamera | None:
+        """The direct (no-HDF5) reader of a uint8 camera dataset, or None where h5py must decode
+        (see :mod:`gevrm_cli.data.chunks`); found once per dataset and kept."""
+        name = ds.name
+        if name not in self._direct:
+            threads = self.decode_threads or int(os.environ.get("BLOSC_NTHREADS", "1") or 1)
+            self._direct[name] = direct_camera(ds, self._map, threads)
+        return self._direct[name]
 
     def _slab(self, ds: h5py.Dataset, rows: int) -> _Hyperslab:
         key = (ds.id.id, rows)
@@ -275,6 +300,8 @@ class GevrmFile:
         return int(np.searchsorted(self.episode_starts, row, side="right") - 1)
 
     def close(self) -> None:
+        self._direct.clear()
+        self._map.close()
         if self.f.id.valid:
             self.f.close()
 

@@ -3,10 +3,10 @@ Blosc decompression through c-blosc's thread-safe context API into a reused scra
 HWC → CHW split from that cache-resident scratch into the caller's output.
 
 Why not h5py: a hyperslab read through HDF5 copies every chunk three times (file → filter buffer
-→ chunk cache → the selection) and holds HDF5's global lock throughout; profiling one 16-frame
-window put those copies at about half its cost. Here a chunk is read once (from the page cache,
-by the memory map), decompressed once into a buffer that stays in the CPU cache, and split once
-into the output.
+→ chunk cache → the selection) under HDF5's global lock. Here a chunk is read once (from the page
+cache, through the memory map) and decompressed once, straight into a reused window buffer (whole
+chunks) or a chunk-sized scratch (the window's edge chunks); one channel split then writes the
+output. bench/README.md has the measured costs.
 
 Only layouts whose bytes are plain frames are read this way: contiguous storage, or chunks of
 whole frames ``(c, H, W, C)`` that are stored raw or through the Blosc filter (id 32001; any

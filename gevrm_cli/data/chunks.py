@@ -43,9 +43,8 @@ def blosc_lib() -> ctypes.CDLL | None:
         import hdf5plugin
     except ImportError:  # pragma: no cover - hdf5plugin is a dependency
         return None
-    path = Path(hdf5plugin.PLUGIN_PATH) / "libh5blosc.so"
     try:
-        lib = ctypes.CDLL(str(path))
+        lib = ctypes.CDLL(str(Path(hdf5plugin.PLUGIN_PATH) / "libh5blosc.so"))
         dec = lib.blosc_decompress_ctx
         sizes = lib.blosc_cbuffer_sizes
     except (OSError, AttributeError) as e:

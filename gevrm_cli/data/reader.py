@@ -280,7 +280,12 @@ class GevrmFile:
         name = ds.name
         if name not in self._direct:
             threads = self.decode_threads or int(os.environ.get("BLOSC_NTHREADS", "1") or 1)
-            self._direct[name] = direct_camera(ds, self._map, threads)
+            try:
+                self._map.array  # noqa: B018  (maps the file; some file systems cannot)
+            except (OSError, ValueError):
+                self._direct[name] = None
+            else:
+                self._direct[name] = direct_camera(ds, self._map, threads)
         return self._direct[name]
 
     def _slab(self, ds: h5py.Dataset, rows: int) -> _Hyperslab:

@@ -126,6 +126,11 @@ def test_opentsne_keeps_the_exact_neighbourhoods(method: str) -> None:
     labels = [str(v) for v in lab]
     assert knn_accuracy(fast, labels) >= knn_accuracy(ref, labels) - 0.02 >= 0.9
     assert kl_divergence(x, fast, 30) <= 1.15 * kl_divergence(x, ref, 30)
+    # trustworthiness (Venna & Kaski): are 2-D neighbours true neighbours? within 0.01 of exact
+    from sklearn.manifold import trustworthiness
+
+    t_ref, t_fast = trustworthiness(x, ref, n_neighbors=10), trustworthiness(x, fast, n_neighbors=10)
+    assert t_ref > 0.9 and t_fast >= t_ref - 0.01, (t_ref, t_fast)
 
 
 def test_method_choice_and_blocked_neighbours() -> None:

@@ -33,22 +33,61 @@ FRAME_UNIT = "pixel frames"
 LATENT_UNIT = "latent frames"
 
 
-def validate_algorithm1(goal_frames: int, condition_frames: int, replan_every: int, goal_offset: int) -> None:
-    """Raise a one-line ConfigError unless every goal of a plan is a generated future frame."""
+def parse_goal_select(text: str) -> tuple[str, int]:
+    """``next`` | ``hold`` | ``final`` | ``offset:k`` → (kind, k)."""
+    if text in ("next", "hold", "final"):
+        return text, 0
+    kind, _, k = text.partition(":")
+    if kind == "offset" and k.isdigit() and int(k) >= 1:
+        return "offset", int(k)
+    raise ValueError(f"goal_select={text!r}: expected next, hold, final or offset:k with k >= 1")
+
+
+def steps_needed(goal_select: str, replan_every: int, goal_offset: int = 0) -> int:
+    """Control steps past the plan's start that the goals of one re-plan interval reach: ``next``
+    tracks step l + 1 + goal_offset for l < replan_every, ``offset:k`` step l + k, ``hold`` the
+    interval's end, ``final`` only the plan's last frame."""
+    select, k = parse_goal_select(goal_select)
+    return {"next": replan_every + goal_offset, "offset": replan_every - 1 + k, "hold": replan_every}.get(
+        select, 1
+    )
+
+
+def validate_algorithm1(
+    goal_frames: int,
+    condition_frames: int,
+    replan_every: int,
+    goal_offset: int = 0,
+    goal_select: str = "next",
+    plan_stride: int = 1,
+) -> None:
+    """Raise a one-line ConfigError unless every goal of a plan is a generated future frame.
+
+    The one check of a plan's length, used by the agent's config (`GevrmPolicyConfig`) and by tests;
+    ``plan_stride`` is the planner's frame interval (control steps between generated frames)."""
     if condition_frames < 1:
         raise ConfigError("condition_frames", condition_frames, "must be >= 1 (pixel frames)")
     if replan_every < 1:
         raise ConfigError("replan_every", replan_every, "must be >= 1 (control steps)")
     if goal_offset < 0:
         raise ConfigError("goal_offset", goal_offset, "must be >= 0 (frames ahead)")
+    if plan_stride < 1:
+        raise ConfigError("plan_stride", plan_stride, "must be >= 1 (control steps per generated frame)")
     future = goal_frames - condition_frames
-    if future < replan_every + goal_offset:
+    need = steps_needed(goal_select, replan_every, goal_offset)
+    if future * plan_stride < need:
+        per = f" x plan_stride {plan_stride} steps" if plan_stride > 1 else ""
+        why = (
+            f"replan_every {replan_every} + goal_offset {goal_offset}"
+            if parse_goal_select(goal_select)[0] == "next"
+            else f"the {need} steps goal_select={goal_select} needs with replan_every {replan_every}"
+        )
         raise ConfigError(
             "goal_frames",
             goal_frames,
-            f"{goal_frames} - {condition_frames} condition frames = {future} future frames < replan_every "
-            f"{replan_every} + goal_offset {goal_offset}: later steps of each plan would track a clamped goal "
-            f"(raise goal_frames to >= {condition_frames + replan_every + goal_offset}, pixel frames)",
+            f"{goal_frames} - {condition_frames} condition frames = {future} future frames{per} < {why}: "
+            f"later steps of each plan would track a clamped goal (raise goal_frames to >= "
+            f"{condition_frames + -(-need // plan_stride)}, pixel frames, or lower replan_every)",
         )
 
 

@@ -61,3 +61,18 @@ def test_paper_recipe_plans_51_frames_and_validates() -> None:
     p = load_config(PlannerTrainConfig, "recipes/calvin_abc_d/planner.yaml", data="x.h5")
     assert p.clips.frames == c.goal_frames
     assert check_planner_condition(p.planner, c.condition_frames, c.goal_frames)["train_mask_rate"] >= 0.25
+
+
+def test_the_agent_config_refuses_a_short_plan_through_the_same_check() -> None:
+    """GevrmPolicyConfig has no check of its own: its errors are validate_algorithm1's, stride included."""
+    from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig
+
+    GevrmPolicyConfig(goal_frames=17, goal_select="final")  # a final-frame goal needs one frame
+    GevrmPolicyConfig(goal_frames=17, goal_select="next", plan_stride=4)  # 12 frames x 4 steps >= 20
+    with pytest.raises(ConfigError, match="12 future frames < replan_every 20 \\+ goal_offset 0"):
+        GevrmPolicyConfig(goal_frames=17, goal_select="next")
+    with pytest.raises(ConfigError, match=r"x plan_stride 2 steps < the 29 steps goal_select=offset:10"):
+        GevrmPolicyConfig(goal_frames=17, goal_select="offset:10", plan_stride=2)
+    with pytest.raises(ConfigError, match=r">= 20, pixel frames"):  # ceil(29 / 2) = 15 frames after 5
+        GevrmPolicyConfig(goal_frames=17, goal_select="offset:10", plan_stride=2)
+    GevrmPolicyConfig(goal_frames=17, goal_select="next", goals="oracle")  # no plan: nothing to check

@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+from gevrm_cli.models.algorithm1 import parse_goal_select, validate_algorithm1
 from gevrm_cli.models.alignment import AlignmentConfig
 from gevrm_cli.models.resnet import ResNetConfig
 
@@ -218,24 +219,14 @@ class GevrmPolicyConfig:
             )
         if self.goal_offset < 0 or self.temperature < 0:
             raise ValueError("goal_offset and temperature must be >= 0")
-        select, k = parse_goal_select(self.goal_select)
+        parse_goal_select(self.goal_select)
         if self.ensemble is not None and (self.ensemble < 0 or self.action_chunk != 1):
             raise ValueError(f"ensemble={self.ensemble}: needs ensemble >= 0 and action_chunk=1")
-        # Algorithm 1 must never run past its plan: every local step of the re-plan interval needs its
-        # own generated frame (else the goal is clamped at, or behind, the present).
-        future = self.goal_frames - self.condition_frames
-        need = {"next": self.replan_every + self.goal_offset, "offset": self.replan_every - 1 + k}.get(
-            select, self.replan_every if select == "hold" else 1
-        )
-        if self.plan_stride is not None and self.plan_stride < 1:
+        if self.goals == "planner":  # Algorithm 1 must never run past its plan (a clamped goal)
+            validate_algorithm1(self.goal_frames, self.condition_frames, self.replan_every, self.goal_offset,
+                                self.goal_select, self.plan_stride or 1)  # fmt: skip
+        elif self.plan_stride is not None and self.plan_stride < 1:
             raise ValueError(f"plan_stride={self.plan_stride}: must be >= 1")
-        stride = self.plan_stride or 1
-        if self.goals == "planner" and future * stride < need:
-            raise ValueError(
-                f"goal_frames={self.goal_frames} - condition_frames={self.condition_frames} = {future} "
-                f"generated frames (x plan_stride {stride} steps), but goal_select={self.goal_select} "
-                f"with replan_every={self.replan_every} needs {need} steps: raise goal_frames or lower replan_every"
-            )
 
     def goal_steps_ahead(self, since_plan: int) -> int | None:
         """Control steps after the plan's start whose frame is the goal at local step ``since_plan``
@@ -255,16 +246,6 @@ class GevrmPolicyConfig:
             return n_future - 1
         j = -(-ahead // stride) - 1  # the first generated frame at or after that step
         return max(0, min(j, n_future - 1))
-
-
-def parse_goal_select(text: str) -> tuple[str, int]:
-    """``next`` | ``hold`` | ``final`` | ``offset:k`` → (kind, k)."""
-    if text in ("next", "hold", "final"):
-        return text, 0
-    kind, _, k = text.partition(":")
-    if kind == "offset" and k.isdigit() and int(k) >= 1:
-        return "offset", int(k)
-    raise ValueError(f"goal_select={text!r}: expected next, hold, final or offset:k with k >= 1")
 
 
 __all__ = [

@@ -162,7 +162,7 @@ def arms(perturb: str, severity: Any = PAPER, paired: bool = False) -> list[Arm]
 
 
 def component_id(component: str) -> int:
-    """The spawn-key id of a perturbation (1-5 for the paper's five, as `runner.seed_for` uses)."""
+    """The spawn-key id of a perturbation (1-5 for the paper's five, as `worker.seed_for` uses)."""
     if component in PERTURBATIONS:
         return 1 + PERTURBATIONS.index(component)
     if component in scene_kinds():

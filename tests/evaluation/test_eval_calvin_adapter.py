@@ -198,13 +198,13 @@ def test_the_task_table_reaches_the_server_at_start_up(
     )
     env.close()
     argv = json.loads(argv_file.read_text())
-    assert argv[:3] == ["-u", os.path.abspath(ad.__file__), "serve"]
+    assert argv[:3] == ["-u", os.path.abspath(server.__file__), "serve"]
 
     built: list[dict] = []
-    monkeypatch.setattr(ad, "serve_stdio", lambda factory: built.append(factory()))
-    monkeypatch.setattr(ad, "CalvinCore", lambda root, **kw: {"root": root, **kw})
-    assert ad._main(argv[2:]) == 0
+    monkeypatch.setattr(server, "serve_stdio", lambda factory: built.append(factory()))
+    monkeypatch.setattr(server, "CalvinCore", lambda root, **kw: {"root": root, **kw})
+    assert server._main(argv[2:]) == 0
     assert built[0]["tasks"] == TASK_SPECS and list(built[0]["tasks"]) == list(TASK_SPECS)
     assert built[0]["root"] == str(tmp_path) and built[0]["renderer"] == "tiny"
     with pytest.raises(SystemExit):  # a server without a table would judge nothing
-        ad._main(["serve", "--root", str(tmp_path)])
+        server._main(["serve", "--root", str(tmp_path)])

@@ -121,9 +121,11 @@ def test_reset_drops_queued_actions_and_goals():
 
 def test_a_plan_too_short_for_the_replan_interval_is_refused():
     # Algorithm 1's old defaults: 17 frames, 5 condition frames -> 12 goals for a 20-step interval
-    with pytest.raises(ValueError, match="needs 20"):
+    from gevrm_cli.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="12 future frames < replan_every 20 \\+ goal_offset 0"):
         GevrmPolicyConfig(goal_frames=17, condition_frames=5, replan_every=20)
-    with pytest.raises(ValueError, match="needs 110"):
+    with pytest.raises(ConfigError, match="replan_every 100 \\+ goal_offset 10.*>= 111"):
         GevrmPolicyConfig(replan_every=100, goal_offset=10, condition_frames=1, goal_frames=9)
     GevrmPolicyConfig(
         goal_frames=17, condition_frames=5, replan_every=20, goals="oracle"

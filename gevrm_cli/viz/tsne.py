@@ -54,8 +54,9 @@ class TSNEConfig:
     """Seed of the tiny jitter added to the PCA initialisation (and of openTSNE's neighbour search)."""
     method: str = "auto"
     """exact (numpy, O(N²)), bh (Barnes–Hut), fft (interpolation) or auto (see the module doc)."""
-    n_jobs: int = 1
-    """Threads for openTSNE; 0 = all cores torch may use (1 measured 3x faster on a shared 2-core box)."""
+    n_jobs: int = 0
+    """Threads for openTSNE; 0 = all cores torch may use. On an idle 2-core box 2 threads beat 1
+    (1000 points BH 4.3 vs 7.2 s, 20 000 FFT 91 s); on a box shared with other jobs 1 can be faster."""
 
     def __post_init__(self) -> None:
         if self.perplexity <= 0:

@@ -104,10 +104,7 @@ def demo(
 
     for name, ev in rep["eval"].items():
         for row in eval_rows(name, ev):
-            label = name if list(ev["arms"]) == ["clean"] else row[0]  # the arm only when there are several
-            t.add_row(
-                label, *row[1:7], row[7].split(" ")[0], row[8]
-            )  # report.md has the avg. length interval
+            t.add_row(*row)
     out.print(t)
     gm = rep["goal_metrics"]
     if gm:

@@ -32,11 +32,12 @@ def _fmt_ci(ci: list[float] | None) -> str:
     return f"{ci[0]:.2f}–{ci[1]:.2f}" if ci else ""
 
 
-def _policy_cells(label: str, a: dict[str, Any]) -> list[str]:
-    """One policy in the paper's Table 2/3 layout: success for 1..5 chained instructions, avg. length."""
+def _policy_cells(label: str, a: dict[str, Any], avg_ci: bool = True) -> list[str]:
+    """One policy in the paper's Table 2/3 layout: success for 1..5 chained instructions, avg. length
+    (with its interval unless ``avg_ci`` is False), first-subtask success with its Wilson interval."""
     sr, n = a.get("chain_sr", {}), int(a.get("n", 0))
     cells = [label, str(n)] + [f"{100 * sr.get(str(k), 0.0):.0f}%" for k in range(1, 6)]
-    ci = a.get("avg_len_ci95")
+    ci = a.get("avg_len_ci95") if avg_ci else None
     cells.append(f"{a.get('avg_len', 0.0):.2f}" + (f" ({max(ci[0], 0.0):.2f}–{ci[1]:.2f})" if ci else ""))
     ci1 = (a.get("chain_sr_ci95") or {}).get("1")
     first = f"{round(sr.get('1', 0.0) * n)}/{n}"
@@ -45,8 +46,13 @@ def _policy_cells(label: str, a: dict[str, Any]) -> list[str]:
 
 
 def eval_rows(name: str, res: dict[str, Any]) -> list[list[str]]:  # terminal summary
-    """Rows of the terminal summary, one per arm of one evaluation (same cells as report.md)."""
-    return [_policy_cells(f"{name} ({arm})", a) for arm, a in res.get("arms", {}).items()]
+    """Rows of the terminal summary, one per arm of one evaluation: report.md's cells without the
+    avg.-length interval (80 columns); the arm is named only when there are several."""
+    arms = res.get("arms", {})
+    return [
+        _policy_cells(name if list(arms) == ["clean"] else f"{name} ({arm})", a, avg_ci=False)
+        for arm, a in arms.items()
+    ]
 
 
 def _step_time(eval_dir: Path) -> float | None:

@@ -56,6 +56,20 @@ def blosc_lib() -> ctypes.CDLL | None:
     # void blosc_cbuffer_sizes(const void *cbuffer, size_t *nbytes, size_t *cbytes, size_t *blocksize)
     sizes.argtypes = [ctypes.c_void_p] + [ctypes.POINTER(ctypes.c_size_t)] * 3
     sizes.restype = None
+    try:
+        comp, names = lib.blosc_compress_ctx, lib.blosc_compcode_to_compname
+    except AttributeError as e:
+        log.info("direct Blosc reads disabled (%s): h5py decodes", e)
+        return None
+    # int blosc_compress_ctx(int clevel, int doshuffle, size_t typesize, size_t nbytes,
+    #     const void *src, void *dest, size_t destsize, const char *compressor,
+    #     size_t blocksize, int numinternalthreads)
+    comp.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_size_t, ctypes.c_size_t, ctypes.c_void_p]
+    comp.argtypes += [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_char_p, ctypes.c_size_t, ctypes.c_int]
+    comp.restype = ctypes.c_int
+    # int blosc_compcode_to_compname(int compcode, const char **compname)
+    names.argtypes = [ctypes.c_int, ctypes.POINTER(ctypes.c_char_p)]
+    names.restype = ctypes.c_int
     return lib
 
 
@@ -247,6 +261,122 @@ def _storage(ds: h5py.Dataset) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]
     return rows, offsets, sizes, raw
 
 
+BLOSC_MAX_OVERHEAD = 16  # c-blosc's header: a chunk never grows by more (it is stored "memcpyed")
+
+
+def compress_chunk(
+    frames: np.ndarray, params: tuple[bytes, int, int] | None, out: np.ndarray | None = None
+) -> np.ndarray:
+    """The bytes (1-D uint8) HDF5 stores for one whole chunk of uint8 frames: c-blosc with
+    ``params`` (compressor, clevel, shuffle), as the Blosc filter writes them, or raw (``params``
+    None). With ``out``, the result is a view of it (valid until its next use)."""
+    src = np.ascontiguousarray(frames, dtype=np.uint8)
+    if params is None:
+        return src.reshape(-1)
+    lib = blosc_lib()
+    if lib is None:  # ChunkAppender.for_dataset checks this first
+        raise RuntimeError("c-blosc is not available")
+    # Room for exactly nbytes + 16: c-blosc then either compresses into it or stores the chunk
+    # as is. (Given more, it keeps compressed output that is larger than the input.)
+    need = src.nbytes + BLOSC_MAX_OVERHEAD
+    if out is None:
+        out = np.empty(need, np.uint8)
+    elif len(out) < need or not out.flags.c_contiguous:
+        raise ValueError(f"output buffer of {len(out)} bytes, need {need} contiguous")
+    name, level, shuffle = params
+    n = lib.blosc_compress_ctx(
+        level, shuffle, 1, src.nbytes, src.ctypes.data, out.ctypes.data, need, name, 0, 1
+    )
+    if n <= 0:  # cannot happen with the overhead reserved; never write a bad chunk
+        raise RuntimeError(f"c-blosc failed to compress a chunk ({n})")
+    return out[:n]
+
+
+def blosc_params(ds: h5py.Dataset) -> tuple[bytes, int, int] | bool | None:
+    """(compressor, clevel, shuffle) of a dataset stored with Blosc alone, None if it has no
+    filter, False if its chunks cannot be written here (other filters, or no c-blosc)."""
+    dcpl = ds.id.get_create_plist()
+    filters = [dcpl.get_filter(i) for i in range(dcpl.get_nfilters())]
+    if not filters:
+        return None
+    lib = blosc_lib()
+    if len(filters) != 1 or filters[0][0] != BLOSC_FILTER or lib is None or len(filters[0][2]) < 7:
+        return False
+    cd = filters[0][2]  # hdf5-blosc's cd_values: versions, typesize, chunk bytes, clevel, shuffle, code
+    name = ctypes.c_char_p()
+    if lib.blosc_compcode_to_compname(int(cd[6]), ctypes.byref(name)) < 0 or not name.value:
+        return False
+    return (name.value, int(cd[4]), int(cd[5]))
+
+
+class ChunkAppender:
+    """Appends rows to a uint8 (N, H, W, C) camera dataset chunk by chunk, written with
+    ``write_direct_chunk``: whole chunks are compressed here (c-blosc, with the dataset's own
+    compressor, level and shuffle) or written raw, and never pass through HDF5's chunk cache.
+
+    Why: in a 2-worker RLDS ingest the writer process is the serial stage, and h5py's writes of
+    partial chunks through the cache (copy in, read-modify-write at every block boundary,
+    compress on eviction) were most of its CPU. Rows that do not yet fill a chunk wait in a
+    carry buffer; :meth:`flush` writes them through h5py (a partial chunk, as HDF5 stores the
+    last one anyway), and the next :meth:`append` completes that chunk and replaces it directly.
+    """
+
+    def __init__(self, ds: h5py.Dataset, params: tuple[bytes, int, int] | None) -> None:
+        self.ds, self.params = ds, params  # params: (compressor, clevel, shuffle), None = raw
+        self.rows = int(ds.chunks[0])
+        self.frame = tuple(int(s) for s in ds.shape[1:])
+        self.chunk_bytes = self.rows * int(np.prod(self.frame))
+        self._carry = np.empty((self.rows, *self.frame), np.uint8)
+        self._carry_n = 0  # rows held, from the chunk boundary ``self._carry_row``
+        self._carry_row = -1
+        self._out = np.empty(self.chunk_bytes + BLOSC_MAX_OVERHEAD, np.uint8)
+
+    def _write_chunk(self, row: int, frames: np.ndarray) -> None:
+        self.ds.id.write_direct_chunk((row, 0, 0, 0), compress_chunk(frames, self.params, self._out))
+
+    def append(self, n0: int, frames: np.ndarray) -> None:
+        """Write ``frames`` at rows ``n0`` … (the dataset is already resized to hold them)."""
+        t = len(frames)
+        if t == 0:
+            return
+        first = n0 - n0 % self.rows  # chunk boundary at or before n0
+        if self._carry_row != first or self._carry_row + self._carry_n != n0:
+            # No carry for this chunk (first append, or after a resume): what is stored is it.
+            self._carry_row, self._carry_n = first, n0 - first
+            if self._carry_n:
+                self.ds.read_direct(self._carry, np.s_[first:n0], np.s_[: self._carry_n])
+        i = 0
+        if self._carry_n:  # complete the carried chunk
+            k = min(t, self.rows - self._carry_n)
+            self._carry[self._carry_n : self._carry_n + k] = frames[:k]
+            self._carry_n += k
+            i = k
+            if self._carry_n < self.rows:
+                return
+            self._write_chunk(self._carry_row, self._carry)
+            self._carry_row, self._carry_n = self._carry_row + self.rows, 0
+        while t - i >= self.rows:
+            self._write_chunk(n0 + i, frames[i : i + self.rows])
+            i += self.rows
+        self._carry_row = n0 + i
+        self._carry_n = t - i
+        self._carry[: self._carry_n] = frames[i:]
+
+    def flush(self) -> None:
+        """Store the carried rows (a partial chunk, through h5py) so they are durable."""
+        if self._carry_n:
+            self.ds[self._carry_row : self._carry_row + self._carry_n] = self._carry[: self._carry_n]
+
+    @staticmethod
+    def for_dataset(ds: h5py.Dataset) -> ChunkAppender | None:
+        """An appender for a chunked uint8 camera dataset stored raw or with Blosc alone, or None
+        (other filters, or no c-blosc: h5py writes)."""
+        if ds.dtype != np.uint8 or ds.ndim != 4 or ds.chunks is None or tuple(ds.chunks[1:]) != ds.shape[1:]:
+            return None
+        params = blosc_params(ds)
+        return None if params is False else ChunkAppender(ds, params)  # type: ignore[arg-type]
+
+
 def direct_camera(ds: h5py.Dataset, fmap: FileMap, threads: int = 1) -> DirectCamera | None:
     """A :class:`DirectCamera` for ``ds``, or None where h5py must decode (see the module doc)."""
     if ds.dtype != np.uint8 or ds.ndim != 4:
@@ -262,4 +392,13 @@ def direct_camera(ds: h5py.Dataset, fmap: FileMap, threads: int = 1) -> DirectCa
     return DirectCamera(fmap, tuple(ds.shape), rows, offsets, sizes, raw, threads)
 
 
-__all__ = ["BLOSC_FILTER", "DirectCamera", "FileMap", "blosc_lib", "direct_camera"]
+__all__ = [
+    "BLOSC_FILTER",
+    "ChunkAppender",
+    "DirectCamera",
+    "FileMap",
+    "blosc_lib",
+    "blosc_params",
+    "compress_chunk",
+    "direct_camera",
+]

@@ -30,6 +30,7 @@ import numpy as np
 
 from gevrm_cli import __version__
 from gevrm_cli.data import schema as S
+from gevrm_cli.data.chunks import ChunkAppender, FileMap, direct_camera
 from gevrm_cli.data.codecs import check_codec, encode_frames, filter_kwargs, lowdim_codec
 from gevrm_cli.data.stats import array_stats, image_stats
 from gevrm_cli.errors import ConfigError, DatasetFormatError
@@ -83,6 +84,13 @@ class DatasetWriter:
         self._ep_meta: tuple[str, str] | None = None
         # Per camera: has a nonzero pixel been written (None: unknown, e.g. JPEG bytes)?
         self._nonzero: dict[str, bool | None] = {}
+        # Episode and language rows wait here until the next commit: one resize per index
+        # dataset per commit instead of five per row (those resizes were ~8 % of the writer's CPU
+        # in a 2-worker RLDS ingest, where the writer is the serial stage).
+        self._pending_eps: list[tuple[int, int, int, str]] = []
+        self._pending_lang: list[tuple[int, int, int, str, str]] = []
+        self._appenders: dict[str, ChunkAppender | None] = {}  # per camera, see ChunkAppender
+        self._handles: dict[str, tuple[h5py.Dataset, tuple[int, ...]]] = {}  # see _lowdim
 
         if self.path.exists() and not overwrite and not resume:
             raise DatasetFormatError(self.path, "output exists (use --overwrite to replace it)")
@@ -163,6 +171,16 @@ class DatasetWriter:
         return out
 
     def _lowdim(self, key: str, value: np.ndarray) -> h5py.Dataset:
+        # Handles are kept: h5py's group lookups and attribute reads were ~15 % of the writer's
+        # CPU with short blocks (a dataset's row shape never changes, so one check suffices).
+        known = self._handles.get(f"{S.FRAMES}/{key}")
+        if known is not None and known[1] == value.shape[1:]:
+            return known[0]
+        ds = self._lowdim_dataset(key, value)
+        self._handles[f"{S.FRAMES}/{key}"] = (ds, tuple(value.shape[1:]))
+        return ds
+
+    def _lowdim_dataset(self, key: str, value: np.ndarray) -> h5py.Dataset:
         g = self.f[S.FRAMES]
         if key in g:
             ds = g[key]
@@ -182,6 +200,14 @@ class DatasetWriter:
         )
 
     def _camera(self, name: str, shape: tuple[int, ...]) -> h5py.Dataset:
+        known = self._handles.get(f"{S.CAMERAS}/{name}")
+        if known is not None and known[1] == tuple(shape):
+            return known[0]
+        ds = self._camera_dataset(name, shape)
+        self._handles[f"{S.CAMERAS}/{name}"] = (ds, tuple(shape))
+        return ds
+
+    def _camera_dataset(self, name: str, shape: tuple[int, ...]) -> h5py.Dataset:
         g = self.f[S.CAMERAS]
         if name in g:
             ds = g[name]
@@ -259,6 +285,12 @@ class DatasetWriter:
             if self.codec in ("jpeg", "png"):
                 for i, b in enumerate(enc):
                     ds[n0 + i] = b
+                continue
+            if name not in self._appenders:
+                self._appenders[name] = ChunkAppender.for_dataset(ds)
+            appender = self._appenders[name]
+            if appender is not None:
+                appender.append(n0, enc)
             else:
                 ds[n0:] = enc
         self.n_frames = n0 + t
@@ -282,16 +314,8 @@ class DatasetWriter:
         length = self.n_frames - start
         if length == 0:
             return -1
-        ep = self.f[S.EPISODES]
         e = self.n_episodes
-        for name, value in (
-            ("start", start),
-            ("length", length),
-            ("scene_id", self.scene_index(scene)),
-            ("source", source),
-        ):
-            ep[name].resize(e + 1, axis=0)
-            ep[name][e] = value
+        self._pending_eps.append((start, length, self.scene_index(scene), source))
         self.n_episodes = e + 1
         return e
 
@@ -308,17 +332,8 @@ class DatasetWriter:
             raise DatasetFormatError(
                 self.path, f"language window [{start}, {end}) outside the {self.n_frames} written frames"
             )
-        la = self.f[S.LANG]
         i = self.n_lang
-        for name, value in (
-            ("episode", episode),
-            ("start", start),
-            ("end", end),
-            ("ann", ann),
-            ("task", task),
-        ):
-            la[name].resize(i + 1, axis=0)
-            la[name][i] = value
+        self._pending_lang.append((episode, start, end, ann, task))
         self.n_lang = i + 1
 
     def set_meta(self, name: str, text: str) -> None:
@@ -330,9 +345,30 @@ class DatasetWriter:
     def set_attr(self, name: str, value: Any) -> None:
         self.f.attrs[name] = value if isinstance(value, (str, int, float, np.ndarray)) else json.dumps(value)
 
+    def flush_index(self) -> None:
+        """Write the pending episode and language rows (commit and finalize do this; call it
+        before reading ``episodes/`` or ``lang/`` back from an open writer)."""
+        for group, rows, names in (
+            (S.EPISODES, self._pending_eps, ("start", "length", "scene_id", "source")),
+            (S.LANG, self._pending_lang, ("episode", "start", "end", "ann", "task")),
+        ):
+            if not rows:
+                continue
+            g = self.f[group]
+            for name, column in zip(names, zip(*rows)):
+                ds = g[name]
+                n = ds.shape[0]
+                ds.resize(n + len(rows), axis=0)
+                ds[n:] = column if ds.dtype.kind != "O" else np.array(column, dtype=object)
+            rows.clear()
+
     def commit(self, state: dict[str, Any] | None = None) -> None:
         """Make everything written so far durable, with the caller's resume state (an open
         episode is recorded too, so long CALVIN segments resume mid-way)."""
+        self.flush_index()
+        for appender in self._appenders.values():
+            if appender is not None:
+                appender.flush()
         self.f.flush()
         side = {
             "options_hash": self.options_hash,
@@ -360,11 +396,16 @@ class DatasetWriter:
             self.partial.unlink(missing_ok=True)
             self.sidecar.unlink(missing_ok=True)
             raise DatasetFormatError(self.path, "no frames were written (empty input?)")
+        self.flush_index()
+        for appender in self._appenders.values():
+            if appender is not None:
+                appender.flush()
         stats: dict[str, Any] = {}
         for key, ds in self.f[S.FRAMES].items():
             if key in S.INDEX_KEYS:
                 continue
             stats[key] = array_stats(ds[...], quantiles=True)
+        self.f.flush()  # the camera statistics read the file's bytes directly
         for name, ds in self.f[S.CAMERAS].items():
             stats[f"cameras/{name}"] = self._camera_stats(name, ds)
         stats.update(extra_stats or {})
@@ -395,7 +436,17 @@ class DatasetWriter:
         h, w = int(ds.attrs["height"]), int(ds.attrs["width"])
         step = max(1, int(np.ceil(np.sqrt(h * w / _IMG_STATS_PIXELS))))
         if ds.dtype == np.uint8:
-            frames = np.stack([ds[int(i), ::step, ::step] for i in idx])
+            # Whole-chunk decodes from the file's bytes (finalize flushed them): h5py's strided
+            # single-frame reads cost 4 ms each (a quarter of a 600-frame RLDS ingest's finalize).
+            fmap = FileMap(self.partial)
+            direct = direct_camera(ds, fmap)
+            try:
+                if direct is not None:
+                    frames = np.stack([direct.read_hwc(int(i), 1)[0, ::step, ::step] for i in idx])
+                else:
+                    frames = np.stack([ds[int(i), ::step, ::step] for i in idx])
+            finally:
+                fmap.close()
         else:
             from gevrm_cli.data.codecs import decode_image
 

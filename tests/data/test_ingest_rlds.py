@@ -4,6 +4,7 @@ wire decoder, the Bridge feature mapping, corrupt/truncated shards and resume af
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -12,7 +13,14 @@ import pytest
 
 from gevrm_cli.cli.app import run
 from gevrm_cli.data.ingest.bridge import BridgeOptions, ingest_bridge
-from gevrm_cli.data.ingest.tfrecord import crc32c, masked_crc32c, parse_example, read_record, scan_tfrecord
+from gevrm_cli.data.ingest.tfrecord import (
+    crc32c,
+    crc32c_numpy,
+    masked_crc32c,
+    parse_example,
+    read_record,
+    scan_tfrecord,
+)
 from gevrm_cli.data.reader import open_dataset
 from gevrm_cli.errors import DatasetFormatError
 from gevrm_cli.testing.bridge import (
@@ -34,7 +42,8 @@ def _bitwise_crc32c(data: bytes) -> int:
     return crc ^ 0xFFFFFFFF
 
 
-def test_crc32c_check_values() -> None:
+@pytest.mark.parametrize("crc32c", [crc32c, crc32c_numpy], ids=["default", "numpy"])
+def test_crc32c_check_values(crc32c: Callable[[bytes], int]) -> None:
     assert crc32c(b"123456789") == 0xE3069283  # the CRC-32C catalogue check value
     assert crc32c(b"") == 0
     assert crc32c(bytes(32)) == 0x8A9136AA  # RFC 3720 B.4: 32 bytes of zeros
@@ -187,7 +196,7 @@ def test_workers_hand_frames_over_in_files_and_read_each_record_once(
     small frames take that path); the result equals the one-process ingest, the transfer folder is
     gone afterwards, all-zero dummy cameras are recorded in the stats without being read, and the
     camera-size check reads no record twice."""
-    from gevrm_cli.data.ingest import common, rlds
+    from gevrm_cli.data.ingest import rlds, transfer
 
     root = make_bridge_rlds(tmp_path / "tfds", train=((3, 4, 3), (5, 3)), val=(), size=16)
     ref, out = tmp_path / "ref.h5", tmp_path / "out.h5"
@@ -198,13 +207,25 @@ def test_workers_hand_frames_over_in_files_and_read_each_record_once(
         calls.append((item[0], item[1]))
         return real(item, opts)
 
+    decodes: list[str] = []
+    real_decode = rlds.decode_jpeg_bytes
+
+    def counting_decode(data: bytes, source: str) -> np.ndarray:
+        decodes.append(str(source))
+        return real_decode(data, source)
+
     monkeypatch.setattr(rlds, "read_rlds_record", counting)
+    monkeypatch.setattr(rlds, "decode_jpeg_bytes", counting_decode)
     s = ingest_bridge(root, BridgeOptions(out=ref))
     assert s.episodes == 5 and len(calls) == len(set(calls)) == 5
-    monkeypatch.setattr(common, "_SPILL_MIN_BYTES", 0)
+    # The two dummy cameras repeat one black JPEG per episode: decoded once each, not per step.
+    steps = 3 + 4 + 3 + 5 + 3
+    assert sum(" images2 " in d for d in decodes) == sum(" images3 " in d for d in decodes) == 5
+    assert 5 <= sum(" images0 " in d for d in decodes) <= steps  # real frames repeat only by chance
+    monkeypatch.setattr(transfer, "_SPILL_MIN_BYTES", 0)
     ingest_bridge(root, BridgeOptions(out=out, workers=2))
     assert_same_h5(ref, out)
-    assert not common.spill_dir(out).exists()
+    assert not transfer.spill_dir(out).exists()
     with open_dataset(ref) as ds:
         st = ds.stats
         assert st["cameras/images2"]["all_zero"] and st["cameras/images2"]["mean"] == [0.0] * 3

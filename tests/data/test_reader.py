@@ -40,7 +40,7 @@ def test_writer_streams_episodes_and_info_json(tmp_path: Path, capsys: pytest.Ca
             source=f"t{e}",
             scene="lab",
         )
-        w.add_lang(e, int(w.f["episodes/start"][e]), w.n_frames, f"task {e}", "t")
+        w.add_lang(e, w.n_frames - n, w.n_frames, f"task {e}", "t")
     with pytest.raises(DatasetFormatError, match="mismatched array lengths"):
         w.begin_episode()
         w.append({"actions": np.zeros((3, 7), np.float32)}, {"cam0": np.zeros((4, 8, 8, 3), np.uint8)})

@@ -3,20 +3,17 @@
 A format module turns its source into an ordered list of work items and a ``read`` function
 that turns one item into a :class:`Block` (done in worker processes: file decoding, resizing and
 JPEG encoding are the expensive parts). The main process appends blocks in order and commits
-after each one, so ``--resume`` restarts at the first unfinished item.
+after each one, so ``--resume`` restarts at the first unfinished item. How blocks travel from
+the workers is :mod:`.transfer`.
 """
 
 from __future__ import annotations
 
-import hashlib
-import itertools
 import logging
-import multiprocessing as mp
 import os
 import shutil
-import tempfile
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,11 +22,14 @@ import numpy as np
 
 from gevrm_cli.data import schema as S
 from gevrm_cli.data.codecs import check_codec, encode_frames, resize_frames
+from gevrm_cli.data.ingest.transfer import blocks, spill_dir, unspill
 from gevrm_cli.data.writer import DatasetWriter
 from gevrm_cli.errors import ConfigError, DatasetFormatError
 from gevrm_cli.progress import Progress, ensure
 
 log = logging.getLogger(__name__)
+
+COMMIT_EVERY_S = 0.5
 
 
 @dataclass
@@ -145,91 +145,6 @@ def prepare_cameras(cams: dict[str, np.ndarray], opts: IngestOptions) -> dict[st
     return out
 
 
-# Worker → writer transfer. Pickling decoded frames through the pool's pipe cost the writer
-# ~10 ms of CPU per MiB (measured: 472 MiB of frames took 3.4-6 s of writer CPU and 40-160 s wall on
-# the shared 2-core machine, against 0.2 s and 3 s through files): with 2 workers the writer became
-# the bottleneck and ingest ran at half the speed of 1 process. Large arrays now go through a file
-# in RAM-backed /dev/shm that the writer maps; only names, shapes and dtypes are pickled.
-_SPILL_MIN_BYTES = 1 << 20
-
-
-@dataclass(frozen=True)
-class _Spilled:
-    path: str
-    shape: tuple[int, ...]
-    dtype: str
-
-
-def spill_dir(out: Path) -> Path:
-    """A per-output folder for worker → writer transfers, in /dev/shm when there is one. Named
-    after the output so a resumed ingest clears what a killed one left behind."""
-    base = Path("/dev/shm") if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
-    tag = hashlib.sha256(str(Path(out).resolve()).encode()).hexdigest()[:12]
-    return Path(base or tempfile.gettempdir()) / f"gevrm-ingest-{tag}"
-
-
-_SPILL_COUNT = itertools.count()
-
-
-def _spill(blk: Block, folder: str) -> Block:
-    for piece in blk.pieces:
-        for d in (piece.frames, piece.cameras):
-            for k, v in d.items():
-                if isinstance(v, np.ndarray) and v.nbytes >= max(1, _SPILL_MIN_BYTES):
-                    path = os.path.join(folder, f"{os.getpid()}-{next(_SPILL_COUNT)}")
-                    np.ascontiguousarray(v).tofile(path)
-                    d[k] = _Spilled(path, tuple(v.shape), v.dtype.str)
-    return blk
-
-
-def _unspill(blk: Block) -> list[str]:
-    """Map the spilled arrays of a block back in (read-only, no copy); returns their paths."""
-    paths: list[str] = []
-    for piece in blk.pieces:
-        for d in (piece.frames, piece.cameras):
-            for k, v in d.items():
-                if isinstance(v, _Spilled):
-                    d[k] = np.memmap(v.path, dtype=np.dtype(v.dtype), mode="r", shape=v.shape)
-                    paths.append(v.path)
-    return paths
-
-
-_WORKER_READ: Callable[[Any], Block] | None = None
-_WORKER_SPILL: str | None = None
-
-
-def _init_worker(read: Callable[[Any], Block], folder: str | None = None) -> None:
-    global _WORKER_READ, _WORKER_SPILL
-    _WORKER_READ, _WORKER_SPILL = read, folder
-
-
-def _call(item: Any) -> Block | BaseException:
-    assert _WORKER_READ is not None  # set by _init_worker (internal invariant)
-    try:
-        blk = _WORKER_READ(item)
-        return _spill(blk, _WORKER_SPILL) if _WORKER_SPILL else blk
-    except BaseException as e:  # shipped back and re-raised in the writer, in order
-        return e
-
-
-def _blocks(
-    items: Sequence[Any], read: Callable[[Any], Block], workers: int, folder: Path | None = None
-) -> Iterator[Block | BaseException]:
-    if workers <= 0 or len(items) <= 1:
-        for it in items:
-            try:
-                yield read(it)
-            except DatasetFormatError as e:
-                yield e
-        return
-    ctx = mp.get_context("fork" if os.name == "posix" else "spawn")
-    with ctx.Pool(
-        workers, initializer=_init_worker, initargs=(read, str(folder) if folder else None)
-    ) as pool:
-        # imap keeps order; chunksize 1 hands items out one at a time.
-        yield from pool.imap(_call, items, chunksize=1)
-
-
 def run_ingest(
     items: Sequence[Any],
     read: Callable[[Any], Block],
@@ -267,13 +182,14 @@ def run_ingest(
         shutil.rmtree(folder, ignore_errors=True)
         folder.mkdir(parents=True)
     spilled: list[str] = []
+    last_commit = time.monotonic()
     try:
-        for i, blk in enumerate(_blocks(remaining, read, opts.workers, folder), start=start):
+        for i, blk in enumerate(blocks(remaining, read, opts.workers, folder), start=start):
             if delay:
                 time.sleep(delay)
             for p in spilled:  # the previous block is written: its mapped files can go
                 os.unlink(p)
-            spilled = _unspill(blk) if isinstance(blk, Block) else []
+            spilled = unspill(blk) if isinstance(blk, Block) else []
             if isinstance(blk, Block) and check is not None:
                 try:
                     check(blk)
@@ -317,14 +233,20 @@ def run_ingest(
                 writer.end_episode()
             if on_block is not None:
                 on_block(blk)
-            writer.commit(
-                {
-                    "next_item": i + 1,
-                    "user": state,
-                    "skipped": summary.skipped,
-                    "raw_bytes": summary.raw_bytes,
-                }
-            )
+            # A commit (HDF5 flush, index rows, sidecar) costs the writer ~20 ms; with short
+            # items that was a fifth of its CPU. Committing every COMMIT_EVERY_S bounds what a
+            # kill loses to that much work (the test hook's slow items commit every time).
+            now = time.monotonic()
+            if delay or now - last_commit >= COMMIT_EVERY_S or i == start + len(remaining) - 1:
+                writer.commit(
+                    {
+                        "next_item": i + 1,
+                        "user": state,
+                        "skipped": summary.skipped,
+                        "raw_bytes": summary.raw_bytes,
+                    }
+                )
+                last_commit = now
             progress.advance(n)
     except BaseException:
         writer.abort()

@@ -22,6 +22,7 @@ from gevrm_cli.data.ingest.bridge_common import BridgeOptions, lang_windows, rel
 from gevrm_cli.data.ingest.common import Block, Piece, prepare_cameras
 from gevrm_cli.data.ingest.episodic import decode_jpeg_bytes, stack_frames
 from gevrm_cli.data.ingest.tfrecord import Feature, parse_example, read_record
+from gevrm_cli.data.stats import all_zero
 from gevrm_cli.errors import DatasetFormatError
 
 # --------------------------------------------------------------------------------------------
@@ -112,6 +113,19 @@ def decode_bridge_example(feats: dict[str, Feature], source: str) -> dict[str, A
     }
 
 
+def _decode_steps(blobs: list[bytes], source: str) -> list[np.ndarray]:
+    """Each step's JPEG; a step whose bytes repeat the previous step's reuses its frame (dummy
+    cameras repeat one black JPEG through the whole episode: one decode, not T)."""
+    out: list[np.ndarray] = []
+    prev: bytes | None = None
+    for j, b in enumerate(blobs):
+        if b != prev or not out:
+            img = decode_jpeg_bytes(b, f"{source} step {j}")
+            prev = b
+        out.append(img)
+    return out
+
+
 def read_rlds_record(item: tuple[str, int, int, int], opts: BridgeOptions) -> Block:
     """One TFRecord record (one ``bridge_dataset`` episode, T steps) → one gevrm episode of T rows."""
     path, offset, length, index = item
@@ -126,10 +140,8 @@ def read_rlds_record(item: tuple[str, int, int, int], opts: BridgeOptions) -> Bl
     for cam, blobs in ep["images"].items():
         if opts.cameras is not None and cam not in opts.cameras:
             continue
-        images[cam] = stack_frames(
-            [decode_jpeg_bytes(b, f"{src} {cam} step {j}") for j, b in enumerate(blobs)], src
-        )
-        if not images[cam].any():  # builder bug: has_image_* is always False; dummies are all-zero
+        images[cam] = stack_frames(_decode_steps(blobs, f"{src} {cam}"), src)
+        if all_zero(images[cam]):  # builder bug: has_image_* is always False; dummies are all-zero
             counts[f"dummy_{cam}"] = 1
     n = len(ep["state"])
     acts, raw = relabel_actions(ep["state"], ep["action"], n)

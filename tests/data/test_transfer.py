@@ -1,0 +1,121 @@
+"""Chunks written without HDF5's cache (ChunkAppender) land in the file as h5py's own writes
+would: same values, readable by h5py and by the direct reader, across commits and a resume; and
+what workers hand the writer (spilled arrays, all-zero cameras as a shape)."""
+
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from gevrm_cli.data.chunks import (
+    BLOSC_MAX_OVERHEAD,
+    ChunkAppender,
+    FileMap,
+    blosc_params,
+    compress_chunk,
+    direct_camera,
+)
+from gevrm_cli.data.codecs import filter_kwargs
+from gevrm_cli.data.ingest import transfer
+from gevrm_cli.data.stats import all_zero
+from gevrm_cli.data.writer import DatasetWriter
+
+
+def _frames(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    base = rng.integers(0, 255, (n, 1, 1, 3), dtype=np.uint8)  # compressible, different per frame
+    return np.ascontiguousarray(
+        np.broadcast_to(base, (n, 6, 5, 3)) + rng.integers(0, 3, (n, 6, 5, 3), dtype=np.uint8)
+    )
+
+
+def _dataset(f: h5py.File, codec: str) -> h5py.Dataset:
+    return f.create_dataset(
+        "cam",
+        (0, 6, 5, 3),
+        dtype=np.uint8,
+        maxshape=(None, 6, 5, 3),
+        chunks=(4, 6, 5, 3),
+        **filter_kwargs(codec),
+    )
+
+
+@pytest.mark.parametrize("codec", ["lz4", "zstd", "none"])
+def test_appender_matches_h5py_across_flushes_and_a_resume(tmp_path: Path, codec: str) -> None:
+    data = _frames(41)
+    cuts = [0, 3, 4, 9, 10, 21, 22, 23, 35, 41]  # blocks of 3, 1, 5, 1, 11, 1, 1, 12, 6 rows
+    path = tmp_path / "a.h5"
+    with h5py.File(path, "w") as f:
+        ds = _dataset(f, codec)
+        app = ChunkAppender.for_dataset(ds)
+        assert app is not None and app.params == blosc_params(ds)
+        for k, (a, b) in enumerate(itertools.pairwise(cuts)):
+            if k == 5:  # a resume: a fresh appender must pick up the stored partial chunk
+                app.flush()
+                app = ChunkAppender.for_dataset(ds)
+                assert app is not None
+            ds.resize(b, axis=0)
+            app.append(a, data[a:b])
+            if k % 2:
+                app.flush()  # a commit in the middle of a chunk
+        app.flush()
+    with h5py.File(path, "r") as f:
+        np.testing.assert_array_equal(f["cam"][...], data)
+        fmap = FileMap(path)
+        direct = direct_camera(f["cam"], fmap)
+        assert direct is not None
+        np.testing.assert_array_equal(direct.read_hwc(0, 41), data)
+        fmap.close()
+
+
+def test_appender_declines_other_filters(tmp_path: Path) -> None:
+    with h5py.File(tmp_path / "g.h5", "w") as f:
+        assert ChunkAppender.for_dataset(_dataset(f, "gzip")) is None
+
+
+def test_compress_chunk_never_grows_past_the_reserved_overhead() -> None:
+    noise = np.random.default_rng(0).integers(0, 256, (4, 6, 5, 3), dtype=np.uint8)  # incompressible
+    out = compress_chunk(noise, (b"lz4", 5, 1))
+    assert len(out) <= noise.nbytes + BLOSC_MAX_OVERHEAD
+    with pytest.raises(ValueError, match="need"):
+        compress_chunk(noise, (b"lz4", 5, 1), np.empty(noise.nbytes, np.uint8))
+    np.testing.assert_array_equal(compress_chunk(noise, None), noise.reshape(-1))
+
+
+def test_writer_direct_chunks_and_an_all_zero_camera(tmp_path: Path) -> None:
+    w = DatasetWriter(tmp_path / "w.h5", source_format="teleop", fps=5, codec="lz4")
+    data = _frames(13)
+    for a, b in ((0, 5), (5, 6), (6, 13)):
+        w.add_episode(
+            {"actions": np.zeros((b - a, 7), np.float32)},
+            {"cam": data[a:b], "dummy": np.zeros_like(data[a:b])},
+        )
+        w.commit()
+    w.finalize()
+    with h5py.File(tmp_path / "w.h5", "r") as f:
+        np.testing.assert_array_equal(f["cameras/cam"][...], data)
+        assert not f["cameras/dummy"][...].any()
+        st = json.loads(f.attrs["stats"])
+        assert st["cameras/dummy"]["all_zero"] and "all_zero" not in st["cameras/cam"]
+        np.testing.assert_array_equal(f["episodes/start"][...], [0, 5, 6])
+        np.testing.assert_array_equal(f["episodes/length"][...], [5, 1, 7])
+
+
+def test_spilled_zeros_travel_as_a_shape(tmp_path: Path) -> None:
+    from gevrm_cli.data.ingest.common import Block, Piece
+
+    folder = tmp_path / "spill"
+    folder.mkdir()
+    blk = Block([Piece({"a": np.zeros((5, 2))}, {"z": np.zeros((5, 4, 4, 3), np.uint8)})])
+    transfer.spill(blk, str(folder))
+    assert blk.pieces[0].cameras["z"] == transfer.Zeros((5, 4, 4, 3))
+    assert transfer.unspill(blk) == []
+    z = blk.pieces[0].cameras["z"]
+    assert z.shape == (5, 4, 4, 3) and not z.any()
+    assert all_zero(np.zeros((3, 2), np.uint8)) and not all_zero(np.eye(3, dtype=np.uint8))
+    assert all_zero(np.zeros((0, 2), np.uint8))

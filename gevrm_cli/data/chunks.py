@@ -1,12 +1,13 @@
-"""Direct reads of uint8 camera datasets: chunk bytes straight from a memory map of the file,
-Blosc decompression through c-blosc's thread-safe context API into a reused scratch buffer, and the
-HWC → CHW split from that cache-resident scratch into the caller's output.
+"""Direct reads and writes of uint8 camera datasets: chunk bytes straight from a memory map of
+the file, Blosc (de)compression through c-blosc's thread-safe context API, and the HWC → CHW
+split from the cache-resident chunk into the caller's output; appends written chunk by chunk
+with ``write_direct_chunk`` (:class:`ChunkAppender`).
 
 Why not h5py: a hyperslab read through HDF5 copies every chunk three times (file → filter buffer
 → chunk cache → the selection) under HDF5's global lock. Here a chunk is read once (from the page
-cache, through the memory map) and decompressed once, straight into a reused window buffer (whole
-chunks) or a chunk-sized scratch (the window's edge chunks); one channel split then writes the
-output. bench/README.md has the measured costs.
+cache, through the memory map), decompressed once into a reused chunk-sized scratch buffer, and
+split from there into the output while it is still in cache. bench/README.md has the measured
+costs.
 
 Only layouts whose bytes are plain frames are read this way: contiguous storage, or chunks of
 whole frames ``(c, H, W, C)`` that are stored raw or through the Blosc filter (id 32001; any
@@ -136,7 +137,6 @@ class DirectCamera:
         self.threads = max(1, int(threads))
         self._scratch: np.ndarray | None = None  # one decompressed chunk, allocated on first use
         self._scratch_chunk = -1  # which chunk the scratch holds (the goal frame often reuses it)
-        self._window: np.ndarray | None = None  # HWC window buffer reused by read_chw
         self._lib = blosc_lib() if not raw.all() else None
 
     def _chunk(self, ci: int, into: np.ndarray | None = None) -> np.ndarray:
@@ -204,14 +204,16 @@ class DirectCamera:
             i += k
 
     def read_chw(self, start: int, count: int, step: int = 1) -> np.ndarray:
-        """uint8 (count, C, H, W) for rows start, start+step, ...: chunks decoded into a reused
-        window buffer, then one channel split of the whole window."""
+        """uint8 (count, C, H, W) for rows start, start+step, ...: each chunk is split into the
+        output straight from the memory map (stored raw) or from the chunk-sized scratch it was
+        decompressed into, while those bytes are still in cache. Decompressing the whole window
+        into a buffer first and splitting it after read every byte from RAM twice: 0.24-0.28x a
+        memcpy uncompressed and 0.17x for LZ4, against 0.49-0.50x and 0.22-0.28x this way
+        (bench_loader.py, in-process, the same runs)."""
         h, w, c = self.frame
         out = np.empty((count, c, h, w), np.uint8)
-        if count:
-            if self._window is None or len(self._window) != count:
-                self._window = np.empty((count, *self.frame), np.uint8)
-            _split_into(self.read_hwc(start, count, step, self._window), out)
+        for o, frames, _ in self._pieces(start, count, step):
+            _split_into(frames, out[o : o + len(frames)])
         return out
 
     def read_hwc(self, start: int, count: int, step: int = 1, out: np.ndarray | None = None) -> np.ndarray:

@@ -332,8 +332,15 @@ class ChunkAppender:
         self._carry_n = 0  # rows held, from the chunk boundary ``self._carry_row``
         self._carry_row = -1
         self._out = np.empty(self.chunk_bytes + BLOSC_MAX_OVERHEAD, np.uint8)
+        self._zero: np.ndarray | None = None  # the stored bytes of an all-zero chunk, once made
 
     def _write_chunk(self, row: int, frames: np.ndarray) -> None:
+        if frames.strides[0] == 0 and not frames[0].any():
+            # An all-zero camera (transfer.Zeros, a broadcast view): every chunk is the same bytes.
+            if self._zero is None:
+                self._zero = compress_chunk(np.zeros(frames.shape, np.uint8), self.params).copy()
+            self.ds.id.write_direct_chunk((row, 0, 0, 0), self._zero)
+            return
         self.ds.id.write_direct_chunk((row, 0, 0, 0), compress_chunk(frames, self.params, self._out))
 
     def append(self, n0: int, frames: np.ndarray) -> None:

@@ -64,11 +64,24 @@ def encode_frames(frames: np.ndarray, codec: str, quality: int = 95) -> list[np.
     return [encode_image(f, codec, quality) for f in frames]
 
 
+# OpenCV >= 4.10 decodes straight to RGB: one pass less than BGR + cvtColor, same pixels.
+_IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
+
+
+def imdecode_rgb(buf: np.ndarray) -> np.ndarray | None:
+    """Encoded image bytes → RGB uint8 (H, W, 3), or None if OpenCV cannot decode them."""
+    data = np.asarray(buf, dtype=np.uint8)
+    if _IMREAD_RGB is not None:
+        return cv2.imdecode(data, _IMREAD_RGB)
+    img = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
 def decode_image(buf: np.ndarray) -> np.ndarray:
-    img = cv2.imdecode(np.asarray(buf, dtype=np.uint8), cv2.IMREAD_COLOR)
+    img = imdecode_rgb(buf)
     if img is None:
         raise ValueError("corrupt image bytes")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img
 
 
 def resize_frames(frames: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:

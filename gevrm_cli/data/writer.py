@@ -15,6 +15,8 @@ that state back, so a killed ingest continues where it stopped with an identical
     w.finalize()
 """
 
+# size: one class, the only code that writes the format: resume, appends, index rows, commits and
+# finalize share its open-file state, so they stay together.
 from __future__ import annotations
 
 import datetime as _dt

@@ -119,3 +119,19 @@ def test_spilled_zeros_travel_as_a_shape(tmp_path: Path) -> None:
     assert z.shape == (5, 4, 4, 3) and not z.any()
     assert all_zero(np.zeros((3, 2), np.uint8)) and not all_zero(np.eye(3, dtype=np.uint8))
     assert all_zero(np.zeros((0, 2), np.uint8))
+
+
+def test_imdecode_rgb_matches_bgr_then_cvtcolor() -> None:
+    import cv2
+
+    from gevrm_cli.data.codecs import decode_image, encode_image, imdecode_rgb
+
+    img = np.random.default_rng(3).integers(0, 255, (24, 17, 3), dtype=np.uint8)
+    for codec in ("jpeg", "png"):
+        buf = encode_image(img, codec)
+        ref = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        np.testing.assert_array_equal(imdecode_rgb(buf), ref)
+    np.testing.assert_array_equal(decode_image(encode_image(img, "png")), img)  # lossless: exact
+    assert imdecode_rgb(np.frombuffer(b"not an image", np.uint8)) is None
+    with pytest.raises(ValueError, match="corrupt"):
+        decode_image(np.frombuffer(b"not an image", np.uint8))

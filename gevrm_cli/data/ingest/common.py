@@ -22,6 +22,8 @@ import numpy as np
 
 from gevrm_cli.data import schema as S
 from gevrm_cli.data.codecs import check_codec, encode_frames, resize_frames
+from gevrm_cli.data.ingest.blocks import Block
+from gevrm_cli.data.ingest.blocks import Piece as Piece  # re-exported: the format modules import it from here
 from gevrm_cli.data.ingest.transfer import blocks, spill_dir, unspill
 from gevrm_cli.data.writer import DatasetWriter
 from gevrm_cli.errors import ConfigError, DatasetFormatError
@@ -73,27 +75,6 @@ class IngestOptions:
             "resume": self.resume,
             "overwrite": self.overwrite,
         }
-
-
-@dataclass
-class Piece:
-    """Contiguous frames. ``new_episode`` ends the open episode (if any) and begins another."""
-
-    frames: dict[str, np.ndarray]
-    cameras: dict[str, Any]
-    new_episode: bool = False
-    source: str = ""
-    scene: str = ""
-    lang: list[tuple[int, int, str, str]] = field(default_factory=list)
-    """Windows (start, end exclusive, ann, task) relative to this piece's first frame."""
-
-
-@dataclass
-class Block:
-    pieces: list[Piece]
-    end_episode: bool = True
-    skipped: list[tuple[str, str]] = field(default_factory=list)
-    info: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass

@@ -9,10 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from gevrm_cli.data import schema as S
+from gevrm_cli.data.codecs import imdecode_rgb
 from gevrm_cli.data.ingest.common import Block, IngestOptions, IngestSummary, run_ingest
 from gevrm_cli.data.writer import DatasetWriter
 from gevrm_cli.errors import DatasetFormatError
@@ -32,10 +32,10 @@ def decode_jpeg_bytes(data: bytes, source: str | Path) -> np.ndarray:
     # libjpeg decodes a truncated file with a warning and grey fill: check the markers ourselves.
     if data[:2] != b"\xff\xd8" or data.rstrip(b"\x00")[-2:] != b"\xff\xd9":
         raise DatasetFormatError(source, "truncated or corrupt JPEG (missing start/end marker)")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    img = imdecode_rgb(np.frombuffer(data, np.uint8))
     if img is None:
         raise DatasetFormatError(source, "corrupt JPEG (cannot be decoded)")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img
 
 
 def stack_frames(frames: list[np.ndarray], source: str | Path) -> np.ndarray:

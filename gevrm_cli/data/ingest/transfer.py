@@ -23,15 +23,13 @@ import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from gevrm_cli.data.ingest.blocks import Block
 from gevrm_cli.data.stats import all_zero
 from gevrm_cli.errors import DatasetFormatError
-
-if TYPE_CHECKING:
-    from gevrm_cli.data.ingest.common import Block
 
 _SPILL_MIN_BYTES = 1 << 20
 

@@ -3,18 +3,30 @@
 Run by hand, not by the test suite (which must not need lerobot). Two Python environments take
 part: gevrm's own (builds a small CALVIN-style gevrm dataset, exports it, dumps the expected
 arrays to an .npz) and a throwaway one with LeRobot (loads the export with ``LeRobotDataset`` and
-compares every frame with the .npz). This script runs in the LeRobot one and calls itself in
+compares every frame with the .npz, plus action chunks and frame stacks through
+``delta_timestamps`` at the episode edges). This script runs in the LeRobot one and calls itself in
 gevrm's for the first half.
 
 Make the LeRobot environment (outside the repo; torch from the local CPU wheel, never PyPI's):
 
     python3.11 -m venv /tmp/lrv
     /tmp/lrv/bin/pip install torch==2.13.0
-    /tmp/lrv/bin/pip install lerobot==0.4.4 av
+    /tmp/lrv/bin/pip install --no-deps lerobot==0.4.4
+    /tmp/lrv/bin/pip install "datasets>=4,<5" "huggingface-hub>=0.34.2,<0.36" "av>=15,<16" \
+        "accelerate>=1.10,<2" "draccus==0.10.0" "einops>=0.8,<0.9" "deepdiff>=7.0.1,<9" \
+        "jsonlines>=4,<5" "packaging>=24.2,<26" "termcolor>=2.4,<4" "imageio>=2.34,<3"
+
+``--no-deps`` because lerobot 0.4.4 pins ``torch<2.11`` and ``torchvision``; the list is the part
+of its requirements that ``lerobot.datasets`` imports (no wandb, rerun, diffusers, gymnasium,
+torchcodec), and pip's resolver warning about the torch pin is expected.
 
 PyPI's torchvision does not import beside this torch, so it is not installed: the script puts a
-minimal ``torchvision`` stub on ``sys.path`` (only the names lerobot imports; none of them is
-called on this path) and LeRobot decodes the videos with PyAV (``video_backend="pyav"``).
+minimal ``torchvision`` stub on ``sys.path`` (a temporary folder) with only what lerobot 0.4.4
+uses here: ``set_video_backend`` and ``io.VideoReader``, the latter re-implemented on PyAV as
+torchvision's own pyav backend does it (seek back to the keyframe, decode forward, RGB frames with
+their pts), which is what LeRobot's ``video_backend="pyav"`` decodes through; ``transforms`` only
+needs to import. The check also decodes every video front to back with PyAV directly and demands
+that LeRobot's frame for each row be exactly the file's frame at that row.
 
 Run it (from the repository root):
 
@@ -253,10 +265,33 @@ def check(work: Path) -> int:
         expect(cam_psnr[c] >= PSNR_MIN, f"{c}: PSNR {cam_psnr[c]:.2f} dB < {PSNR_MIN}")
         expect(decode_diff[c] == 0, f"{c}: frames differ from the file's own frames by {decode_diff[c]}")
 
-    # Frames of a whole episode through a DataLoader, as training reads them.
+    # A batch through a DataLoader, as training reads them.
     loader = torch.utils.data.DataLoader(ds, batch_size=16, shuffle=False, num_workers=0)
     batch = next(iter(loader))
     expect(torch.equal(batch["action"], torch.from_numpy(exp["x/action"][:16])), "DataLoader batch actions")
+
+    # Action chunks and frame history (delta_timestamps), clamped and padded at episode edges.
+    offsets = (-1, 0, 1, 2)
+    deltas = [k / ds.fps for k in offsets]
+    chunked = LeRobotDataset(
+        "gevrm/check", root=root, video_backend="pyav", delta_timestamps={"action": deltas, cams[0]: deltas}
+    )
+    lengths_arr = exp["episode_lengths"]
+    starts = np.concatenate([[0], np.cumsum(lengths_arr)[:-1]])
+    rows = sorted({0, 1, int(lengths_arr[0]) - 1, int(lengths_arr[0]), n // 2, n - 2, n - 1})
+    for i in rows:
+        item = chunked[i]
+        ep, fi = int(exp["episode_index"][i]), int(exp["frame_index"][i])
+        want_fi = np.clip(fi + np.array(offsets), 0, lengths_arr[ep] - 1)
+        want_pad = (fi + np.array(offsets) < 0) | (fi + np.array(offsets) >= lengths_arr[ep])
+        expect(
+            np.array_equal(item["action"].numpy(), exp["x/action"][starts[ep] + want_fi]),
+            f"delta_timestamps action chunk at row {i}",
+        )
+        expect(np.array_equal(item["action_is_pad"].numpy(), want_pad), f"action_is_pad at row {i}")
+        imgs = (item[cams[0]].permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8)
+        ref = np.stack([reference[cams[0]][(ep, int(f))] for f in want_fi])
+        expect(np.array_equal(imgs, ref), f"delta_timestamps {cams[0]} frames at row {i}")
 
     diffs = ", ".join(f"{k} {d:g}" for k, d in max_diff.items())
     psnrs = ", ".join(
@@ -266,7 +301,7 @@ def check(work: Path) -> int:
     status = "OK" if not bad else f"FAILED ({len(bad)} mismatches)"
     print(
         f"{status}: lerobot {lerobot.__version__} LeRobotDataset loaded {ds.num_episodes} episodes / "
-        f"{n} frames / {meta.total_tasks} tasks; max |diff| {diffs}; timestamps {ts_err:g} s; "
+        f"{n} frames / {meta.total_tasks} tasks (and {len(rows)} action chunks / frame stacks); max |diff| {diffs}; timestamps {ts_err:g} s; "
         f"episode/frame index and tasks {'equal' if not bad else 'see above'}; PSNR {psnrs}; "
         f"max |diff| to the file's frame at that timestamp {same}"
     )

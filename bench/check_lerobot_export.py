@@ -33,6 +33,8 @@ Run it (from the repository root):
     /tmp/lrv/bin/python bench/check_lerobot_export.py --gevrm-python .venv/bin/python
 
 ``--h5 X.h5`` checks the export of an existing gevrm file instead of the synthetic one;
+``--video-codec vp09`` exports VP9 instead of MPEG-4 Part 2; ``--roll-files`` gives every episode
+its own data and video file (LeRobot's file rollover, normally at 100/200 MB);
 ``--work DIR`` keeps the files (default: a temporary folder). Exit status 0 when everything
 matched, 1 on any mismatch (each one printed), with a one-line summary either way.
 """
@@ -68,7 +70,7 @@ def frame_tasks_reference(starts: np.ndarray, ends: np.ndarray, anns: list[str],
     return out
 
 
-def make(work: Path, h5: Path | None, codec: str) -> None:
+def make(work: Path, h5: Path | None, codec: str, roll: bool) -> None:
     """Build (or take) a gevrm file, export it with the CLI, dump the expected values."""
     from gevrm_cli.data.export_lerobot import SKIPPED_KEYS
     from gevrm_cli.data.reader import open_dataset
@@ -83,7 +85,17 @@ def make(work: Path, h5: Path | None, codec: str) -> None:
     out = work / "lerobot"
     cmd = [sys.executable, "-m", "gevrm_cli", "export", "lerobot", str(h5), "--out", str(out), "--overwrite"]
     cmd += ["--video-codec", codec]
-    subprocess.run(cmd, check=True)
+    if roll:
+        # Every episode in its own data and video file (as if each one filled the size limit),
+        # the exporter's limits in info.json unchanged; the CLI runs in this process to see the patch.
+        from gevrm_cli.cli.app import run
+        from gevrm_cli.data import export_lerobot as ex
+
+        ex._Files.room_for = lambda self, nbytes: self.bytes == 0  # type: ignore[method-assign]
+        if run(cmd[3:]) != 0:
+            raise SystemExit(1)
+    else:
+        subprocess.run(cmd, check=True)
     with open_dataset(h5) as ds:
         n = ds.n_frames
         lang = ds.lang
@@ -190,11 +202,13 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
     return 10 * np.log10(255.0**2 / max(mse, 1e-12))
 
 
-def check(work: Path) -> int:
+def check(work: Path, rolled: bool = False) -> int:
     stub_torchvision(work / "stubs")
     import lerobot
     import torch
+    from lerobot.datasets import utils as lr_utils
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.datasets.video_utils import get_video_info
 
     exp = dict(np.load(work / "expected.npz"))
     root = work / "lerobot"
@@ -221,6 +235,27 @@ def check(work: Path) -> int:
     expect(meta.stats is not None and set(meta.stats) == set(meta.features), "stats.json features")
     want_tasks = sorted(set(exp["task"].tolist()))
     expect(sorted(meta.tasks.index) == want_tasks, f"tasks {sorted(meta.tasks.index)} != {want_tasks}")
+    if rolled:
+        n_files = len({(int(e["data/chunk_index"]), int(e["data/file_index"])) for e in meta.episodes})
+        expect(n_files == meta.total_episodes, f"--roll-files: {n_files} data files")
+        for c in cams:
+            paths = {meta.get_video_file_path(e, c) for e in range(meta.total_episodes)}
+            expect(len(paths) == meta.total_episodes, f"--roll-files: {len(paths)} {c} files")
+    # info.json against what LeRobot's own writer would put there.
+    template = lr_utils.create_empty_dataset_info("v3.0", int(meta.fps), {}, use_videos=bool(cams))
+    expect(set(meta.info) == set(template), f"info.json keys differ: {set(meta.info) ^ set(template)}")
+    for k in ("chunks_size", "data_files_size_in_mb", "video_files_size_in_mb", "data_path", "video_path"):
+        expect(meta.info.get(k) == template[k], f"info.json {k} {meta.info.get(k)!r} != {template[k]!r}")
+    for k, spec in lr_utils.DEFAULT_FEATURES.items():
+        got = meta.features.get(k, {})
+        expect(
+            got.get("dtype") == spec["dtype"] and tuple(got.get("shape", ())) == tuple(spec["shape"]),
+            f"feature {k} {got} != {spec}",
+        )
+    for c in cams:
+        written = meta.info["features"][c]["info"]
+        probed = get_video_info(root / meta.get_video_file_path(0, c))
+        expect(written == probed, f"{c} info {written} != what LeRobot reads from the file {probed}")
 
     max_diff = {k: 0.0 for k in lowdim}
     min_psnr = {c: np.inf for c in cams}
@@ -293,6 +328,17 @@ def check(work: Path) -> int:
         ref = np.stack([reference[cams[0]][(ep, int(f))] for f in want_fi])
         expect(np.array_equal(imgs, ref), f"delta_timestamps {cams[0]} frames at row {i}")
 
+    # One episode alone (episodes=[...]): rows re-indexed from 0, video cut at from_timestamp.
+    last = len(lengths_arr) - 1
+    sub = LeRobotDataset("gevrm/check", root=root, video_backend="pyav", episodes=[last])
+    expect(len(sub) == int(lengths_arr[last]), f"episodes=[{last}]: {len(sub)} frames")
+    for j in (0, len(sub) - 1):
+        item, i = sub[j], int(starts[last]) + j
+        expect(int(item["index"]) == i and int(item["episode_index"]) == last, f"episodes=[{last}] row {j}")
+        expect(np.array_equal(item["action"].numpy(), exp["x/action"][i]), f"episodes=[{last}] action {j}")
+        img = (item[cams[0]].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        expect(np.array_equal(img, reference[cams[0]][(last, j)]), f"episodes=[{last}] frame {j}")
+
     diffs = ", ".join(f"{k} {d:g}" for k, d in max_diff.items())
     psnrs = ", ".join(
         f"{c.rsplit('.', 1)[1]} {cam_psnr[c]:.2f} dB (worst frame {min_psnr[c]:.2f})" for c in cams
@@ -314,10 +360,13 @@ def main() -> int:
     p.add_argument("--h5", type=Path, help="export this gevrm file instead of a synthetic CALVIN one")
     p.add_argument("--work", type=Path, help="keep the files here (default: a temporary folder)")
     p.add_argument("--video-codec", default="mp4v", help="passed to gevrm export lerobot")
+    p.add_argument(
+        "--roll-files", action="store_true", help="one data and video file per episode (LeRobot's rollover)"
+    )
     p.add_argument("--make", type=Path, help=argparse.SUPPRESS)  # the gevrm half, run by the script
     a = p.parse_args()
     if a.make is not None:
-        make(a.make, a.h5, a.video_codec)
+        make(a.make, a.h5, a.video_codec, a.roll_files)
         return 0
     with tempfile.TemporaryDirectory(prefix="lerobot_check_") as tmp:
         work = (a.work or Path(tmp)).resolve()
@@ -330,13 +379,14 @@ def main() -> int:
             "--video-codec",
             a.video_codec,
         ]
+        cmd += ["--roll-files"] if a.roll_files else []
         if a.h5 is not None:
             cmd += ["--h5", str(a.h5.resolve())]
         env = {**os.environ, "PYTHONPATH": str(REPO)}
         if subprocess.run(cmd, env=env).returncode != 0:
             print(f"FAILED: the gevrm half ({' '.join(cmd)}) did not finish")
             return 1
-        return check(work)
+        return check(work, a.roll_files)
 
 
 if __name__ == "__main__":

@@ -22,7 +22,9 @@ from __future__ import annotations
 import ctypes
 import logging
 import mmap
+from collections import deque
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from functools import lru_cache
 from pathlib import Path
 
@@ -316,14 +318,16 @@ class ChunkAppender:
     ``write_direct_chunk``: whole chunks are compressed here (c-blosc, with the dataset's own
     compressor, level and shuffle) or written raw, and never pass through HDF5's chunk cache.
 
-    Why: in a 2-worker RLDS ingest the writer process is the serial stage, and h5py's writes of
-    partial chunks through the cache (copy in, read-modify-write at every block boundary,
-    compress on eviction) were most of its CPU. Rows that do not yet fill a chunk wait in a
-    carry buffer; :meth:`flush` writes them through h5py (a partial chunk, as HDF5 stores the
-    last one anyway), and the next :meth:`append` completes that chunk and replaces it directly.
+    Rows that do not yet fill a chunk wait in a carry buffer; :meth:`flush` writes them through
+    h5py (a partial chunk, as HDF5 stores the last one anyway), and the next :meth:`append`
+    completes that chunk and replaces it directly. With a ``pool``, chunks are compressed on its
+    threads (c-blosc releases the GIL) and written in order as they finish: in a 2-worker ingest
+    the writer is the serial stage and compression was half of its CPU.
     """
 
-    def __init__(self, ds: h5py.Dataset, params: tuple[bytes, int, int] | None) -> None:
+    def __init__(
+        self, ds: h5py.Dataset, params: tuple[bytes, int, int] | None, pool: ThreadPoolExecutor | None = None
+    ) -> None:
         self.ds, self.params = ds, params  # params: (compressor, clevel, shuffle), None = raw
         self.rows = int(ds.chunks[0])
         self.frame = tuple(int(s) for s in ds.shape[1:])
@@ -333,6 +337,9 @@ class ChunkAppender:
         self._carry_row = -1
         self._out = np.empty(self.chunk_bytes + BLOSC_MAX_OVERHEAD, np.uint8)
         self._zero: np.ndarray | None = None  # the stored bytes of an all-zero chunk, once made
+        self._pool = pool if params is not None else None
+        self._pending: deque[tuple[int, Future[np.ndarray]]] = deque()
+        self._max_pending = 8  # chunks in flight: bounded memory
 
     def _write_chunk(self, row: int, frames: np.ndarray) -> None:
         if frames.strides[0] == 0 and not frames[0].any():
@@ -341,7 +348,21 @@ class ChunkAppender:
                 self._zero = compress_chunk(np.zeros(frames.shape, np.uint8), self.params).copy()
             self.ds.id.write_direct_chunk((row, 0, 0, 0), self._zero)
             return
-        self.ds.id.write_direct_chunk((row, 0, 0, 0), compress_chunk(frames, self.params, self._out))
+        if self._pool is None:
+            self.ds.id.write_direct_chunk((row, 0, 0, 0), compress_chunk(frames, self.params, self._out))
+            return
+        # The carry buffer is reused at once, so the thread gets its own copy of it.
+        src = frames.copy() if frames is self._carry else frames
+        self._pending.append((row, self._pool.submit(compress_chunk, src, self.params)))
+        self._drain(block=len(self._pending) > self._max_pending)
+
+    def _drain(self, block: bool = False, everything: bool = False) -> None:
+        """Write finished chunks in order (waiting for the oldest when ``block``, for all when
+        ``everything``)."""
+        while self._pending and (everything or block or self._pending[0][1].done()):
+            row, fut = self._pending.popleft()
+            self.ds.id.write_direct_chunk((row, 0, 0, 0), fut.result())
+            block = False
 
     def append(self, n0: int, frames: np.ndarray) -> None:
         """Write ``frames`` at rows ``n0`` … (the dataset is already resized to hold them)."""
@@ -372,18 +393,20 @@ class ChunkAppender:
         self._carry[: self._carry_n] = frames[i:]
 
     def flush(self) -> None:
-        """Store the carried rows (a partial chunk, through h5py) so they are durable."""
+        """Write every chunk in flight, and store the carried rows (a partial chunk, through h5py),
+        so everything appended is in the file."""
+        self._drain(everything=True)
         if self._carry_n:
             self.ds[self._carry_row : self._carry_row + self._carry_n] = self._carry[: self._carry_n]
 
     @staticmethod
-    def for_dataset(ds: h5py.Dataset) -> ChunkAppender | None:
+    def for_dataset(ds: h5py.Dataset, pool: ThreadPoolExecutor | None = None) -> ChunkAppender | None:
         """An appender for a chunked uint8 camera dataset stored raw or with Blosc alone, or None
         (other filters, or no c-blosc: h5py writes)."""
         if ds.dtype != np.uint8 or ds.ndim != 4 or ds.chunks is None or tuple(ds.chunks[1:]) != ds.shape[1:]:
             return None
         params = blosc_params(ds)
-        return None if params is False else ChunkAppender(ds, params)  # type: ignore[arg-type]
+        return None if params is False else ChunkAppender(ds, params, pool)  # type: ignore[arg-type]
 
 
 def direct_camera(ds: h5py.Dataset, fmap: FileMap, threads: int = 1) -> DirectCamera | None:

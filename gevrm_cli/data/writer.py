@@ -24,6 +24,7 @@ import hashlib
 import json
 import logging
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -62,8 +63,12 @@ class DatasetWriter:
         options: dict[str, Any] | None = None,
         resume: bool = False,
         overwrite: bool = False,
+        compress_threads: int = 0,
     ) -> None:
         self.path = Path(path)
+        # Threads that compress camera chunks (0: this thread). Ingest gives it --workers: the
+        # cores the user lent to decoding also share the writer's compression (ChunkAppender).
+        self._pool = ThreadPoolExecutor(compress_threads) if compress_threads > 0 else None
         self.codec = check_codec(codec)
         if not 1 <= int(jpeg_quality) <= 100:
             raise ConfigError("--jpeg-quality", jpeg_quality, "must be in 1..100")
@@ -289,7 +294,7 @@ class DatasetWriter:
                     ds[n0 + i] = b
                 continue
             if name not in self._appenders:
-                self._appenders[name] = ChunkAppender.for_dataset(ds)
+                self._appenders[name] = ChunkAppender.for_dataset(ds, self._pool)
             appender = self._appenders[name]
             if appender is not None:
                 appender.append(n0, enc)
@@ -458,6 +463,8 @@ class DatasetWriter:
         return out
 
     def close(self) -> None:
+        if getattr(self, "_pool", None) is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)  # nothing may touch a closed file
         if getattr(self, "f", None) is not None and self.f.id.valid:
             self.f.close()
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import itertools
 import json
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import h5py
@@ -45,19 +46,21 @@ def _dataset(f: h5py.File, codec: str) -> h5py.Dataset:
     )
 
 
+@pytest.mark.parametrize("threads", [0, 2], ids=["inline", "2 threads"])
 @pytest.mark.parametrize("codec", ["lz4", "zstd", "none"])
-def test_appender_matches_h5py_across_flushes_and_a_resume(tmp_path: Path, codec: str) -> None:
+def test_appender_matches_h5py_across_flushes_and_a_resume(tmp_path: Path, codec: str, threads: int) -> None:
     data = _frames(41)
     cuts = [0, 3, 4, 9, 10, 21, 22, 23, 35, 41]  # blocks of 3, 1, 5, 1, 11, 1, 1, 12, 6 rows
     path = tmp_path / "a.h5"
+    pool = ThreadPoolExecutor(threads) if threads else None
     with h5py.File(path, "w") as f:
         ds = _dataset(f, codec)
-        app = ChunkAppender.for_dataset(ds)
+        app = ChunkAppender.for_dataset(ds, pool)
         assert app is not None and app.params == blosc_params(ds)
         for k, (a, b) in enumerate(itertools.pairwise(cuts)):
             if k == 5:  # a resume: a fresh appender must pick up the stored partial chunk
                 app.flush()
-                app = ChunkAppender.for_dataset(ds)
+                app = ChunkAppender.for_dataset(ds, pool)
                 assert app is not None
             ds.resize(b, axis=0)
             app.append(a, data[a:b])

@@ -74,6 +74,7 @@ class IngestOptions:
             "created_by": self.created_by,
             "resume": self.resume,
             "overwrite": self.overwrite,
+            "compress_threads": self.workers,
         }
 
 

@@ -3,8 +3,8 @@
 A format module turns its source into an ordered list of work items and a ``read`` function
 that turns one item into a :class:`Block` (done in worker processes: file decoding, resizing and
 JPEG encoding are the expensive parts). The main process appends blocks in order and commits
-after each one, so ``--resume`` restarts at the first unfinished item. How blocks travel from
-the workers is :mod:`.transfer`.
+after a block at most every ``COMMIT_EVERY_S``, so ``--resume`` restarts at the first item after
+the last commit. How blocks travel from the workers is :mod:`.transfer`.
 """
 
 from __future__ import annotations

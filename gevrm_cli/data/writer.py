@@ -447,13 +447,16 @@ class DatasetWriter:
             # single-frame reads cost 4 ms each (a quarter of a 600-frame RLDS ingest's finalize).
             fmap = FileMap(self.partial)
             direct = direct_camera(ds, fmap)
+            frames = None
             try:
                 if direct is not None:
                     frames = np.stack([direct.read_hwc(int(i), 1)[0, ::step, ::step] for i in idx])
-                else:
-                    frames = np.stack([ds[int(i), ::step, ::step] for i in idx])
+            except (OSError, ValueError) as e:  # a file system that cannot memory-map: h5py reads
+                log.info("%s: direct reads for statistics failed (%s); using h5py", self.partial, e)
             finally:
                 fmap.close()
+            if frames is None:
+                frames = np.stack([ds[int(i), ::step, ::step] for i in idx])
         else:
             from gevrm_cli.data.codecs import decode_image
 

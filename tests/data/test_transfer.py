@@ -138,3 +138,25 @@ def test_imdecode_rgb_matches_bgr_then_cvtcolor() -> None:
     assert imdecode_rgb(np.frombuffer(b"not an image", np.uint8)) is None
     with pytest.raises(ValueError, match="corrupt"):
         decode_image(np.frombuffer(b"not an image", np.uint8))
+
+
+def test_statistics_fall_back_to_h5py_when_the_file_cannot_be_mapped(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    data = _frames(21, seed=5)
+
+    def write(name: str) -> dict:
+        w = DatasetWriter(tmp_path / name, source_format="teleop", fps=5, codec="lz4")
+        w.add_episode({"actions": np.zeros((21, 7), np.float32)}, {"cam": data})
+        w.finalize()
+        with h5py.File(tmp_path / name, "r") as f:
+            return json.loads(f.attrs["stats"])["cameras/cam"]
+
+    direct = write("a.h5")
+
+    def no_mmap(self: FileMap) -> np.ndarray:
+        raise OSError("mmap not supported")
+
+    monkeypatch.setattr(FileMap, "array", property(no_mmap))
+    assert write("b.h5") == direct
+    np.testing.assert_allclose(direct["mean"], data.reshape(-1, 3).mean(0) / 255.0, atol=0.02)

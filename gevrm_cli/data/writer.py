@@ -35,7 +35,7 @@ from gevrm_cli import __version__
 from gevrm_cli.data import schema as S
 from gevrm_cli.data.chunks import ChunkAppender, FileMap, direct_camera
 from gevrm_cli.data.codecs import check_codec, encode_frames, filter_kwargs, lowdim_codec
-from gevrm_cli.data.stats import array_stats, image_stats
+from gevrm_cli.data.stats import all_zero, array_stats, image_stats
 from gevrm_cli.errors import ConfigError, DatasetFormatError
 
 log = logging.getLogger(__name__)
@@ -308,7 +308,7 @@ class DatasetWriter:
             return
         if isinstance(frames, np.ndarray):
             # Only an all-zero camera so far pays for this scan: the first nonzero frame ends it.
-            self._nonzero[name] = bool(frames.any())
+            self._nonzero[name] = not all_zero(frames)
         else:
             self._nonzero[name] = None
 
@@ -369,13 +369,17 @@ class DatasetWriter:
                 ds[n:] = column if ds.dtype.kind != "O" else np.array(column, dtype=object)
             rows.clear()
 
-    def commit(self, state: dict[str, Any] | None = None) -> None:
-        """Make everything written so far durable, with the caller's resume state (an open
-        episode is recorded too, so long CALVIN segments resume mid-way)."""
+    def _write_pending(self) -> None:
+        """Everything appended so far into the file: index rows and the cameras' chunks in flight."""
         self.flush_index()
         for appender in self._appenders.values():
             if appender is not None:
                 appender.flush()
+
+    def commit(self, state: dict[str, Any] | None = None) -> None:
+        """Make everything written so far durable, with the caller's resume state (an open
+        episode is recorded too, so long CALVIN segments resume mid-way)."""
+        self._write_pending()
         self.f.flush()
         side = {
             "options_hash": self.options_hash,
@@ -403,18 +407,19 @@ class DatasetWriter:
             self.partial.unlink(missing_ok=True)
             self.sidecar.unlink(missing_ok=True)
             raise DatasetFormatError(self.path, "no frames were written (empty input?)")
-        self.flush_index()
-        for appender in self._appenders.values():
-            if appender is not None:
-                appender.flush()
+        self._write_pending()
         stats: dict[str, Any] = {}
         for key, ds in self.f[S.FRAMES].items():
             if key in S.INDEX_KEYS:
                 continue
             stats[key] = array_stats(ds[...], quantiles=True)
         self.f.flush()  # the camera statistics read the file's bytes directly
-        for name, ds in self.f[S.CAMERAS].items():
-            stats[f"cameras/{name}"] = self._camera_stats(name, ds)
+        fmap = FileMap(self.partial)
+        try:
+            for name, ds in self.f[S.CAMERAS].items():
+                stats[f"cameras/{name}"] = self._camera_stats(name, ds, fmap)
+        finally:
+            fmap.close()
         stats.update(extra_stats or {})
         for name, emb in (lang_embeddings or {}).items():
             emb = np.asarray(emb, dtype=np.float32)
@@ -433,7 +438,7 @@ class DatasetWriter:
         self.sidecar.unlink(missing_ok=True)
         return self.path
 
-    def _camera_stats(self, name: str, ds: h5py.Dataset) -> dict[str, Any]:
+    def _camera_stats(self, name: str, ds: h5py.Dataset, fmap: FileMap) -> dict[str, Any]:
         """Per-channel mean/std from a bounded sample; cameras known to be all zero (Bridge RLDS
         dummies) are not read at all and say so."""
         c = int(ds.attrs.get("channels", 3))
@@ -445,7 +450,6 @@ class DatasetWriter:
         if ds.dtype == np.uint8:
             # Whole-chunk decodes from the file's bytes (finalize flushed them): h5py's strided
             # single-frame reads cost 4 ms each (a quarter of a 600-frame RLDS ingest's finalize).
-            fmap = FileMap(self.partial)
             direct = direct_camera(ds, fmap)
             frames = None
             try:
@@ -453,8 +457,6 @@ class DatasetWriter:
                     frames = np.stack([direct.read_hwc(int(i), 1)[0, ::step, ::step] for i in idx])
             except (OSError, ValueError) as e:  # a file system that cannot memory-map: h5py reads
                 log.info("%s: direct reads for statistics failed (%s); using h5py", self.partial, e)
-            finally:
-                fmap.close()
             if frames is None:
                 frames = np.stack([ds[int(i), ::step, ::step] for i in idx])
         else:

@@ -119,7 +119,7 @@ def _decode_steps(blobs: list[bytes], source: str) -> list[np.ndarray]:
     out: list[np.ndarray] = []
     prev: bytes | None = None
     for j, b in enumerate(blobs):
-        if b != prev or not out:
+        if b != prev:
             img = decode_jpeg_bytes(b, f"{source} step {j}")
             prev = b
         out.append(img)

@@ -94,17 +94,17 @@ _TABLE16 = _make_table16()
 
 def crc32c(data: bytes | memoryview) -> int:
     """CRC-32C of ``data``: google-crc32c's C (SSE4.2/ARMv8 CRC instructions where the CPU has
-    them; 4 MiB in ~1 ms, ~35x the numpy fallback, which mattered: the record checks were 15 % of
-    RLDS decoding), else :func:`crc32c_numpy`."""
+    them; 52x the numpy fallback in bench_ingest_bridge.py, which mattered: the record checks were
+    15 % of RLDS decoding), else :func:`crc32c_numpy`."""
     if _google_crc32c is not None:
         return int(_google_crc32c.value(data))
     return crc32c_numpy(data)
 
 
 def crc32c_numpy(data: bytes | memoryview) -> int:
-    """CRC-32C of ``data`` in numpy (no compiled dependency). Long inputs are cut into 1 KiB rows whose raw CRCs (zero initial
-    register) are computed side by side with numpy, two bytes per table lookup, then chained with
-    the 'feed 1 KiB of zeros' map (CRC linearity); the tail goes byte by byte."""
+    """CRC-32C of ``data`` in numpy (no compiled dependency). Long inputs are cut into 1 KiB rows
+    whose raw CRCs (zero initial register) are computed side by side, two bytes per table lookup,
+    then chained with the 'feed 1 KiB of zeros' map (CRC linearity); the tail goes byte by byte."""
     view = memoryview(data).cast("B")
     n = len(view)
     crc = 0xFFFFFFFF

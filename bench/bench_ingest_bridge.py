@@ -70,7 +70,8 @@ def main() -> None:
         rfps: dict[int, list[float]] = {0: [], a.workers: []}
         for _ in range(a.rounds):  # interleaved pairs: the ratio of each pair, then the median
             for w in rfps:
-                s = ingest_bridge(rl, BridgeOptions(out=d / f"rlds{w}.h5", workers=w, overwrite=True))
+                (d / f"rlds{w}.h5").unlink(missing_ok=True)  # fresh outputs, as a first ingest writes
+                s = ingest_bridge(rl, BridgeOptions(out=d / f"rlds{w}.h5", workers=w))
                 rfps[w].append(s.frames_per_s)
         ratios = sorted(b / a_ for a_, b in zip(rfps[0], rfps[a.workers]))
         print(
@@ -82,9 +83,9 @@ def main() -> None:
         spent = {"stats": 0.0}
         real = DatasetWriter._camera_stats
 
-        def timed(self: DatasetWriter, name: str, ds: Any) -> Any:
+        def timed(self: DatasetWriter, *args: Any) -> Any:
             t0 = time.perf_counter()
-            out = real(self, name, ds)
+            out = real(self, *args)
             spent["stats"] += time.perf_counter() - t0
             return out
 
@@ -92,8 +93,9 @@ def main() -> None:
         best = None
         for _ in range(a.rounds):
             spent["stats"] = 0.0
+            (d / "rlds84.h5").unlink(missing_ok=True)
             t0 = time.perf_counter()
-            s = ingest_bridge(small, BridgeOptions(out=d / "rlds84.h5", overwrite=True))
+            s = ingest_bridge(small, BridgeOptions(out=d / "rlds84.h5"))
             total = time.perf_counter() - t0
             if best is None or total < best[0]:
                 best = (total, spent["stats"])

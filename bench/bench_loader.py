@@ -172,8 +172,9 @@ def main() -> None:
         for _ in range(2):
             for w in ing:
                 out = tmp / f"lz4_w{w}.h5"
+                out.unlink(missing_ok=True)  # a fresh output: replacing a file also frees the old one's pages
                 t0 = time.perf_counter()
-                s = ingest_calvin(src, CalvinOptions(out=out, workers=w, overwrite=True))
+                s = ingest_calvin(src, CalvinOptions(out=out, workers=w))
                 ing[w] = max(ing[w], s.frames / (time.perf_counter() - t0))
 
         load = os.getloadavg()

@@ -337,13 +337,16 @@ class ChunkAppender:
         self._carry_row = -1
         self._out = np.empty(self.chunk_bytes + BLOSC_MAX_OVERHEAD, np.uint8)
         self._zero: np.ndarray | None = None  # the stored bytes of an all-zero chunk, once made
+        self._zero_base: object = None  # the zero frame behind the last broadcast view written
         self._pool = pool if params is not None else None
         self._pending: deque[tuple[int, Future[np.ndarray]]] = deque()
         self._max_pending = 8  # chunks in flight: bounded memory
 
     def _write_chunk(self, row: int, frames: np.ndarray) -> None:
-        if frames.strides[0] == 0 and not frames[0].any():
-            # An all-zero camera (transfer.Zeros, a broadcast view): every chunk is the same bytes.
+        if frames.strides[0] == 0 and (frames.base is self._zero_base or not frames[0].any()):
+            # An all-zero camera (transfer.Zeros, a broadcast view): every chunk is the same bytes,
+            # and the frame behind the view is checked once per block, not once per chunk.
+            self._zero_base = frames.base
             if self._zero is None:
                 self._zero = compress_chunk(np.zeros(frames.shape, np.uint8), self.params).copy()
             self.ds.id.write_direct_chunk((row, 0, 0, 0), self._zero)
@@ -391,6 +394,10 @@ class ChunkAppender:
         self._carry_row = n0 + i
         self._carry_n = t - i
         self._carry[: self._carry_n] = frames[i:]
+
+    def wait(self) -> None:
+        """Write every chunk in flight (after this no thread reads the appended frames)."""
+        self._drain(everything=True)
 
     def flush(self) -> None:
         """Write every chunk in flight, and store the carried rows (a partial chunk, through h5py),

@@ -33,6 +33,8 @@ def all_zero(frames: np.ndarray) -> bool:
     row without a scan of the whole array."""
     if frames.size == 0:
         return True
+    if frames.strides[0] == 0:  # one frame repeated (transfer.Zeros): scanning it once suffices
+        return not frames[0].any()
     return not (frames[0].any() or frames[-1].any() or frames.any())
 
 

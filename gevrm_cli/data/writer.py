@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import hashlib
+import itertools
 import json
 import logging
 import os
@@ -44,6 +45,7 @@ _STR = h5py.string_dtype("utf-8")
 # regular pixel grid (normalisation needs a mean/std, not every pixel).
 _IMG_STATS_FRAMES = 32
 _IMG_STATS_PIXELS = 4096  # per sampled frame
+_PENDING_FRAME_BYTES = 64 << 20  # low-dim rows held between commits (CALVIN depth is 160 KB a frame)
 
 
 class DatasetWriter:
@@ -96,7 +98,12 @@ class DatasetWriter:
         # in a 2-worker RLDS ingest, where the writer is the serial stage).
         self._pending_eps: list[tuple[int, int, int, str]] = []
         self._pending_lang: list[tuple[int, int, int, str, str]] = []
+        # Low-dim frame rows wait too (row, array) per key: a resize and a write per key per
+        # block were ~30 % of the writer's CPU in a 2-worker RLDS ingest of 30-step episodes.
+        self._pending_frames: dict[str, list[tuple[int, np.ndarray]]] = {}
+        self._pending_bytes = 0
         self._appenders: dict[str, ChunkAppender | None] = {}  # per camera, see ChunkAppender
+        self._extent: dict[str, int] = {}  # camera rows allocated ahead (trimmed at each commit)
         self._handles: dict[str, tuple[h5py.Dataset, tuple[int, ...]]] = {}  # see _lowdim
 
         if self.path.exists() and not overwrite and not resume:
@@ -272,9 +279,9 @@ class DatasetWriter:
             frames = {**frames, S.SCENE_ID: np.full(t, self.scene_index(self._ep_meta[1]), dtype=np.uint8)}
         for k, v in frames.items():
             v = np.asarray(v)
-            ds = self._lowdim(k, v)
-            ds.resize(n0 + t, axis=0)
-            ds[n0:] = v
+            self._lowdim(k, v)  # creates the dataset, checks the row shape
+            self._pending_frames.setdefault(k, []).append((n0, v))
+            self._pending_bytes += v.nbytes
         for name, v in cams.items():
             if isinstance(v, dict):
                 enc, shape = v["bytes"], tuple(v["shape"])
@@ -288,7 +295,13 @@ class DatasetWriter:
                 enc = encode_frames(v, self.codec, self.jpeg_quality) if self.codec in ("jpeg", "png") else v
             ds = self._camera(name, shape)
             self._track_nonzero(name, enc)
-            ds.resize(n0 + t, axis=0)
+            if self._extent.get(name, ds.shape[0]) < n0 + t:
+                # Grown ahead (direct chunk writes need the extent): one resize per ~256 rows,
+                # not per block; commit trims it to the rows written, so a resume sees no excess.
+                self._extent[name] = n0 + max(t, 256)
+                ds.resize(self._extent[name], axis=0)
+            elif name not in self._extent:
+                self._extent[name] = ds.shape[0]
             if self.codec in ("jpeg", "png"):
                 for i, b in enumerate(enc):
                     ds[n0 + i] = b
@@ -299,8 +312,10 @@ class DatasetWriter:
             if appender is not None:
                 appender.append(n0, enc)
             else:
-                ds[n0:] = enc
+                ds[n0 : n0 + t] = enc
         self.n_frames = n0 + t
+        if self._pending_bytes > _PENDING_FRAME_BYTES:
+            self._flush_frames()
 
     def _track_nonzero(self, name: str, frames: Any) -> None:
         seen = self._nonzero.get(name, False)
@@ -352,9 +367,26 @@ class DatasetWriter:
     def set_attr(self, name: str, value: Any) -> None:
         self.f.attrs[name] = value if isinstance(value, (str, int, float, np.ndarray)) else json.dumps(value)
 
-    def flush_index(self) -> None:
-        """Write the pending episode and language rows (commit and finalize do this; call it
-        before reading ``episodes/`` or ``lang/`` back from an open writer)."""
+    def _flush_frames(self) -> None:
+        for key, rows in self._pending_frames.items():
+            if not rows:
+                continue
+            ds = self._handles[f"{S.FRAMES}/{key}"][0]
+            end = rows[-1][0] + len(rows[-1][1])
+            ds.resize(end, axis=0)
+            contiguous = all(a[0] + len(a[1]) == b[0] for a, b in itertools.pairwise(rows))
+            if contiguous:
+                ds[rows[0][0] : end] = rows[0][1] if len(rows) == 1 else np.concatenate([v for _, v in rows])
+            else:  # a key missing from some appends: its rows there stay zero, as before
+                for n0, v in rows:
+                    ds[n0 : n0 + len(v)] = v
+            rows.clear()
+        self._pending_bytes = 0
+
+    def flush_rows(self) -> None:
+        """Write the pending frame, episode and language rows (commit and finalize do this; call
+        it before reading ``frames/``, ``episodes/`` or ``lang/`` back from an open writer)."""
+        self._flush_frames()
         for group, rows, names in (
             (S.EPISODES, self._pending_eps, ("start", "length", "scene_id", "source")),
             (S.LANG, self._pending_lang, ("episode", "start", "end", "ann", "task")),
@@ -369,9 +401,20 @@ class DatasetWriter:
                 ds[n:] = column if ds.dtype.kind != "O" else np.array(column, dtype=object)
             rows.clear()
 
+    def wait_chunks(self) -> None:
+        """Wait for the camera chunks being compressed and write them (the rows they came from
+        may be reused afterwards)."""
+        for appender in self._appenders.values():
+            if appender is not None:
+                appender.wait()
+
     def _write_pending(self) -> None:
-        """Everything appended so far into the file: index rows and the cameras' chunks in flight."""
-        self.flush_index()
+        """Everything appended so far into the file: rows, and the cameras' chunks in flight."""
+        self.flush_rows()
+        for name, ds in self.f[S.CAMERAS].items():  # trim what append allocated ahead
+            if self._extent.get(name, self.n_frames) != self.n_frames:
+                ds.resize(self.n_frames, axis=0)
+                self._extent[name] = self.n_frames
         for appender in self._appenders.values():
             if appender is not None:
                 appender.flush()

@@ -226,6 +226,15 @@ def test_workers_hand_frames_over_in_files_and_read_each_record_once(
     ingest_bridge(root, BridgeOptions(out=out, workers=2))
     assert_same_h5(ref, out)
     assert not transfer.spill_dir(out).exists()
+    # One arena slot, shared by blocks whose whole chunks the writer's threads compress straight
+    # from it; the rest through files. (Whether the writer waits for those threads before freeing
+    # the slot is a race no test here pins down: run_ingest calls wait_chunks() first.)
+    real_arena = transfer.Arena
+    root = make_bridge_rlds(tmp_path / "long", train=((9, 10), (11, 9)), val=(), size=16)  # whole chunks
+    ingest_bridge(root, BridgeOptions(out=ref, overwrite=True))
+    monkeypatch.setattr(transfer, "Arena", lambda slots, size, ctx: real_arena(1, size, ctx))
+    ingest_bridge(root, BridgeOptions(out=out, workers=2, overwrite=True))
+    assert_same_h5(ref, out)
     with open_dataset(ref) as ds:
         st = ds.stats
         assert st["cameras/images2"]["all_zero"] and st["cameras/images2"]["mean"] == [0.0] * 3

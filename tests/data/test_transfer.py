@@ -4,8 +4,10 @@ what workers hand the writer (spilled arrays, all-zero cameras as a shape)."""
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -23,6 +25,7 @@ from gevrm_cli.data.chunks import (
 )
 from gevrm_cli.data.codecs import filter_kwargs
 from gevrm_cli.data.ingest import transfer
+from gevrm_cli.data.ingest.blocks import Block, Piece
 from gevrm_cli.data.stats import all_zero
 from gevrm_cli.data.writer import DatasetWriter
 
@@ -117,7 +120,8 @@ def test_spilled_zeros_travel_as_a_shape(tmp_path: Path) -> None:
     blk = Block([Piece({"a": np.zeros((5, 2))}, {"z": np.zeros((5, 4, 4, 3), np.uint8)})])
     transfer.spill(blk, str(folder))
     assert blk.pieces[0].cameras["z"] == transfer.Zeros((5, 4, 4, 3))
-    assert transfer.unspill(blk) == []
+    held = transfer.unspill(blk)
+    assert held.paths == [] and held.slots == set()
     z = blk.pieces[0].cameras["z"]
     assert z.shape == (5, 4, 4, 3) and not z.any()
     assert all_zero(np.zeros((3, 2), np.uint8)) and not all_zero(np.eye(3, dtype=np.uint8))
@@ -160,3 +164,78 @@ def test_statistics_fall_back_to_h5py_when_the_file_cannot_be_mapped(
     monkeypatch.setattr(FileMap, "array", property(no_mmap))
     assert write("b.h5") == direct
     np.testing.assert_allclose(direct["mean"], data.reshape(-1, 3).mean(0) / 255.0, atol=0.02)
+
+
+def _read_item(i: int, delay: float = 0.0) -> Block:
+    time.sleep(delay)  # workers that outrun the writer find every slot taken (and use files)
+    n = 3 + i % 5 if i < 12 else 40  # item 12 is larger than the test's slots
+    rng = np.random.default_rng(i)
+    cam = rng.integers(1, 255, (n, 8, 8, 3), dtype=np.uint8)
+    return Block([Piece({"a": np.full((n, 2), i, np.float32)}, {"cam": cam, "z": np.zeros_like(cam)})])
+
+
+def test_worker_cameras_travel_in_reused_arena_slots(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(transfer, "_SPILL_MIN_BYTES", 0)  # inherited by the forked workers
+    folder = tmp_path / "spill"
+    folder.mkdir()
+    used: list[int] = []
+    arena = None
+    read = functools.partial(_read_item, delay=0.05)
+    for i, (blk, held) in enumerate(transfer.blocks(list(range(13)), read, 2, folder, slot_bytes=4096)):
+        assert isinstance(blk, Block)
+        ref = _read_item(i).pieces[0]
+        np.testing.assert_array_equal(blk.pieces[0].cameras["cam"], ref.cameras["cam"])
+        np.testing.assert_array_equal(blk.pieces[0].frames["a"], ref.frames["a"])
+        assert not blk.pieces[0].cameras["z"].any() and blk.pieces[0].cameras["z"].strides[0] == 0
+        with pytest.raises(ValueError):
+            blk.pieces[0].cameras["cam"][0, 0, 0, 0] = 0  # the writer's view is read-only
+        if i == 12:  # 40 frames (7680 bytes) do not fit a 4096-byte slot: a file instead
+            assert held.slots == set() and any(p.endswith(tuple("0123456789")) for p in held.paths)
+        else:
+            used.extend(held.slots)
+        arena, paths = held.arena, list(held.paths)
+        held.release()
+        assert all(not Path(p).exists() for p in paths)
+    assert arena is not None and arena.slots == 6  # two per worker and two for the writer
+    assert len(used) >= 10 and len(set(used)) < len(used)  # slots came back and were reused
+    assert arena.n_free() == arena.slots
+
+
+def test_a_worker_without_a_free_slot_spills_to_a_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(transfer, "_SPILL_MIN_BYTES", 0)
+    arena = transfer.Arena(1, 1 << 16)
+    taken = arena.take()
+    assert taken == 0 and arena.take() is None
+    blk = transfer.spill(_read_item(1), str(tmp_path), arena)
+    assert isinstance(blk.pieces[0].cameras["cam"], transfer.Spilled)
+    assert isinstance(blk.pieces[0].cameras["z"], transfer.Zeros)
+    arena.free(taken)
+    blk = transfer.spill(_read_item(1), str(tmp_path), arena)
+    assert blk.pieces[0].cameras["cam"] == transfer.InSlot(0, 0, (4, 8, 8, 3))
+    held = transfer.unspill(blk, arena)
+    assert held.slots == {0} and arena.n_free() == 0
+    np.testing.assert_array_equal(blk.pieces[0].cameras["cam"], _read_item(1).pieces[0].cameras["cam"])
+    held.release()
+    assert arena.n_free() == 1
+
+
+def test_writer_holds_frame_rows_and_camera_room_until_a_commit(tmp_path: Path) -> None:
+    w = DatasetWriter(tmp_path / "r.h5", source_format="test", fps=10, compress_threads=2)
+    data = _frames(30)
+    w.begin_episode("e0")
+    for a, b in itertools.pairwise([0, 3, 10, 11]):
+        w.append({"x": np.arange(a, b, dtype=np.float32)[:, None]}, {"cam": data[a:b]})
+    assert w.f["frames/x"].shape[0] == 0  # rows wait for the commit
+    assert w.f["cameras/cam"].shape[0] >= 11  # room allocated ahead, not per append
+    w.flush_rows()
+    np.testing.assert_array_equal(w.f["frames/x"][:, 0], np.arange(11))
+    w.append({"x": np.arange(11, 30, dtype=np.float32)[:, None]}, {"cam": data[11:30]})
+    w.end_episode()
+    w.commit({"next_item": 1})
+    assert w.f["frames/x"].shape[0] == w.f["cameras/cam"].shape[0] == 30  # trimmed to the rows
+    w.finalize()
+    with h5py.File(tmp_path / "r.h5", "r") as f:
+        np.testing.assert_array_equal(f["cameras/cam"][...], data)
+        np.testing.assert_array_equal(f["frames/x"][:, 0], np.arange(30))

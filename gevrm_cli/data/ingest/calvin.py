@@ -278,7 +278,7 @@ def ingest_calvin(src: str | Path, opts: CalvinOptions, progress: Progress | Non
     emb_rows: list[int] = []
     dropped = 0
     if lang is not None:
-        writer.flush_index()
+        writer.flush_rows()
         fids = writer.f[S.FRAMES][S.FRAME_ID][...]
         starts = writer.f[S.EPISODES]["start"][...]
         lengths = writer.f[S.EPISODES]["length"][...]

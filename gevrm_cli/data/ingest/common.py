@@ -24,7 +24,7 @@ from gevrm_cli.data import schema as S
 from gevrm_cli.data.codecs import check_codec, encode_frames, resize_frames
 from gevrm_cli.data.ingest.blocks import Block
 from gevrm_cli.data.ingest.blocks import Piece as Piece  # re-exported: the format modules import it from here
-from gevrm_cli.data.ingest.transfer import blocks, spill_dir, unspill
+from gevrm_cli.data.ingest.transfer import Held, blocks, spill_dir
 from gevrm_cli.data.writer import DatasetWriter
 from gevrm_cli.errors import ConfigError, DatasetFormatError
 from gevrm_cli.progress import Progress, ensure
@@ -163,15 +163,17 @@ def run_ingest(
     if folder is not None:
         shutil.rmtree(folder, ignore_errors=True)
         folder.mkdir(parents=True)
-    spilled: list[str] = []
+    prev: Held | None = None
     last_commit = time.monotonic()
     try:
-        for i, blk in enumerate(blocks(remaining, read, opts.workers, folder), start=start):
+        for i, (blk, held) in enumerate(blocks(remaining, read, opts.workers, folder), start=start):
             if delay:
                 time.sleep(delay)
-            for p in spilled:  # the previous block is written: its mapped files can go
-                os.unlink(p)
-            spilled = unspill(blk) if isinstance(blk, Block) else []
+            if prev is not None:  # the previous block is written: its files and slots can go
+                if prev.slots:
+                    writer.wait_chunks()  # compression threads may still read its slot
+                prev.release()
+            prev = held
             if isinstance(blk, Block) and check is not None:
                 try:
                     check(blk)
@@ -230,6 +232,8 @@ def run_ingest(
                 )
                 last_commit = now
             progress.advance(n)
+        if prev is not None:
+            prev.release()
     except BaseException:
         writer.abort()
         raise

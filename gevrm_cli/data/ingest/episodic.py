@@ -132,7 +132,7 @@ def finalize_with_counts(
     hint: str = "--instruction-from-path derives one from the task folder",
 ) -> Path:
     """Finalize and fill ``summary.extra`` (empty instructions are counted from the written table)."""
-    writer.flush_index()
+    writer.flush_rows()
     anns = writer.f[S.LANG]["ann"][...]
     empty = sum(1 for a in anns if not (a.decode() if isinstance(a, bytes) else str(a)).strip())
     summary.extra["empty_instructions"] = empty

@@ -7,6 +7,11 @@ ran at half the speed of 1 process. Large arrays now go through a file in /dev/s
 writer maps; only names, shapes and dtypes are pickled, and an all-zero camera (Bridge RLDS's
 dummies) travels as its shape alone.
 
+Camera arrays go into slots of a shared-memory arena mapped before the pool forks, reused block
+after block; a file per block got fresh tmpfs pages every time, and allocating them was most of the
+transfer's cost (a 600-frame RLDS ingest: 0.22-0.28 s of worker CPU for 235 MB). A worker that finds
+no free slot, or a block larger than one, falls back to a file, so nothing ever waits for a slot.
+
 Tried and measured against this (bench/README.md): compressing the camera chunks in the workers
 as a second pool task once a block's first row is known, so the writer only copies bytes. The
 extra pass through /dev/shm cost more than the writer saved (600-frame RLDS, 2 workers, median
@@ -15,8 +20,10 @@ of 6 interleaved runs: 2.00 s against 1.72 s), so the writer compresses.
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import itertools
+import mmap
 import multiprocessing as mp
 import os
 import tempfile
@@ -32,6 +39,7 @@ from gevrm_cli.data.stats import all_zero
 from gevrm_cli.errors import DatasetFormatError
 
 _SPILL_MIN_BYTES = 1 << 20
+SLOT_BYTES = 64 << 20  # one block's cameras: CALVIN's 256 frames are 36 MB, a Bridge episode 5-40
 
 
 @dataclass(frozen=True)
@@ -67,6 +75,69 @@ class Zeros:
         return int(self.shape[0])
 
 
+@dataclass(frozen=True)
+class InSlot:
+    """A camera array a worker copied into an arena slot."""
+
+    slot: int
+    offset: int
+    shape: tuple[int, ...]
+
+    def __len__(self) -> int:
+        return int(self.shape[0])
+
+
+class Arena:
+    """``slots`` shared-memory buffers of ``slot_bytes``, mapped before the pool forks so every
+    worker shares them; a lock-guarded flag per slot says which are taken."""
+
+    def __init__(self, slots: int, slot_bytes: int = SLOT_BYTES, ctx: Any = None) -> None:
+        self.slots, self.slot_bytes = slots, slot_bytes
+        self.mem = mmap.mmap(-1, slots * slot_bytes)  # anonymous and MAP_SHARED: survives fork
+        self.taken = (ctx or mp.get_context("fork")).Array(ctypes.c_int8, slots, lock=True)
+
+    def take(self) -> int | None:
+        with self.taken.get_lock():
+            for i in range(self.slots):
+                if not self.taken[i]:
+                    self.taken[i] = 1
+                    return i
+        return None
+
+    def free(self, slot: int) -> None:
+        with self.taken.get_lock():
+            self.taken[slot] = 0
+
+    def n_free(self) -> int:
+        with self.taken.get_lock():
+            return sum(1 for i in range(self.slots) if not self.taken[i])
+
+    def view(self, slot: int, offset: int, shape: tuple[int, ...]) -> np.ndarray:
+        n = int(np.prod(shape))
+        return np.frombuffer(self.mem, np.uint8, n, slot * self.slot_bytes + offset).reshape(shape)
+
+
+def _to_slot(blk: Block, arena: Arena) -> None:
+    """Copy the block's camera arrays into one free slot, if they fit and one is free."""
+    arrays = [
+        (piece, k, v)
+        for piece in blk.pieces
+        for k, v in piece.cameras.items()
+        if isinstance(v, np.ndarray) and v.dtype == np.uint8 and v.ndim == 4 and v.size and not all_zero(v)
+    ]
+    sizes = [-(-v.nbytes // 64) * 64 for _, _, v in arrays]  # 64-byte aligned, as c-blosc likes
+    if not arrays or sum(sizes) > arena.slot_bytes:
+        return
+    slot = arena.take()
+    if slot is None:
+        return
+    off = 0
+    for (piece, k, v), size in zip(arrays, sizes):
+        np.copyto(arena.view(slot, off, v.shape), v)
+        piece.cameras[k] = InSlot(slot, off, tuple(v.shape))
+        off += size
+
+
 def _spill_camera(v: Any, folder: str) -> Any:
     if isinstance(v, np.ndarray) and v.dtype == np.uint8 and v.ndim == 4 and v.size and all_zero(v):
         return Zeros(tuple(v.shape))
@@ -74,23 +145,50 @@ def _spill_camera(v: Any, folder: str) -> Any:
 
 
 def _spill_array(v: Any, folder: str) -> Any:
-    if isinstance(v, np.ndarray) and v.nbytes >= max(1, _SPILL_MIN_BYTES):
+    if isinstance(v, np.ndarray) and v.size and v.nbytes >= max(1, _SPILL_MIN_BYTES):
         path = os.path.join(folder, f"{os.getpid()}-{next(_SPILL_COUNT)}")
         np.ascontiguousarray(v).tofile(path)
         return Spilled(path, tuple(v.shape), v.dtype.str)
     return v
 
 
-def _map(v: Any, paths: list[str]) -> Any:
+@dataclass
+class Held:
+    """What a mapped-in block keeps until it is written: its spill files and its arena slots."""
+
+    paths: list[str]
+    slots: set[int]
+    arena: Arena | None = None
+
+    def release(self) -> None:
+        """Unlink the files and free the slots. Whoever still reads a slot (the writer's
+        compression threads) must have finished: a worker may overwrite it at once."""
+        for p in self.paths:
+            os.unlink(p)
+        if self.arena is not None:
+            for s in self.slots:
+                self.arena.free(s)
+        self.paths, self.slots = [], set()
+
+
+def _map(v: Any, held: Held) -> Any:
     if isinstance(v, Zeros):  # a read-only view of one zero frame, no memory per row
         return np.broadcast_to(np.zeros(v.shape[1:], np.uint8), v.shape)
+    if isinstance(v, InSlot):
+        assert held.arena is not None  # only blocks() hands out InSlot, with its arena
+        held.slots.add(v.slot)
+        out = held.arena.view(v.slot, v.offset, v.shape)
+        out.flags.writeable = False
+        return out
     if isinstance(v, Spilled):
-        paths.append(v.path)
+        held.paths.append(v.path)
         return np.memmap(v.path, dtype=np.dtype(v.dtype), mode="r", shape=v.shape)
     return v
 
 
-def spill(blk: Block, folder: str) -> Block:
+def spill(blk: Block, folder: str, arena: Arena | None = None) -> Block:
+    if arena is not None:
+        _to_slot(blk, arena)
     for piece in blk.pieces:
         for k, v in piece.frames.items():
             piece.frames[k] = _spill_array(v, folder)
@@ -99,50 +197,59 @@ def spill(blk: Block, folder: str) -> Block:
     return blk
 
 
-def unspill(blk: Block) -> list[str]:
-    """Map the spilled arrays of a block back in (read-only, no copy); returns their paths."""
-    paths: list[str] = []
+def unspill(blk: Block, arena: Arena | None = None) -> Held:
+    """Map the spilled arrays of a block back in (read-only, no copy); what it holds until written."""
+    held = Held([], set(), arena)
     for piece in blk.pieces:
         for d in (piece.frames, piece.cameras):
             for k, v in d.items():
-                d[k] = _map(v, paths)
-    return paths
+                d[k] = _map(v, held)
+    return held
 
 
 # ------------------------------------------------------------------ worker side
 _WORKER_READ: Callable[[Any], Block] | None = None
 _WORKER_SPILL: str | None = None
+_WORKER_ARENA: Arena | None = None
 
 
-def _init_worker(read: Callable[[Any], Block], folder: str | None = None) -> None:
-    global _WORKER_READ, _WORKER_SPILL
-    _WORKER_READ, _WORKER_SPILL = read, folder
+def _init_worker(read: Callable[[Any], Block], folder: str | None = None, arena: Arena | None = None) -> None:
+    global _WORKER_READ, _WORKER_SPILL, _WORKER_ARENA
+    _WORKER_READ, _WORKER_SPILL, _WORKER_ARENA = read, folder, arena
 
 
 def _call(item: Any) -> Block | BaseException:
     assert _WORKER_READ is not None  # set by _init_worker (internal invariant)
     try:
         blk = _WORKER_READ(item)
-        return spill(blk, _WORKER_SPILL) if _WORKER_SPILL else blk
+        return spill(blk, _WORKER_SPILL, _WORKER_ARENA) if _WORKER_SPILL else blk
     except BaseException as e:  # shipped back and re-raised in the writer, in order
         return e
 
 
 # ------------------------------------------------------------------ writer side
 def blocks(
-    items: Sequence[Any], read: Callable[[Any], Block], workers: int, folder: Path | None = None
-) -> Iterator[Block | BaseException]:
-    """Blocks of ``items`` in order: read here (``workers`` 0) or in worker processes."""
+    items: Sequence[Any],
+    read: Callable[[Any], Block],
+    workers: int,
+    folder: Path | None = None,
+    slot_bytes: int = SLOT_BYTES,
+) -> Iterator[tuple[Block | BaseException, Held]]:
+    """Blocks of ``items`` in order, mapped in, each with what it holds: read here (``workers``
+    0) or in worker processes. Release a block's ``Held`` once it is written."""
     if workers <= 0 or len(items) <= 1:
         for it in items:
             try:
-                yield read(it)
+                yield read(it), Held([], set())
             except DatasetFormatError as e:
-                yield e
+                yield e, Held([], set())
         return
-    ctx = mp.get_context("fork" if os.name == "posix" else "spawn")
-    with ctx.Pool(
-        workers, initializer=_init_worker, initargs=(read, str(folder) if folder else None)
-    ) as pool:
+    fork = os.name == "posix"
+    ctx = mp.get_context("fork" if fork else "spawn")
+    # Two slots per worker and two for the writer's side: the block being written and the next.
+    arena = Arena(2 * workers + 2, slot_bytes, ctx) if fork and folder is not None and slot_bytes else None
+    initargs = (read, str(folder) if folder else None, arena)
+    with ctx.Pool(workers, initializer=_init_worker, initargs=initargs) as pool:
         # imap keeps order; chunksize 1 hands items out one at a time.
-        yield from pool.imap(_call, items, chunksize=1)
+        for blk in pool.imap(_call, items, chunksize=1):
+            yield blk, unspill(blk, arena) if isinstance(blk, Block) else Held([], set())

@@ -239,3 +239,19 @@ def test_writer_holds_frame_rows_and_camera_room_until_a_commit(tmp_path: Path) 
     with h5py.File(tmp_path / "r.h5", "r") as f:
         np.testing.assert_array_equal(f["cameras/cam"][...], data)
         np.testing.assert_array_equal(f["frames/x"][:, 0], np.arange(30))
+
+
+def test_without_room_for_an_arena_blocks_travel_in_files(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def no_room(*args: object) -> None:
+        raise OSError(12, "Cannot allocate memory")
+
+    monkeypatch.setattr(transfer, "_SPILL_MIN_BYTES", 0)
+    monkeypatch.setattr(transfer, "Arena", no_room)
+    folder = tmp_path / "spill"
+    folder.mkdir()
+    for i, (blk, held) in enumerate(transfer.blocks([0, 1, 2], _read_item, 2, folder)):
+        assert isinstance(blk, Block) and held.arena is None and held.slots == set() and held.paths
+        np.testing.assert_array_equal(blk.pieces[0].cameras["cam"], _read_item(i).pieces[0].cameras["cam"])
+        held.release()

@@ -170,9 +170,7 @@ def run_ingest(
             if delay:
                 time.sleep(delay)
             if prev is not None:  # the previous block is written: its files and slots can go
-                if prev.slots:
-                    writer.wait_chunks()  # compression threads may still read its slot
-                prev.release()
+                _release(prev, writer)
             prev = held
             if isinstance(blk, Block) and check is not None:
                 try:
@@ -233,7 +231,7 @@ def run_ingest(
                 last_commit = now
             progress.advance(n)
         if prev is not None:
-            prev.release()
+            _release(prev, writer)
     except BaseException:
         writer.abort()
         raise
@@ -242,6 +240,12 @@ def run_ingest(
             shutil.rmtree(folder, ignore_errors=True)
     summary.seconds = time.perf_counter() - t0
     return state
+
+
+def _release(held: Held, writer: DatasetWriter) -> None:
+    if held.slots:
+        writer.wait_chunks()  # compression threads may still read the slot; a worker reuses it at once
+    held.release()
 
 
 def finish_summary(summary: IngestSummary, path: Path) -> IngestSummary:

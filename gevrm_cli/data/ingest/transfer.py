@@ -23,6 +23,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import itertools
+import logging
 import mmap
 import multiprocessing as mp
 import os
@@ -38,8 +39,11 @@ from gevrm_cli.data.ingest.blocks import Block
 from gevrm_cli.data.stats import all_zero
 from gevrm_cli.errors import DatasetFormatError
 
+log = logging.getLogger(__name__)
+
 _SPILL_MIN_BYTES = 1 << 20
 SLOT_BYTES = 64 << 20  # one block's cameras: CALVIN's 256 frames are 36 MB, a Bridge episode 5-40
+ARENA_MAX_BYTES = 1 << 30
 
 
 @dataclass(frozen=True)
@@ -246,8 +250,15 @@ def blocks(
         return
     fork = os.name == "posix"
     ctx = mp.get_context("fork" if fork else "spawn")
-    # Two slots per worker and two for the writer's side: the block being written and the next.
-    arena = Arena(2 * workers + 2, slot_bytes, ctx) if fork and folder is not None and slot_bytes else None
+    arena = None
+    if fork and folder is not None and slot_bytes:
+        # Two slots per worker and two for the writer's side (the block being written and the
+        # next), at most ARENA_MAX_BYTES: pages are touched only as blocks use them.
+        slots = max(2, min(2 * workers + 2, ARENA_MAX_BYTES // slot_bytes))
+        try:
+            arena = Arena(slots, slot_bytes, ctx)
+        except OSError as e:  # no room for the mapping: every block goes through files
+            log.info("ingest: no shared-memory arena (%s); workers hand blocks over in files", e)
     initargs = (read, str(folder) if folder else None, arena)
     with ctx.Pool(workers, initializer=_init_worker, initargs=initargs) as pool:
         # imap keeps order; chunksize 1 hands items out one at a time.

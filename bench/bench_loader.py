@@ -12,6 +12,7 @@ Run it with ``nice -n 10`` on a shared machine; the ratios are what compare acro
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import os
 import platform
 import tempfile
@@ -25,6 +26,7 @@ import torch
 from gevrm_cli.data.ingest.calvin import CalvinOptions, ingest_calvin
 from gevrm_cli.data.loader import WindowDataset
 from gevrm_cli.data.reader import GevrmFile
+from gevrm_cli.data.safe_pickle import load_npz
 from gevrm_cli.testing.calvin import make_calvin_split
 
 CAMS = ("rgb_static", "rgb_gripper")
@@ -201,10 +203,37 @@ def main() -> None:
                 extra = f"{'':>13}{sum(p.stat().st_size for p in src.glob('*.npz')) / 2**20:>8.1f}"
             label = name if name in ("npz", "memcpy") else f"hdf5 {name}"
             print(f"{label:<22}{cells}{extra}")
+        ceiling = decode_ceiling(sorted(src.glob("episode_*.npz")))
         print(
             f"ingest lz4: 1 process {ing[0]:.0f} frames/s, 2 worker processes {ing[2]:.0f} frames/s "
-            f"-> {ing[2] / ing[0]:.2f}x"
+            f"-> {ing[2] / ing[0]:.2f}x; the frame reads alone in 2 plain processes: {ceiling:.2f}x "
+            "(this machine's ceiling for the parallel part)"
         )
+
+
+def _read_frames(files: list[Path]) -> None:
+    keys = [*CAMS, "actions", "rel_actions", "robot_obs", "scene_obs"]
+    for f in files:
+        load_npz(f, keys)
+
+
+def decode_ceiling(files: list[Path], rounds: int = 2) -> float:
+    """Speed-up of reading the same npz frames (what ingest workers do) in 2 forked processes
+    over 1, best of ``rounds``: how far 2 cores go on this machine before any ingest overhead."""
+    ctx = mp.get_context("fork")
+    best = 0.0
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        _read_frames(files)
+        one = time.perf_counter() - t0
+        procs = [ctx.Process(target=_read_frames, args=(files[i::2],)) for i in range(2)]
+        t0 = time.perf_counter()
+        for p in procs:
+            p.start()
+        for p in procs:
+            p.join()
+        best = max(best, one / (time.perf_counter() - t0))
+    return best
 
 
 if __name__ == "__main__":

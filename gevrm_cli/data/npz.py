@@ -3,7 +3,8 @@
 ``np.load`` on an npz opens each member through :mod:`zipfile`, copies it through 256 KB reads
 and parses each ``.npy`` header; for CALVIN's small per-frame files (~15 members,
 ``np.savez_compressed``) that overhead was half of the read: 2.9-4.2 ms a frame against 1.7 ms
-here, where inflating the two images alone takes 1.4 ms (same files, same run).
+here, where inflating the two images alone takes 1.4 ms (same files, same run). Inflating with
+ISA-L (python-isal) instead of zlib brings it to about 1.1 ms.
 
 :func:`read_members` reads the file once, walks the central directory with :mod:`struct`,
 inflates the wanted members with :mod:`zlib`, checks their CRC-32 and views the arrays. It
@@ -24,6 +25,13 @@ from pathlib import Path
 import numpy as np
 
 from gevrm_cli.errors import DatasetFormatError
+
+try:  # ISA-L's inflate: 1.8x zlib on CALVIN-like frames (248 vs 136 MB/s here), same bytes out
+    from isal.isal_zlib import decompress as _inflate
+    from isal.isal_zlib import error as _InflateError
+except ImportError:  # pragma: no cover - isal is a dependency; a platform without its wheel
+    from zlib import decompress as _inflate
+    from zlib import error as _InflateError
 
 _EOCD = b"PK\x05\x06"
 _CENTRAL = struct.Struct("<IHHHHHHIIIHHHHHII")  # central directory file header, 46 bytes
@@ -114,8 +122,8 @@ def read_members(path: Path, keys: list[str] | None = None) -> dict[str, np.ndar
             if len(raw) != csize:
                 raise DatasetFormatError(path, f"corrupt or truncated npz: member {name} is cut short")
             try:
-                buf = zlib.decompress(raw, -15, usize) if method == 8 else raw
-            except zlib.error as e:
+                buf = _inflate(raw, -15, usize) if method == 8 else raw
+            except (_InflateError, zlib.error) as e:
                 raise DatasetFormatError(path, f"corrupt or truncated npz: member {name}: {e}") from None
             if len(buf) != usize or zlib.crc32(buf) != crc:
                 raise DatasetFormatError(path, f"corrupt or truncated npz: bad CRC-32 in member {name}")

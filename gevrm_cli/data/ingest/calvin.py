@@ -35,7 +35,10 @@ from gevrm_cli.errors import ConfigError, DatasetFormatError
 from gevrm_cli.progress import Progress
 
 FRAME_RE = re.compile(r"^episode_(\d{7})\.npz$")
-BLOCK = 256  # frames per work item: the resume granularity inside long play segments
+# Frames per work item (also the resume granularity inside long play segments). Small items keep
+# the pipeline's fill and drain short now that a frame reads in ~1 ms: 800 frames with 2 workers
+# took a median 1.19 s in 32-frame items against 1.37 s in 256-frame ones (6 paired runs).
+BLOCK = 32
 
 # Expected per-frame shapes (calvin.md §1.2); images are checked for rank/channels only since
 # re-rendered datasets use other sizes.

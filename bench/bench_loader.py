@@ -15,9 +15,12 @@ import argparse
 import multiprocessing as mp
 import os
 import platform
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
+from statistics import median
 from typing import Any
 
 import numpy as np
@@ -116,6 +119,7 @@ def main() -> None:
         "--workers", type=int, nargs="*", default=[0, 1, 2], help="DataLoader workers (0: in-process)"
     )
     ap.add_argument("--codecs", nargs="*", default=list(CODECS))
+    ap.add_argument("--ingest-pairs", type=int, default=5, help="Interleaved 1-process / 2-worker ingests.")
     args = ap.parse_args()
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
@@ -169,15 +173,16 @@ def main() -> None:
                     best[(name, w)] = max(best.get((name, w), 0.0), rate(ds, w, args.batch))
                     os.environ.pop("BLOSC_NTHREADS", None)  # decode_threads=2 set it process-wide
 
-        # Ingest with 2 worker processes vs 1 process, interleaved.
-        ing = {0: 0.0, 2: 0.0}
-        for _ in range(2):
+        # Ingest with 2 worker processes vs 1 process, interleaved pairs, each in a fresh process
+        # as `gevrm ingest` runs (this one holds every frame in RAM by now, which a fork copies
+        # page tables of); the ratio is the median of the pairs' ratios.
+        ing: dict[int, list[float]] = {0: [], 2: []}
+        for _ in range(args.ingest_pairs):
             for w in ing:
                 out = tmp / f"lz4_w{w}.h5"
                 out.unlink(missing_ok=True)  # a fresh output: replacing a file also frees the old one's pages
-                t0 = time.perf_counter()
-                s = ingest_calvin(src, CalvinOptions(out=out, workers=w))
-                ing[w] = max(ing[w], s.frames / (time.perf_counter() - t0))
+                ing[w].append(_ingest_fps(src, out, w))
+        pairs = sorted(b / a for a, b in zip(ing[0], ing[2]))
 
         load = os.getloadavg()
         print(
@@ -205,10 +210,32 @@ def main() -> None:
             print(f"{label:<22}{cells}{extra}")
         ceiling = decode_ceiling(sorted(src.glob("episode_*.npz")))
         print(
-            f"ingest lz4: 1 process {ing[0]:.0f} frames/s, 2 worker processes {ing[2]:.0f} frames/s "
-            f"-> {ing[2] / ing[0]:.2f}x; the frame reads alone in 2 plain processes: {ceiling:.2f}x "
+            f"ingest lz4 (fresh processes, medians of {len(pairs)} pairs): 1 process {median(ing[0]):.0f} "
+            f"frames/s, 2 worker processes {median(ing[2]):.0f} frames/s -> {median(pairs):.2f}x (pairs "
+            f"{pairs[0]:.2f}-{pairs[-1]:.2f}); the frame reads alone in 2 plain processes: {ceiling:.2f}x "
             "(this machine's ceiling for the parallel part)"
         )
+
+
+_INGEST = """
+import sys, time
+from pathlib import Path
+from gevrm_cli.data.ingest.calvin import CalvinOptions, ingest_calvin
+t0 = time.perf_counter()
+s = ingest_calvin(Path(sys.argv[1]), CalvinOptions(out=Path(sys.argv[2]), workers=int(sys.argv[3])))
+print(s.frames / (time.perf_counter() - t0))
+"""
+
+
+def _ingest_fps(src: Path, out: Path, workers: int) -> float:
+    """Frames/s of one CALVIN ingest in a fresh interpreter (the import time is not counted)."""
+    run = subprocess.run(
+        [sys.executable, "-c", _INGEST, str(src), str(out), str(workers)],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return float(run.stdout.strip().splitlines()[-1])
 
 
 def _read_frames(files: list[Path]) -> None:

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from gevrm_cli.data.ingest.calvin import CalvinOptions, ingest_calvin
+from gevrm_cli.data.ingest.calvin import LOWDIM_SHAPES, CalvinOptions, ingest_calvin
 from gevrm_cli.data.loader import WindowDataset
 from gevrm_cli.data.reader import GevrmFile
 from gevrm_cli.data.safe_pickle import load_npz
@@ -239,7 +239,7 @@ def _ingest_fps(src: Path, out: Path, workers: int) -> float:
 
 
 def _read_frames(files: list[Path]) -> None:
-    keys = [*CAMS, "actions", "rel_actions", "robot_obs", "scene_obs"]
+    keys = [*LOWDIM_SHAPES, *CAMS]  # what ingest_calvin reads from each frame
     for f in files:
         load_npz(f, keys)
 

@@ -32,6 +32,7 @@ import cv2
 import h5py
 import numpy as np
 
+from gevrm_cli.data.stats import all_zero
 from gevrm_cli.errors import DatasetFormatError
 
 log = logging.getLogger(__name__)
@@ -343,7 +344,7 @@ class ChunkAppender:
         self._max_pending = 8  # chunks in flight: bounded memory
 
     def _write_chunk(self, row: int, frames: np.ndarray) -> None:
-        if frames.strides[0] == 0 and (frames.base is self._zero_base or not frames[0].any()):
+        if frames.strides[0] == 0 and (frames.base is self._zero_base or all_zero(frames)):
             # An all-zero camera (transfer.Zeros, a broadcast view): every chunk is the same bytes,
             # and the frame behind the view is checked once per block, not once per chunk.
             self._zero_base = frames.base
@@ -402,7 +403,7 @@ class ChunkAppender:
     def flush(self) -> None:
         """Write every chunk in flight, and store the carried rows (a partial chunk, through h5py),
         so everything appended is in the file."""
-        self._drain(everything=True)
+        self.wait()
         if self._carry_n:
             self.ds[self._carry_row : self._carry_row + self._carry_n] = self._carry[: self._carry_n]
 

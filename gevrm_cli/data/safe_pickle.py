@@ -111,7 +111,7 @@ def load_npz(path: str | Path, keys: list[str] | None = None) -> dict[str, np.nd
     path = Path(path)
     if not path.is_file():
         raise DatasetFormatError(path, "missing frame file")
-    fast = read_members(path, keys)  # CALVIN's frames: 1.7-2.5x np.load (data/npz.py)
+    fast = read_members(path, keys)  # CALVIN's frames: 2.7x np.load (data/npz.py)
     if fast is not None:
         return fast
     try:

@@ -295,13 +295,13 @@ class DatasetWriter:
                 enc = encode_frames(v, self.codec, self.jpeg_quality) if self.codec in ("jpeg", "png") else v
             ds = self._camera(name, shape)
             self._track_nonzero(name, enc)
-            if self._extent.get(name, ds.shape[0]) < n0 + t:
+            if name not in self._extent:
+                self._extent[name] = ds.shape[0]
+            if self._extent[name] < n0 + t:
                 # Grown ahead (direct chunk writes need the extent): one resize per ~256 rows,
                 # not per block; commit trims it to the rows written, so a resume sees no excess.
                 self._extent[name] = n0 + max(t, 256)
                 ds.resize(self._extent[name], axis=0)
-            elif name not in self._extent:
-                self._extent[name] = ds.shape[0]
             if self.codec in ("jpeg", "png"):
                 for i, b in enumerate(enc):
                     ds[n0 + i] = b
@@ -411,9 +411,9 @@ class DatasetWriter:
     def _write_pending(self) -> None:
         """Everything appended so far into the file: rows, and the cameras' chunks in flight."""
         self.flush_rows()
-        for name, ds in self.f[S.CAMERAS].items():  # trim what append allocated ahead
-            if self._extent.get(name, self.n_frames) != self.n_frames:
-                ds.resize(self.n_frames, axis=0)
+        for name, extent in self._extent.items():  # to the rows written: trims what append allocated ahead
+            if extent != self.n_frames:
+                self._handles[f"{S.CAMERAS}/{name}"][0].resize(self.n_frames, axis=0)
                 self._extent[name] = self.n_frames
         for appender in self._appenders.values():
             if appender is not None:

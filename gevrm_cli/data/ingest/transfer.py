@@ -121,14 +121,14 @@ class Arena:
         return np.frombuffer(self.mem, np.uint8, n, slot * self.slot_bytes + offset).reshape(shape)
 
 
+def _is_frames(v: Any) -> bool:
+    return isinstance(v, np.ndarray) and v.dtype == np.uint8 and v.ndim == 4 and v.size > 0
+
+
 def _to_slot(blk: Block, arena: Arena) -> None:
-    """Copy the block's camera arrays into one free slot, if they fit and one is free."""
-    arrays = [
-        (piece, k, v)
-        for piece in blk.pieces
-        for k, v in piece.cameras.items()
-        if isinstance(v, np.ndarray) and v.dtype == np.uint8 and v.ndim == 4 and v.size and not all_zero(v)
-    ]
+    """Copy the block's camera arrays (all-zero ones are Zeros by now) into one free slot, if
+    they fit and one is free."""
+    arrays = [(piece, k, v) for piece in blk.pieces for k, v in piece.cameras.items() if _is_frames(v)]
     sizes = [-(-v.nbytes // 64) * 64 for _, _, v in arrays]  # 64-byte aligned, as c-blosc likes
     if not arrays or sum(sizes) > arena.slot_bytes:
         return
@@ -140,12 +140,6 @@ def _to_slot(blk: Block, arena: Arena) -> None:
         np.copyto(arena.view(slot, off, v.shape), v)
         piece.cameras[k] = InSlot(slot, off, tuple(v.shape))
         off += size
-
-
-def _spill_camera(v: Any, folder: str) -> Any:
-    if isinstance(v, np.ndarray) and v.dtype == np.uint8 and v.ndim == 4 and v.size and all_zero(v):
-        return Zeros(tuple(v.shape))
-    return _spill_array(v, folder)
 
 
 def _spill_array(v: Any, folder: str) -> Any:
@@ -191,13 +185,16 @@ def _map(v: Any, held: Held) -> Any:
 
 
 def spill(blk: Block, folder: str, arena: Arena | None = None) -> Block:
+    for piece in blk.pieces:  # all-zero cameras first: each is scanned once, and goes as a shape
+        for k, v in piece.cameras.items():
+            if _is_frames(v) and all_zero(v):
+                piece.cameras[k] = Zeros(tuple(v.shape))
     if arena is not None:
         _to_slot(blk, arena)
     for piece in blk.pieces:
-        for k, v in piece.frames.items():
-            piece.frames[k] = _spill_array(v, folder)
-        for k, v in piece.cameras.items():
-            piece.cameras[k] = _spill_camera(v, folder)
+        for d in (piece.frames, piece.cameras):
+            for k, v in d.items():
+                d[k] = _spill_array(v, folder)
     return blk
 
 

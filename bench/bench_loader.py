@@ -1,7 +1,9 @@
 """Loader and ingest throughput: random 16-frame windows/s from gevrm HDF5 (each codec) versus
 reading the same windows from CALVIN's per-frame npz files and versus a memcpy of the same bytes
-from RAM, all measured in one run; in this process and through a torch DataLoader with 1 and 2
-worker processes.
+from RAM, all measured in one run; in this process and through 1 and 2 DataLoader worker
+processes (gevrm's SharedDataLoader for every reader; the "torch DataLoader" rows repeat memcpy and
+the first codec through torch's own DataLoader, whose per-batch transfer it replaces). Each reader
+runs two passes and the second is timed (steady state).
 
     python bench/bench_loader.py [--frames 800] [--size 200] [--windows 160] [--rounds 3]
 
@@ -30,6 +32,7 @@ from gevrm_cli.data.ingest.calvin import LOWDIM_SHAPES, CalvinOptions, ingest_ca
 from gevrm_cli.data.loader import WindowDataset
 from gevrm_cli.data.reader import GevrmFile
 from gevrm_cli.data.safe_pickle import load_npz
+from gevrm_cli.data.shared_batches import SharedDataLoader
 from gevrm_cli.testing.calvin import make_calvin_split
 
 CAMS = ("rgb_static", "rgb_gripper")
@@ -84,21 +87,21 @@ class Picked(torch.utils.data.Dataset):
         return self.ds[self.idx[i]]
 
 
-def rate(ds: torch.utils.data.Dataset, workers: int, batch: int) -> float:
-    """Windows/s. In-process: one pass after a warm-up item. Workers: a persistent DataLoader,
-    a few warm-up batches (fork, file opens), then one timed epoch."""
+def rate(ds: torch.utils.data.Dataset, workers: int, batch: int, shared: bool = True) -> float:
+    """Windows/s of the second of two passes (the first one warms up: files opened, low-dim arrays
+    cached, workers forked, shared slots and the workers' heaps paged in). Workers: a persistent
+    SharedDataLoader, or torch's own DataLoader with ``shared=False``."""
     if workers == 0:
-        ds[0]  # open the file (and cache low-dim arrays), as a persistent worker would have
+        for i in range(len(ds)):
+            ds[i]
         t0 = time.perf_counter()
         for i in range(len(ds)):
             ds[i]
         return len(ds) / (time.perf_counter() - t0)
-    dl = torch.utils.data.DataLoader(
-        ds, batch_size=batch, num_workers=workers, persistent_workers=True, prefetch_factor=4
-    )
-    for k, _ in enumerate(dl):  # warm-up: workers forked, files opened, low-dim arrays cached
-        if k == 2 * workers:
-            break
+    cls = SharedDataLoader if shared else torch.utils.data.DataLoader
+    dl = cls(ds, batch_size=batch, num_workers=workers, persistent_workers=True, prefetch_factor=4)
+    for _ in dl:
+        pass
     t0 = time.perf_counter()
     for _ in dl:
         pass
@@ -172,6 +175,9 @@ def main() -> None:
                         continue  # workers already use both cores; one Blosc thread each
                     best[(name, w)] = max(best.get((name, w), 0.0), rate(ds, w, args.batch))
                     os.environ.pop("BLOSC_NTHREADS", None)  # decode_threads=2 set it process-wide
+                    if w > 0 and name in ("memcpy", args.codecs[0]):  # the transfer SharedDataLoader replaces
+                        key = (f"{name} torch DataLoader", w)
+                        best[key] = max(best.get(key, 0.0), rate(ds, w, args.batch, shared=False))
 
         # Ingest with 2 worker processes vs 1 process, interleaved pairs, each in a fresh process
         # as `gevrm ingest` runs (this one holds every frame in RAM by now, which a fork copies
@@ -191,8 +197,9 @@ def main() -> None:
             f"{args.windows} random {args.window}-frame windows ({window_mib:.2f} MiB each), best of {args.rounds} rounds"
         )
         head = "".join(f"{f'w={w} win/s':>12}{'x npz':>8}{'x memcpy':>10}" for w in args.workers)
-        print(f"{'reader':<22}{head}{'ingest fr/s':>13}{'MiB':>8}")
+        print(f"{'reader':<29}{head}{'ingest fr/s':>13}{'MiB':>8}")
         names = ["npz", "memcpy", *args.codecs] + (["lz4 2 Blosc threads"] if "lz4" in args.codecs else [])
+        names += ["memcpy torch DataLoader", f"{args.codecs[0]} torch DataLoader"]
         for name in names:
             cells = ""
             for w in args.workers:
@@ -206,8 +213,8 @@ def main() -> None:
                 extra = f"{ingest_rate[name]:>13.0f}{outs[name].stat().st_size / 2**20:>8.1f}"
             elif name == "npz":
                 extra = f"{'':>13}{sum(p.stat().st_size for p in src.glob('*.npz')) / 2**20:>8.1f}"
-            label = name if name in ("npz", "memcpy") else f"hdf5 {name}"
-            print(f"{label:<22}{cells}{extra}")
+            label = name if name.split()[0] in ("npz", "memcpy") else f"hdf5 {name}"
+            print(f"{label:<29}{cells}{extra}")
         ceiling = decode_ceiling(sorted(src.glob("episode_*.npz")))
         print(
             f"ingest lz4 (fresh processes, medians of {len(pairs)} pairs): 1 process {median(ing[0]):.0f} "

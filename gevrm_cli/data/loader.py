@@ -13,6 +13,9 @@ frame as the goal (goal relabelling, bridge_policy.md A.4).
     s["instruction"], s["task"], s["episode"], s["row"]
 
 The file is opened lazily inside each DataLoader worker (h5py handles cannot cross processes).
+Load it through :class:`gevrm_cli.data.shared_batches.SharedDataLoader` (the trainer does): its
+workers hand batches over through reused shared memory, where torch's DataLoader spends more
+on the transfer than on reading the windows.
 A window costs, per camera, one pass over the chunks it touches: each chunk is read from a memory
 map of the file, Blosc-decompressed into a reused chunk-sized buffer and split straight into the
 (T, 3, H, W) output (:mod:`gevrm_cli.data.chunks`; other codecs go through one hyperslab read per

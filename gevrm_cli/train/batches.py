@@ -9,6 +9,7 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
+from gevrm_cli.data.shared_batches import SharedDataLoader
 from gevrm_cli.errors import GevrmError
 from gevrm_cli.train.config import TrainConfig
 from gevrm_cli.train.distributed import DistInfo
@@ -69,7 +70,9 @@ class Batches:
             else:
                 batches = self._epoch_batches(self.epoch)[self.offset :]
                 gen = torch.Generator().manual_seed(self.cfg.seed * 100003 + self.epoch)
-                it = DataLoader(
+                # SharedDataLoader: workers hand batches over through reused shared-memory slots
+                # (torch's fresh segment per batch capped loading at a fraction of a memcpy).
+                it = SharedDataLoader(
                     self.dataset,  # type: ignore[arg-type]
                     batch_sampler=batches,  # type: ignore[arg-type]
                     num_workers=self.cfg.num_workers,

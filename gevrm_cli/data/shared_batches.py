@@ -338,10 +338,12 @@ class SharedDataLoader(DataLoader):
             # running) can never write into slots this one hands out.
             self.ring = _Ring(*self._shape)
             self._slots.ring = self.ring
-        return _claiming(super().__iter__())
+        return _claiming(super().__iter__(), self.ring)
 
 
-def _claiming(it: Iterator[Any]) -> Iterator[Any]:
+def _claiming(it: Iterator[Any], ring: _Ring) -> Iterator[Any]:
+    # ``ring`` stays referenced by this frame: a later iterator replaces the loader's ring, and
+    # this iterator's batches must still find theirs.
     for b in it:
         yield b.claim() if isinstance(b, _Received) else b
 

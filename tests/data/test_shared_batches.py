@@ -189,3 +189,14 @@ def test_trainer_batches_with_workers_match_in_process() -> None:
 
     for a, b in zip(first(2), first(0)):
         _equal(a, b)
+
+
+def test_two_live_iterators_keep_their_own_slots() -> None:
+    ds = Mixed()
+    loader = SharedDataLoader(ds, batch_size=4, num_workers=1)
+    ref = _reference(ds, batch_size=4)
+    it1 = iter(loader)
+    it2 = iter(loader)  # a new ring for new workers; it1's batches still come from the old one
+    for k in range(len(ref)):
+        _equal(next(it1), ref[k])
+        _equal(next(it2), ref[k])

@@ -36,13 +36,26 @@ def _records(out: Path) -> list[dict]:
     return [json.loads(line) for line in (out / "chains.jsonl").read_text().splitlines()]
 
 
+def _rounded(x: object) -> object:
+    """Floats to 10 significant digits: numpy's AVX-512 exp/log differ from its other code paths in
+    the last bit, and the hash below must not depend on the CPU."""
+    if isinstance(x, float):
+        return float(f"{x:.10g}")
+    if isinstance(x, dict):
+        return {k: _rounded(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_rounded(v) for v in x]
+    return x
+
+
 def test_default_severity_gives_the_results_of_before(tmp_path: Path) -> None:
-    # sha256[:16] of (arm, chain, completed, steps, perturb_seed, perturb_params) for this run, taken
-    # with the code before severity levels existed
-    before = "7351e54d0872d74f"
+    # sha256[:16] of (arm, chain, completed, steps, perturb_seed, perturb_params), floats rounded, for
+    # this run: the same records as the code before severity levels existed (hash 7351e54d0872d74f
+    # unrounded, on a CPU without AVX-512)
+    before = "2606b120922b3d03"
     for name, kw in (("default", {}), ("paper", {"severity": "paper"})):
         r = run_eval(_cfg(tmp_path / name, perturb="all", **kw))
-        keep = [(x["arm"], x["chain"], x["completed"], x["steps"], x["perturb_seed"], x["perturb_params"])
+        keep = [(x["arm"], x["chain"], x["completed"], x["steps"], x["perturb_seed"], _rounded(x["perturb_params"]))
                 for x in _records(tmp_path / name)]  # fmt: skip
         assert hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:16] == before
         assert list(r.report["arms"]) == ["clean", "shift", "rotation", "color", "occlusion", "noise"]

@@ -17,7 +17,7 @@ as it is referenced, as with DataLoader.
 
 Nothing ever waits for a slot: a worker that finds all of its slots still referenced (the
 consumer keeps batches around), or a batch larger than a slot, collates the usual way for that
-batch. Without workers, or where processes cannot fork, this is a plain DataLoader.
+batch. Without workers, or where workers do not fork, this is a plain DataLoader.
 """
 
 from __future__ import annotations
@@ -174,7 +174,10 @@ class _Received:
 
     def __del__(self) -> None:
         if not self.claimed:
-            ring = _RINGS.get(self.ring_id)
+            try:
+                ring = _RINGS.get(self.ring_id)
+            except (AttributeError, TypeError):  # interpreter shutdown: nothing left to free
+                return
             if ring is not None:
                 ring.release(self.slot)
 
@@ -292,8 +295,13 @@ class _WorkerInit:
             self.user(worker_id)
 
 
-def _can_fork() -> bool:
-    return "fork" in mp.get_all_start_methods()
+def _forks(context: Any) -> bool:
+    """Whether DataLoader will fork its workers: the ring is inherited, it cannot be pickled. Where
+    the default is spawn or forkserver (macOS, Python 3.14), this stays a plain DataLoader unless
+    the caller asks for ``multiprocessing_context="fork"``."""
+    if context is not None:
+        return context == "fork" or getattr(context, "get_start_method", lambda: None)() == "fork"
+    return (mp.get_start_method(allow_none=True) or mp.get_all_start_methods()[0]) == "fork"
 
 
 class SharedDataLoader(DataLoader):
@@ -317,16 +325,14 @@ class SharedDataLoader(DataLoader):
         self._slots: _SlotCollate | None = None
         if (
             workers > 0
-            and _can_fork()
+            and _forks(kwargs.get("multiprocessing_context"))
             and not isinstance(dataset, IterableDataset)
-            and kwargs.get("multiprocessing_context") in (None, "fork")
         ):
             per = slots_per_worker or (kwargs.get("prefetch_factor") or 2) + 2
             self._shape = (workers, per, int(slot_bytes))
             self._slots = _SlotCollate(kwargs.get("collate_fn"))
             kwargs["collate_fn"] = self._slots
             kwargs["worker_init_fn"] = _WorkerInit(int(slot_bytes), kwargs.get("worker_init_fn"))
-            kwargs["multiprocessing_context"] = "fork"  # the ring is inherited, not pickled
         super().__init__(dataset, **kwargs)
 
     def __iter__(self) -> Iterator[Any]:  # type: ignore[override]
@@ -336,8 +342,16 @@ class SharedDataLoader(DataLoader):
             # Workers fork when the iterator starts, so each set of workers gets a ring of its
             # own: an earlier iterator's workers (shut down with batches still queued, or still
             # running) can never write into slots this one hands out.
-            self.ring = _Ring(*self._shape)
+            try:
+                self.ring = _Ring(*self._shape)
+            except OSError as e:  # e.g. strict overcommit: DataLoader's own transfer still works
+                log.warning(
+                    "no shared-memory slots for the DataLoader workers (%s); using torch's transfer", e
+                )
+                self.ring = None
             self._slots.ring = self.ring
+        if self.ring is None:
+            return super().__iter__()
         return _claiming(super().__iter__(), self.ring)
 
 

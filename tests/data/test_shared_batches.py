@@ -200,3 +200,8 @@ def test_two_live_iterators_keep_their_own_slots() -> None:
     for k in range(len(ref)):
         _equal(next(it1), ref[k])
         _equal(next(it2), ref[k])
+
+
+def test_spawned_workers_get_a_plain_dataloader() -> None:
+    loader = SharedDataLoader(Mixed(), batch_size=4, num_workers=1, multiprocessing_context="spawn")
+    assert loader.ring is None and loader._slots is None

@@ -228,3 +228,18 @@ def test_gripper_binarisation_refused_when_the_dataset_states_no_convention() ->
     explicit.append("model.gripper_threshold=0.5")
     m = build_policy(load_config(PolicyTrainConfig, RECIPE, explicit, data="lerobot.h5"), {}, {})
     assert m.postprocess(a)[0, 0, 6].item() == 0.0
+
+
+def test_training_with_loader_workers_is_reproducible(tiny_h5, tmp_path):
+    from safetensors.torch import load_file
+
+    def train(name: str) -> dict[str, torch.Tensor]:
+        out = tmp_path / name
+        args = ["train", "policy", "--recipe", str(RECIPE), "--data", str(tiny_h5), "--out", str(out)]
+        assert run([*args, *_sets([*TINY, "train.num_workers=2"]), "--steps", "3", "--json"]) == 0
+        return load_file(str(out / "checkpoints" / "last" / "model.safetensors"))
+
+    # Batches come from 2 workers through SharedDataLoader's slots. Goal offsets are drawn from
+    # each worker's torch RNG (seeded from the run's seed), so they differ from an in-process run's.
+    a, b = train("a"), train("b")
+    assert all(torch.equal(a[k], b[k]) for k in a)

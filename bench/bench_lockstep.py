@@ -46,7 +46,7 @@ def small_gevrm():
             image_size=64,
         )
     )
-    cfg = GevrmPolicyConfig(replan_every=20, condition_frames=2, goal_frames=6, action_chunk=1)
+    cfg = GevrmPolicyConfig(replan_every=20, condition_frames=2, goal_frames=22, action_chunk=1)
     return GevrmPolicy(model, cfg, PlannerGoals(EchoPlanner(), cfg))
 
 

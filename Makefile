@@ -36,8 +36,9 @@ demo: $(STAMP)
 demo-quick: $(STAMP)
 	$(BIN)/gevrm demo --quick --out runs/demo-quick
 
+# The two *_learning benches take hours and need a dataset (--data / --out): they are run by hand.
 bench: $(STAMP)
-	for f in bench/bench_*.py; do echo "== $$f"; $(BIN)/python $$f || exit 1; done
+	for f in bench/bench_*.py; do case $$f in *_learning.py) continue;; esac; echo "== $$f"; $(BIN)/python $$f || exit 1; done
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache

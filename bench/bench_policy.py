@@ -49,8 +49,15 @@ def model_config(kind: str, preset: str, size: int) -> PolicyModelConfig:
 def time_policy(kind: str, chunk: int, args: argparse.Namespace) -> float:
     torch.manual_seed(0)
     model = build_policy_model(model_config(kind, args.preset, args.size))
+    # One plan for the whole run (the policy's inference is timed), whose last frame is every goal:
+    # with goal_select="next" a 2-frame plan could not cover the re-plan interval.
     cfg = GevrmPolicyConfig(
-        replan_every=10**9, action_chunk=chunk, device=args.device, condition_frames=1, goal_frames=2
+        replan_every=10**9,
+        action_chunk=chunk,
+        device=args.device,
+        condition_frames=1,
+        goal_frames=2,
+        goal_select="final",
     )
     pol = GevrmPolicy(model, cfg, PlannerGoals(StillPlanner(), cfg))
     rng = np.random.default_rng(0)

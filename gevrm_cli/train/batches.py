@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import math
+import random
 from collections.abc import Iterator
 from typing import Any
 
+import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
@@ -68,13 +70,16 @@ class Batches:
             if self.loader is not None:
                 it: Any = self._user_loader_epoch()
             else:
-                batches = self._epoch_batches(self.epoch)[self.offset :]
+                batches: list[list[Any]] = self._epoch_batches(self.epoch)
+                data: Any = self.dataset
+                if self.cfg.num_workers > 0:
+                    data, batches = _SeededSamples(self.dataset), self._seeded(batches)
                 gen = torch.Generator().manual_seed(self.cfg.seed * 100003 + self.epoch)
                 # SharedDataLoader: workers hand batches over through reused shared-memory slots
                 # (torch's fresh segment per batch capped loading at a fraction of a memcpy).
                 it = SharedDataLoader(
-                    self.dataset,  # type: ignore[arg-type]
-                    batch_sampler=batches,  # type: ignore[arg-type]
+                    data,
+                    batch_sampler=batches[self.offset :],  # type: ignore[arg-type]
                     num_workers=self.cfg.num_workers,
                     collate_fn=self.collate_fn,
                     generator=gen,  # keeps DataLoader's seed draw off the global RNG (exact resume)
@@ -84,6 +89,16 @@ class Batches:
                 self.offset += 1
                 yield batch
             self.epoch, self.offset = self.epoch + 1, 0
+
+    def _seeded(self, batches: list[list[int]]) -> list[list[tuple[int, int]]]:
+        """Each sample with a seed of its own, from (seed, rank, epoch, place in the epoch)."""
+        base = np.random.SeedSequence([self.cfg.seed, self.info.rank, self.epoch])
+        seeds = base.generate_state(sum(len(b) for b in batches), np.uint64)
+        out, k = [], 0
+        for b in batches:
+            out.append([(i, int(seeds[k + j])) for j, i in enumerate(b)])
+            k += len(b)
+        return out
 
     def _user_loader_epoch(self) -> Iterator[Any]:
         assert self.loader is not None
@@ -118,3 +133,27 @@ def batch_len(batch: Any, default: int) -> int:
     if isinstance(batch, (list, tuple)) and batch and isinstance(batch[0], torch.Tensor):
         return int(batch[0].shape[0])
     return default
+
+
+class _SeededSamples(Dataset):
+    """Seeds a worker's RNGs from the sample's own seed before reading it.
+
+    A sample that draws randomness (PolicyDataset's goal offset, random crops) from the global RNG
+    would otherwise draw from its worker's stream, which depends on the number of workers and
+    restarts when a run resumes mid-epoch: with it, resume with workers is exact and the batches do
+    not depend on how many workers there are. Only the worker path goes through it; a run without
+    workers draws from the trainer's RNG as before.
+    """
+
+    def __init__(self, dataset: Dataset) -> None:
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)  # type: ignore[arg-type]
+
+    def __getitem__(self, key: tuple[int, int]) -> Any:
+        i, seed = key
+        torch.default_generator.manual_seed(seed)
+        np.random.seed(seed % 2**32)
+        random.seed(seed)
+        return self.dataset[i]

@@ -230,16 +230,17 @@ def test_gripper_binarisation_refused_when_the_dataset_states_no_convention() ->
     assert m.postprocess(a)[0, 0, 6].item() == 0.0
 
 
-def test_training_with_loader_workers_is_reproducible(tiny_h5, tmp_path):
+def test_training_does_not_depend_on_the_number_of_loader_workers(tiny_h5, tmp_path):
     from safetensors.torch import load_file
 
-    def train(name: str) -> dict[str, torch.Tensor]:
-        out = tmp_path / name
+    def train(workers: int) -> dict[str, torch.Tensor]:
+        out = tmp_path / f"w{workers}"
         args = ["train", "policy", "--recipe", str(RECIPE), "--data", str(tiny_h5), "--out", str(out)]
-        assert run([*args, *_sets([*TINY, "train.num_workers=2"]), "--steps", "3", "--json"]) == 0
+        assert run([*args, *_sets([*TINY, f"train.num_workers={workers}"]), "--steps", "3", "--json"]) == 0
         return load_file(str(out / "checkpoints" / "last" / "model.safetensors"))
 
-    # Batches come from 2 workers through SharedDataLoader's slots. Goal offsets are drawn from
-    # each worker's torch RNG (seeded from the run's seed), so they differ from an in-process run's.
-    a, b = train("a"), train("b")
+    # Batches come through SharedDataLoader's slots; each sample's goal offset is drawn from its
+    # own seed, so 1 and 2 workers train the same weights (a run without workers draws from the
+    # trainer's RNG instead, and differs).
+    a, b = train(1), train(2)
     assert all(torch.equal(a[k], b[k]) for k in a)

@@ -57,7 +57,7 @@ class _Ring:
     main process clears them (1 → 0), so no lock is needed."""
 
     def __init__(self, workers: int, per_worker: int, slot_bytes: int) -> None:
-        self.workers, self.per_worker, self.slot_bytes = workers, per_worker, slot_bytes
+        self.per_worker, self.slot_bytes = per_worker, slot_bytes
         self.mem = mmap.mmap(-1, workers * per_worker * slot_bytes)
         self.flags = mmap.mmap(-1, workers * per_worker)
         self.id = next(_RING_IDS)
@@ -82,8 +82,7 @@ class _Ring:
         if self._flat is None:
             self._flat = torch.frombuffer(self.mem, dtype=torch.uint8)
         start = slot * self.slot_bytes + offset
-        n = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
-        return self._flat[start : start + n].view(dtype).view(shape)
+        return self._flat[start : start + _nbytes(shape, dtype)].view(dtype).view(shape)
 
 
 @dataclass(frozen=True)
@@ -99,6 +98,14 @@ class _NoRoomError(Exception):
     """The batch does not fit in a slot."""
 
 
+class _NotSlottableError(Exception):
+    """A nested or sparse tensor: DataLoader's own collate says what it makes of these."""
+
+
+def _nbytes(shape: tuple[int, ...], dtype: torch.dtype) -> int:
+    return math.prod(shape) * dtype.itemsize
+
+
 class _Placer:
     """Puts tensors one after another into a slot, 64-byte aligned."""
 
@@ -106,7 +113,7 @@ class _Placer:
         self.ring, self.slot, self.used = ring, slot, 0
 
     def reserve(self, shape: tuple[int, ...], dtype: torch.dtype) -> tuple[_Leaf, torch.Tensor]:
-        n = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
+        n = _nbytes(shape, dtype)
         if self.used + n > self.ring.slot_bytes:
             raise _NoRoomError
         leaf = _Leaf(self.used, shape, dtype)
@@ -116,14 +123,14 @@ class _Placer:
     def stack(self, batch: list[torch.Tensor]) -> _Leaf:
         elem = batch[0]
         if elem.is_nested or elem.layout != torch.strided:
-            raise _NoRoomError  # DataLoader's own collate says what it makes of these
+            raise _NotSlottableError
         leaf, view = self.reserve((len(batch), *elem.shape), elem.dtype)
         torch.stack(batch, 0, out=view)
         return leaf
 
     def put(self, t: torch.Tensor) -> _Leaf:
         if t.is_nested or t.layout != torch.strided:
-            raise _NoRoomError
+            raise _NotSlottableError
         leaf, view = self.reserve(tuple(t.shape), t.dtype)
         view.copy_(t)
         return leaf
@@ -218,8 +225,7 @@ def _map_tree(tree: Any, leaf: Callable[[Any], Any], is_leaf: Callable[[Any], bo
 
 def _build(tree: Any, flat: torch.Tensor) -> Any:
     def leaf(x: _Leaf) -> torch.Tensor:
-        n = math.prod(x.shape) * torch.empty((), dtype=x.dtype).element_size()
-        return flat[x.offset : x.offset + n].view(x.dtype).view(x.shape)
+        return flat[x.offset : x.offset + _nbytes(x.shape, x.dtype)].view(x.dtype).view(x.shape)
 
     return _map_tree(tree, leaf, lambda x: isinstance(x, _Leaf))
 
@@ -262,6 +268,9 @@ class _SlotCollate:
                     "transfer (pass slot_bytes= to SharedDataLoader)",
                     self.ring.slot_bytes >> 20,
                 )
+            return self.fallback(items)
+        except _NotSlottableError:
+            self.ring.release(slot)
             return self.fallback(items)
         except BaseException:
             self.ring.release(slot)

@@ -40,6 +40,8 @@ import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_info
 from torch.utils.data._utils.collate import collate, default_collate_fn_map
 
+from gevrm_cli.errors import ConfigError
+
 log = logging.getLogger(__name__)
 
 SLOT_BYTES = 64 << 20
@@ -330,6 +332,12 @@ class SharedDataLoader(DataLoader):
         workers = int(kwargs.get("num_workers", 0))
         if args:  # DataLoader's positional order is batch_size, shuffle, sampler, ...: keep it
             raise TypeError("SharedDataLoader takes its DataLoader arguments by keyword")
+        if slot_bytes < 1:
+            raise ConfigError("slot_bytes", slot_bytes, "must be >= 1")
+        if slots_per_worker is not None and slots_per_worker < 1:
+            raise ConfigError(
+                "slots_per_worker", slots_per_worker, "must be >= 1 (None: prefetch_factor + 2)"
+            )
         self.ring: _Ring | None = None
         self._slots: _SlotCollate | None = None
         if (
@@ -337,7 +345,9 @@ class SharedDataLoader(DataLoader):
             and _forks(kwargs.get("multiprocessing_context"))
             and not isinstance(dataset, IterableDataset)
         ):
-            per = slots_per_worker or (kwargs.get("prefetch_factor") or 2) + 2
+            per = (
+                slots_per_worker if slots_per_worker is not None else (kwargs.get("prefetch_factor") or 2) + 2
+            )
             self._shape = (workers, per, int(slot_bytes))
             self._slots = _SlotCollate(kwargs.get("collate_fn"))
             kwargs["collate_fn"] = self._slots

@@ -15,6 +15,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from gevrm_cli.data.loader import GoalSpec, WindowDataset
 from gevrm_cli.data.shared_batches import SharedDataLoader
+from gevrm_cli.errors import ConfigError
 
 Pair = namedtuple("Pair", "a b")
 
@@ -164,6 +165,10 @@ def test_without_workers_it_is_a_plain_dataloader() -> None:
         _equal(a, b)
     with pytest.raises(TypeError, match="keyword"):
         SharedDataLoader(Mixed(), 5)  # type: ignore[misc]
+    with pytest.raises(ConfigError, match="slots_per_worker"):
+        SharedDataLoader(Mixed(), batch_size=5, num_workers=1, slots_per_worker=0)
+    with pytest.raises(ConfigError, match="slot_bytes"):
+        SharedDataLoader(Mixed(), batch_size=5, num_workers=1, slot_bytes=0)
 
 
 def test_window_dataset_batches_match(calvin_h5: Path) -> None:

@@ -1,15 +1,17 @@
-"""`gevrm viz tsne` speed: openTSNE (the default) against the exact numpy t-SNE, in the same run.
+"""`gevrm viz tsne` speed: the default method against the exact numpy t-SNE, in the same run.
 
     python bench/bench_tsne.py [--points 1000] [--large 20000] [--dims 64] [--iters 1000]
 
 Embeddings are synthetic policy-like encodings: 12 task clusters with a smooth drift along each
 trajectory, L2-normalised as the policy's encoders output. Measured in one run:
   * exact numpy t-SNE of ``--points`` (the reference and baseline);
-  * ``auto`` (openTSNE Barnes–Hut below 10 000 points) of the same points, with the 10-NN
-    neighbourhood preservation and KL divergence of both layouts;
+  * ``auto`` (exact torch below 3000 points, openTSNE Barnes–Hut below 10 000) of the same points,
+    with the 10-NN neighbourhood preservation and KL divergence of both layouts;
+  * openTSNE Barnes–Hut of the same points (what ``auto`` used before the torch method);
   * ``auto`` (openTSNE FFT at 10 000 points and more) of ``--large`` points.
 Each line reports wall seconds and process CPU seconds (all threads): on a shared machine the CPU
-time is the steadier figure. Targets (issue 17): ≥ 10× faster at 1000 points, 20 000 points in
+time is the steadier figure. torch is imported before the clock starts (its import, about a second,
+is printed; every ``gevrm`` command that embeds policy states has paid it already). Targets (issue 17): ≥ 10× faster at 1000 points, 20 000 points in
 under 2 minutes, the same neighbourhoods.
 """
 
@@ -47,14 +49,23 @@ def main() -> None:
     ap.add_argument("--large", type=int, default=20_000)
     ap.add_argument("--dims", type=int, default=64)
     ap.add_argument("--iters", type=int, default=1000)
-    ap.add_argument("--skip-exact", action="store_true", help="Only the openTSNE runs (no ratio).")
+    ap.add_argument("--skip-exact", action="store_true", help="Only the fast runs (no ratio).")
     args = ap.parse_args()
     res: dict[str, object] = {"points": args.points, "large": args.large, "iters": args.iters}
+    t = time.perf_counter()
+    import torch  # noqa: F401  (both fast paths use it; see the docstring)
+
+    res["torch_import_s"] = time.perf_counter() - t
+    print(f"import torch: {res['torch_import_s']:.2f} s (not counted below)", flush=True)
     x = encodings(args.points, args.dims)
     fast, fw, fc = timed(x, TSNEConfig(n_iter=args.iters, seed=0))
     method = resolve_method("auto", args.points)
     res[f"fast_{args.points}"] = {"method": method, "wall_s": fw, "cpu_s": fc}
     print(f"{method:5s} {args.points:6d} points: {fw:7.1f} s wall {fc:7.1f} s cpu", flush=True)
+    if method != "bh":
+        _, bw, bc = timed(x, TSNEConfig(n_iter=args.iters, seed=0, method="bh"))
+        res[f"bh_{args.points}"] = {"wall_s": bw, "cpu_s": bc}
+        print(f"bh    {args.points:6d} points: {bw:7.1f} s wall {bc:7.1f} s cpu", flush=True)
     if not args.skip_exact:
         ref, ew, ec = timed(x, TSNEConfig(n_iter=args.iters, seed=0, method="exact"))
         res[f"exact_{args.points}"] = {"wall_s": ew, "cpu_s": ec}

@@ -6,16 +6,24 @@
 Used for the GEVRM paper's Fig. "Comparison of state representations" (t-SNE of z and ẑ with and
 without state alignment).
 
-``method="exact"``: exact O(N²) gradients in numpy, for up to a few thousand points (memory is a
-few N×N float64 matrices; 3000 points ≈ 0.3 GB). Follows the reference implementation: per-point
-precision by binary search on the perplexity, symmetrised P, PCA initialisation scaled to std 1e-4
-(as scikit-learn), early exaggeration, momentum 0.5 → 0.8 and delta-bar-delta gains.
+``method="exact"``: exact O(N²) gradients in numpy, the reference, for up to a few thousand points
+(memory is a few N×N float64 matrices; 3000 points ≈ 0.3 GB). Follows the reference implementation:
+per-point precision by binary search on the perplexity, symmetrised P, PCA initialisation scaled to
+std 1e-4 (as scikit-learn), early exaggeration, momentum 0.5 → 0.8 and delta-bar-delta gains.
+
+``method="torch"``: the same exact gradients, schedule and initialisation in torch, rearranged into
+fewer passes over the N×N matrices (see :func:`_torch_exact`); the layout follows the numpy one to
+float32 rounding. Fastest up to about 3000 points (O(N²) per step).
 
 ``method="bh"`` / ``"fft"``: openTSNE (Poličar et al. 2024) with the same perplexity, exaggeration,
 iteration split, learning rate, momentum and PCA initialisation; P from approximate k = 3·perplexity
-neighbours, repulsion by Barnes–Hut or by FFT-accelerated interpolation (FIt-SNE). ``"auto"`` picks
-exact below 256 points, BH below 10 000 and FFT above (openTSNE's rule); exact if openTSNE is missing.
-tests/viz/test_viz_tsne.py checks that both keep the exact method's neighbourhoods;
+neighbours, repulsion by Barnes–Hut or by FFT-accelerated interpolation (FIt-SNE).
+
+``"auto"``: numpy exact below 256 points (well under a second, and independent of thread counts),
+torch below 3000, Barnes–Hut below 10 000 and FFT above (openTSNE's rule); torch up to
+``MAX_POINTS`` if openTSNE is missing. On an idle 2-core machine torch against Barnes–Hut took
+4.7 vs 6.6 s at 2000 points and 9.7 vs 9.2 s at 3000 (1000 iterations).
+tests/viz/test_viz_tsne.py checks that every method keeps the exact method's neighbourhoods;
 bench/bench_tsne.py measures the speed-up.
 """
 
@@ -31,9 +39,10 @@ from gevrm_cli.progress import Progress, ensure
 
 log = logging.getLogger(__name__)
 
-MAX_POINTS = 6000  # exact method only
-METHODS = ("auto", "exact", "bh", "fft")
-EXACT_BELOW = 256  # "auto" keeps the exact method for small sets: about a second, and no approximation
+MAX_POINTS = 6000  # exact and torch methods: N×N matrices
+METHODS = ("auto", "exact", "torch", "bh", "fft")
+EXACT_BELOW = 256  # "auto" keeps the numpy reference for small sets: well under a second
+TORCH_BELOW = 3000  # "auto": exact torch below, openTSNE above (crossover with Barnes–Hut near 3000)
 
 
 @dataclass
@@ -53,9 +62,10 @@ class TSNEConfig:
     seed: int = 0
     """Seed of the tiny jitter added to the PCA initialisation (and of openTSNE's neighbour search)."""
     method: str = "auto"
-    """exact (numpy, O(N²)), bh (Barnes–Hut), fft (interpolation) or auto (see the module doc)."""
+    """exact (numpy, O(N²)), torch (exact, faster), bh (Barnes–Hut), fft (interpolation) or auto
+    (see the module doc)."""
     n_jobs: int = 0
-    """Threads for openTSNE; 0 = all cores torch may use. On an idle 2-core box 2 threads beat 1
+    """Threads for openTSNE and the torch method; 0 = all cores torch may use. On an idle 2-core box 2 threads beat 1
     (1000 points BH 4.3 vs 7.2 s, 20 000 FFT 91 s); on a box shared with other jobs 1 can be faster."""
 
     def __post_init__(self) -> None:
@@ -143,11 +153,13 @@ def resolve_method(method: str, n: int) -> str:
         return method
     if n < EXACT_BELOW:
         return "exact"
+    if n < TORCH_BELOW:
+        return "torch"
     try:
         import openTSNE  # noqa: F401
     except ImportError:
-        log.info("t-SNE: openTSNE is not installed; using the exact method")
-        return "exact"
+        log.info("t-SNE: openTSNE is not installed; using the exact method (torch)")
+        return "torch"
     return "bh" if n < 10_000 else "fft"
 
 
@@ -161,27 +173,25 @@ def tsne(x: np.ndarray, cfg: TSNEConfig | None = None, progress: Progress | None
         raise ValueError("t-SNE input contains NaN or inf")
     n = len(x)
     method = resolve_method(cfg.method, n)
-    if method == "exact" and n > MAX_POINTS:
+    if method in ("exact", "torch") and n > MAX_POINTS:
         raise ConfigError(
             "t-SNE points",
             n,
-            f"exact t-SNE is limited to {MAX_POINTS}; subsample (e.g. --max-points) or use openTSNE (pip install openTSNE)",
+            f"{method} t-SNE is limited to {MAX_POINTS}; subsample (e.g. --max-points) or use openTSNE (pip install openTSNE)",
         )
     if n < 4:  # nothing to optimise: the PCA layout is as good as any
         return pca_init(x).astype(np.float32) * 1e4 if n > 1 else np.zeros((n, 2), np.float32)
     perplexity = min(cfg.perplexity, (n - 1) / 3.0)
     if perplexity < cfg.perplexity:
         log.info("t-SNE: perplexity %.1f lowered to %.1f for %d points", cfg.perplexity, perplexity, n)
-    if method != "exact":
+    if method not in ("exact", "torch"):
         return _opentsne(x, cfg, perplexity, method, progress)
-    p = conditional_probabilities(_sq_dists(x), perplexity)
-    p = (p + p.T) / (2.0 * n)  # symmetric joint P (t-SNE paper, §3)
-    np.maximum(p, 1e-12, out=p)
-
-    p32 = p.astype(np.float32)
-    rng = np.random.default_rng(cfg.seed)
-    y = (pca_init(x) + rng.normal(scale=1e-6, size=(n, 2))).astype(np.float32)
+    p = joint_probabilities(x, perplexity)
+    y = _initial_layout(x, cfg.seed)
     lr = cfg.learning_rate or max(n / cfg.early_exaggeration / 4.0, 50.0)
+    if method == "torch":
+        return _torch_exact(p, y, cfg, lr, progress)
+    p32 = p.astype(np.float32)
     update = np.zeros_like(y)
     gains = np.ones_like(y)
     num = np.empty((n, n), np.float32)
@@ -215,6 +225,81 @@ def tsne(x: np.ndarray, cfg: TSNEConfig | None = None, progress: Progress | None
         if (it + 1) % 50 == 0 or it + 1 == cfg.n_iter:
             bar.advance(50 if (it + 1) % 50 == 0 else (it + 1) % 50)
     return y.astype(np.float32)
+
+
+def joint_probabilities(x: np.ndarray, perplexity: float) -> np.ndarray:
+    """Symmetric joint P (t-SNE paper, §3) as a dense (N, N) float64 matrix, floored at 1e-12."""
+    n = len(x)
+    p = conditional_probabilities(_sq_dists(x), perplexity)
+    p = (p + p.T) / (2.0 * n)
+    np.maximum(p, 1e-12, out=p)
+    return p
+
+
+def _initial_layout(x: np.ndarray, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return (pca_init(x) + rng.normal(scale=1e-6, size=(len(x), 2))).astype(np.float32)
+
+
+def _torch_exact(
+    p: np.ndarray, y0: np.ndarray, cfg: TSNEConfig, lr: float, progress: Progress | None
+) -> np.ndarray:
+    """The exact method's iterations in torch: the same gradients and schedule in fewer N×N passes.
+
+    Why it is faster than the numpy loop (1000 points: about 1 ms against 6-10 ms per step):
+    * 1 + |y_i − y_j|² comes out of one matmul of (N, 4) factors [y, |y|², 1]·[−2y, 1, |y|² + 1]ᵀ;
+    * exag·p⊙num − num²/Z = exag·num⊙(p − num/(exag·Z)): two in-place passes and one product;
+    * the matrix is symmetric, so the row sums and Σ_j w_ij y_j are one (3, N)·(N, N) product,
+      which BLAS runs at twice the speed of (N, N)·(N, 3);
+    * every elementwise pass runs on torch's threads.
+    """
+    import torch
+
+    n = len(y0)
+    threads = torch.get_num_threads()
+    if cfg.n_jobs:
+        torch.set_num_threads(cfg.n_jobs)
+    try:
+        with torch.no_grad():
+            pt = torch.from_numpy(p.astype(np.float32))
+            y = torch.from_numpy(y0.copy())
+            num = torch.empty(n, n)
+            w = torch.empty(n, n)
+            left = torch.ones(n, 4)  # [y, |y|², 1]
+            right = torch.ones(n, 4)  # [−2y, 1, |y|² + 1]
+            ya = torch.ones(3, n)  # [yᵀ; 1]
+            diag = num.diagonal()
+            update = torch.zeros_like(y)
+            gains = torch.ones_like(y)
+            bar = ensure(progress)
+            bar.start(cfg.n_iter, f"t-SNE of {n} points (torch)")
+            for it in range(cfg.n_iter):
+                exag = cfg.early_exaggeration if it < cfg.exaggeration_iters else 1.0
+                momentum = 0.5 if it < cfg.exaggeration_iters else 0.8
+                sq = (y * y).sum(1)
+                left[:, :2] = y
+                left[:, 2] = sq
+                torch.mul(y, -2.0, out=right[:, :2])
+                torch.add(sq, 1.0, out=right[:, 3])
+                torch.mm(left, right.T, out=num)
+                num.reciprocal_()
+                diag.zero_()
+                z = float(num.sum())
+                torch.add(pt, num, alpha=-1.0 / (exag * z), out=w)
+                w.mul_(num)
+                ya[:2] = y.T
+                s = torch.mm(ya, w)  # rows: Σ_j w_ij y_j (x, y) and Σ_j w_ij, by symmetry of w
+                grad = (s[2:].T * y - s[:2].T).mul_(4.0 * exag)
+                same = torch.sign(grad) == torch.sign(update)
+                gains = torch.where(same, gains * 0.8, gains + 0.2).clamp_(min=0.01)
+                update.mul_(momentum).addcmul_(gains, grad, value=-lr)
+                y = y + update
+                y -= y.mean(0)
+                if (it + 1) % 50 == 0 or it + 1 == cfg.n_iter:
+                    bar.advance(50 if (it + 1) % 50 == 0 else (it + 1) % 50)
+            return y.numpy().astype(np.float32)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _opentsne(

@@ -108,9 +108,9 @@ def test_cli_and_loader_errors(tmp_path: Path) -> None:
     assert len(emb) == 10 and emb.z_goal is not None and emb.goal_frame[0] == 5
 
 
-@pytest.mark.parametrize("method", ["bh", "fft"])
-def test_opentsne_keeps_the_exact_neighbourhoods(method: str) -> None:
-    """openTSNE (the default) against the exact numpy reference on the same points: the share of
+@pytest.mark.parametrize("method", ["torch", "bh", "fft"])
+def test_fast_methods_keep_the_exact_neighbourhoods(method: str) -> None:
+    """torch and openTSNE against the exact numpy reference on the same points: the share of
     10-NN kept in 2-D within 0.05 of the exact layout's, clusters as separable, KL within 15 %."""
     from gevrm_cli.viz.embeddings import neighbourhood_preservation
 
@@ -137,14 +137,36 @@ def test_method_choice_and_blocked_neighbours() -> None:
     from gevrm_cli.viz.embeddings import nearest_neighbours
     from gevrm_cli.viz.tsne import resolve_method
 
-    assert resolve_method("auto", 100) == "exact" and resolve_method("auto", 1000) == "bh"
-    assert resolve_method("auto", 20_000) == "fft"
+    assert resolve_method("auto", 100) == "exact" and resolve_method("auto", 1000) == "torch"
+    assert resolve_method("auto", 5000) == "bh" and resolve_method("auto", 20_000) == "fft"
     assert resolve_method("exact", 50_000) == "exact"
     with pytest.raises(ConfigError, match="tsne.method"):
         TSNEConfig(method="umap")
     with pytest.raises(ConfigError, match="exact t-SNE is limited"):
         tsne(np.zeros((7000, 2)), TSNEConfig(method="exact"))
+    with pytest.raises(ConfigError, match="torch t-SNE is limited"):
+        tsne(np.zeros((7000, 2)), TSNEConfig(method="torch"))
     x = np.random.default_rng(1).normal(size=(300, 3))
     d = ((x[:, None] - x[None]) ** 2).sum(-1)
     np.fill_diagonal(d, np.inf)
     np.testing.assert_array_equal(nearest_neighbours(x, 5, block=64), np.argsort(d, axis=1)[:, :5])
+
+
+def test_torch_method_takes_the_exact_methods_steps() -> None:
+    """The torch rearrangement computes the numpy reference's gradients and updates: the first steps
+    agree to float32 rounding (later ones drift apart, as any two float orders of t-SNE do), in the
+    exaggerated phase and after it, and the caller's torch thread count is left as it was."""
+    import torch
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(200, 8)) + np.repeat(np.eye(8)[:4] * 5, 50, axis=0)
+    for ee in (250, 0):  # exaggerated and plain steps
+        cfg = dict(perplexity=20, n_iter=2, seed=1, exaggeration_iters=ee)
+        ref = tsne(x, TSNEConfig(method="exact", **cfg))
+        got = tsne(x, TSNEConfig(method="torch", **cfg))
+        assert got.dtype == np.float32 and got.shape == (200, 2)
+        scale = np.abs(ref - tsne(x, TSNEConfig(method="exact", **{**cfg, "n_iter": 1}))).max()
+        assert scale > 0 and np.abs(got - ref).max() < 1e-3 * scale, (np.abs(got - ref).max(), scale)
+    threads = torch.get_num_threads()
+    tsne(x, TSNEConfig(method="torch", n_iter=2, n_jobs=1))
+    assert torch.get_num_threads() == threads

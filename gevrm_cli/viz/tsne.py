@@ -246,11 +246,11 @@ def _torch_exact(
 ) -> np.ndarray:
     """The exact method's iterations in torch: the same gradients and schedule in fewer N×N passes.
 
-    Why it is faster than the numpy loop (1000 points: about 1 ms against 6-10 ms per step):
+    Why it is faster than the numpy loop (1000 points: about 1.4 ms against 6 ms per step):
     * 1 + |y_i − y_j|² comes out of one matmul of (N, 4) factors [y, |y|², 1]·[−2y, 1, |y|² + 1]ᵀ;
     * exag·p⊙num − num²/Z = exag·num⊙(p − num/(exag·Z)): two in-place passes and one product;
     * the matrix is symmetric, so the row sums and Σ_j w_ij y_j are one (3, N)·(N, N) product,
-      which BLAS runs at twice the speed of (N, N)·(N, 3);
+      which BLAS ran 1.7x faster than (N, N)·(N, 3) here;
     * every elementwise pass runs on torch's threads.
     """
     import torch
@@ -281,7 +281,7 @@ def _torch_exact(
                 left[:, 2] = sq
                 torch.mul(y, -2.0, out=right[:, :2])
                 torch.add(sq, 1.0, out=right[:, 3])
-                torch.mm(left, right.T, out=num)
+                torch.mm(left, right.T, out=num)  # no clamp at 1: rounding only, for coincident points
                 num.reciprocal_()
                 diag.zero_()
                 z = float(num.sum())

@@ -155,7 +155,8 @@ def test_method_choice_and_blocked_neighbours() -> None:
 def test_torch_method_takes_the_exact_methods_steps() -> None:
     """The torch rearrangement computes the numpy reference's gradients and updates: the first steps
     agree to float32 rounding (later ones drift apart, as any two float orders of t-SNE do), in the
-    exaggerated phase and after it, and the caller's torch thread count is left as it was."""
+    exaggerated phase and after it; the caller's torch thread count is left as it was, and a run
+    repeats exactly."""
     import torch
 
     rng = np.random.default_rng(3)
@@ -170,3 +171,5 @@ def test_torch_method_takes_the_exact_methods_steps() -> None:
     threads = torch.get_num_threads()
     tsne(x, TSNEConfig(method="torch", n_iter=2, n_jobs=1))
     assert torch.get_num_threads() == threads
+    again = [tsne(x, TSNEConfig(method="torch", n_iter=60, seed=1)) for _ in range(2)]
+    np.testing.assert_array_equal(again[0], again[1])  # reproducible run to run

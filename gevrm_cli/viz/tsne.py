@@ -30,6 +30,7 @@ bench/bench_tsne.py measures the speed-up.
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -196,11 +197,7 @@ def tsne(x: np.ndarray, cfg: TSNEConfig | None = None, progress: Progress | None
     gains = np.ones_like(y)
     num = np.empty((n, n), np.float32)
     w = np.empty((n, n), np.float32)
-    bar = ensure(progress)
-    bar.start(cfg.n_iter, f"t-SNE of {n} points")
-    for it in range(cfg.n_iter):
-        exag = cfg.early_exaggeration if it < cfg.exaggeration_iters else 1.0
-        momentum = 0.5 if it < cfg.exaggeration_iters else 0.8
+    for exag, momentum in _schedule(cfg, progress, f"t-SNE of {n} points"):
         # Student-t kernel num_ij = (1 + |y_i − y_j|²)⁻¹, in place to keep to two N×N buffers.
         sq = (y * y).sum(1)
         np.matmul(y, y.T, out=num)
@@ -222,9 +219,18 @@ def tsne(x: np.ndarray, cfg: TSNEConfig | None = None, progress: Progress | None
         update = (momentum * update - lr * gains * grad).astype(np.float32)
         y = y + update
         y -= y.mean(0)
+    return y.astype(np.float32)
+
+
+def _schedule(cfg: TSNEConfig, progress: Progress | None, label: str) -> Iterator[tuple[float, float]]:
+    """(exaggeration, momentum) of each step, advancing the progress bar every 50 steps."""
+    bar = ensure(progress)
+    bar.start(cfg.n_iter, label)
+    for it in range(cfg.n_iter):
+        early = it < cfg.exaggeration_iters
+        yield (cfg.early_exaggeration if early else 1.0), (0.5 if early else 0.8)
         if (it + 1) % 50 == 0 or it + 1 == cfg.n_iter:
             bar.advance(50 if (it + 1) % 50 == 0 else (it + 1) % 50)
-    return y.astype(np.float32)
 
 
 def joint_probabilities(x: np.ndarray, perplexity: float) -> np.ndarray:
@@ -271,11 +277,7 @@ def _torch_exact(
             diag = num.diagonal()
             update = torch.zeros_like(y)
             gains = torch.ones_like(y)
-            bar = ensure(progress)
-            bar.start(cfg.n_iter, f"t-SNE of {n} points (torch)")
-            for it in range(cfg.n_iter):
-                exag = cfg.early_exaggeration if it < cfg.exaggeration_iters else 1.0
-                momentum = 0.5 if it < cfg.exaggeration_iters else 0.8
+            for exag, momentum in _schedule(cfg, progress, f"t-SNE of {n} points (torch)"):
                 sq = (y * y).sum(1)
                 left[:, :2] = y
                 left[:, 2] = sq
@@ -295,8 +297,6 @@ def _torch_exact(
                 update.mul_(momentum).addcmul_(gains, grad, value=-lr)
                 y = y + update
                 y -= y.mean(0)
-                if (it + 1) % 50 == 0 or it + 1 == cfg.n_iter:
-                    bar.advance(50 if (it + 1) % 50 == 0 else (it + 1) % 50)
             return y.numpy().astype(np.float32)
     finally:
         torch.set_num_threads(threads)

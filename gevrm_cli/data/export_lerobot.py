@@ -42,6 +42,7 @@ import numpy as np
 
 from gevrm_cli.data import schema as S
 from gevrm_cli.data.reader import GevrmFile
+from gevrm_cli.data.stats import sample_rows
 from gevrm_cli.errors import ConfigError, DatasetFormatError, require_package
 from gevrm_cli.progress import Progress, ensure
 
@@ -375,7 +376,7 @@ def _write(
                 "has_audio": False,
             },
         }
-        idx = np.unique(np.linspace(0, ds.n_frames - 1, min(ds.n_frames, IMAGE_STATS_FRAMES)).astype(int))
+        idx = sample_rows(ds.n_frames, IMAGE_STATS_FRAMES)
         stats[video_key(c)] = _image_stats(ds.read_frame_rows(c, idx))
     implicit = {
         "timestamp": ("float32", np.concatenate(all_ts)),

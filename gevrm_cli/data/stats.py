@@ -23,9 +23,33 @@ def array_stats(x: np.ndarray, quantiles: bool = True) -> dict[str, Any]:
         "max": x.max(0).tolist(),
     }
     if quantiles:
-        q = np.quantile(x, [0.01, 0.99], axis=0)
+        q = quantiles_linear(x, (0.01, 0.99))
         out["q01"], out["q99"] = q[0].tolist(), q[1].tolist()
     return out
+
+
+def sample_rows(n: int, k: int) -> np.ndarray:
+    """Up to ``k`` evenly spaced distinct rows of ``n`` (first and last included): the bounded,
+    deterministic sample that image statistics read."""
+    idx = np.linspace(0, n - 1, min(n, k)).astype(np.intp)
+    return idx[np.r_[True, idx[1:] != idx[:-1]]] if len(idx) else idx  # sorted: no np.unique (numpy.ma)
+
+
+def quantiles_linear(x: np.ndarray, qs: tuple[float, ...]) -> np.ndarray:
+    """``np.quantile(x, qs, axis=0)`` (its default "linear" method) for a finite (N, D) array.
+
+    Why not np.quantile: it calls np.unique, whose first call imports numpy.ma, 22 ms that were
+    half of an ingest's finalize (every ingest pays it once, while the workers sit idle).
+    """
+    n = len(x)
+    pos = np.asarray(qs, np.float64) * (n - 1)
+    lo = np.floor(pos).astype(np.intp)
+    hi = np.minimum(lo + 1, n - 1)
+    part = np.partition(x, sorted({*lo.tolist(), *hi.tolist()}), axis=0) if n > 1 else x
+    a, b = part[lo], part[hi]
+    t = (pos - lo)[:, None]
+    # numpy's _lerp: from the nearer end, so t = 0 and t = 1 give the order statistics exactly
+    return np.where(t >= 0.5, b - (b - a) * (1 - t), a + (b - a) * t)
 
 
 def all_zero(frames: np.ndarray) -> bool:

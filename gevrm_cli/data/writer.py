@@ -36,7 +36,7 @@ from gevrm_cli import __version__
 from gevrm_cli.data import schema as S
 from gevrm_cli.data.chunks import ChunkAppender, FileMap, direct_camera
 from gevrm_cli.data.codecs import check_codec, encode_frames, filter_kwargs, lowdim_codec
-from gevrm_cli.data.stats import all_zero, array_stats, image_stats
+from gevrm_cli.data.stats import all_zero, array_stats, image_stats, sample_rows
 from gevrm_cli.errors import ConfigError, DatasetFormatError
 
 log = logging.getLogger(__name__)
@@ -487,7 +487,7 @@ class DatasetWriter:
         c = int(ds.attrs.get("channels", 3))
         if self._nonzero.get(name, None) is False:
             return {"count": self.n_frames, "all_zero": True, "mean": [0.0] * c, "std": [0.0] * c}
-        idx = np.unique(np.linspace(0, self.n_frames - 1, min(self.n_frames, _IMG_STATS_FRAMES)).astype(int))
+        idx = sample_rows(self.n_frames, _IMG_STATS_FRAMES)
         h, w = int(ds.attrs["height"]), int(ds.attrs["width"])
         step = max(1, int(np.ceil(np.sqrt(h * w / _IMG_STATS_PIXELS))))
         if ds.dtype == np.uint8:

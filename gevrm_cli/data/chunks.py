@@ -342,6 +342,13 @@ class ChunkAppender:
         self._pool = pool if params is not None else None
         self._pending: deque[tuple[int, Future[np.ndarray]]] = deque()
         self._max_pending = 8  # chunks in flight: bounded memory
+        # Each chunk in flight gets its own output (and carry copy) from a ring made on first
+        # use. A fresh np.empty per chunk was mmapped and page-faulted every time: in a 2-worker
+        # CALVIN ingest 21 000 faults and a quarter of the writer's CPU. At most max_pending + 1
+        # chunks are undrained when the next is submitted, so a ring one longer never reuses a
+        # buffer a thread or the drain still reads.
+        self._ring: list[tuple[np.ndarray, np.ndarray]] = []
+        self._ring_next = 0
 
     def _write_chunk(self, row: int, frames: np.ndarray) -> None:
         if frames.strides[0] == 0 and (frames.base is self._zero_base or all_zero(frames)):
@@ -355,9 +362,16 @@ class ChunkAppender:
         if self._pool is None:
             self.ds.id.write_direct_chunk((row, 0, 0, 0), compress_chunk(frames, self.params, self._out))
             return
-        # The carry buffer is reused at once, so the thread gets its own copy of it.
-        src = frames.copy() if frames is self._carry else frames
-        self._pending.append((row, self._pool.submit(compress_chunk, src, self.params)))
+        if not self._ring:
+            self._ring = [
+                (np.empty_like(self._out), np.empty_like(self._carry)) for _ in range(self._max_pending + 2)
+            ]
+        out, copy = self._ring[self._ring_next % len(self._ring)]
+        self._ring_next += 1
+        if frames is self._carry:  # the carry buffer is reused at once: the thread gets a copy
+            np.copyto(copy, frames)
+            frames = copy
+        self._pending.append((row, self._pool.submit(compress_chunk, frames, self.params, out)))
         self._drain(block=len(self._pending) > self._max_pending)
 
     def _drain(self, block: bool = False, everything: bool = False) -> None:

@@ -79,6 +79,37 @@ def test_appender_matches_h5py_across_flushes_and_a_resume(tmp_path: Path, codec
         fmap.close()
 
 
+def test_threaded_appender_reuses_a_bounded_ring_of_buffers(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Compression threads finishing out of order never see a buffer reused under them: chunks
+    write their own bytes, while the outputs (and carry copies) come from a fixed ring."""
+    import random
+
+    from gevrm_cli.data import chunks
+
+    real = chunks.compress_chunk
+    rnd = random.Random(0)
+
+    def jittered(*args: object) -> np.ndarray:
+        time.sleep(rnd.random() * 0.002)  # threads finish in a shuffled order
+        return real(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(chunks, "compress_chunk", jittered)
+    data = _frames(403)
+    cuts = [0, 2, 201, 202, 403]  # long blocks (many chunks in flight) and carried chunks
+    with ThreadPoolExecutor(3) as pool, h5py.File(tmp_path / "r.h5", "w") as f:
+        ds = _dataset(f, "lz4")
+        app = ChunkAppender.for_dataset(ds, pool)
+        assert app is not None
+        for a, b in itertools.pairwise(cuts):
+            ds.resize(b, axis=0)
+            app.append(a, data[a:b])
+        app.flush()
+        np.testing.assert_array_equal(ds[...], data)
+        assert len(app._ring) == app._max_pending + 2 and app._ring_next >= 100
+
+
 def test_appender_declines_other_filters(tmp_path: Path) -> None:
     with h5py.File(tmp_path / "g.h5", "w") as f:
         assert ChunkAppender.for_dataset(_dataset(f, "gzip")) is None

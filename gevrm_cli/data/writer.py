@@ -34,7 +34,8 @@ import numpy as np
 
 from gevrm_cli import __version__
 from gevrm_cli.data import schema as S
-from gevrm_cli.data.chunks import ChunkAppender, FileMap, direct_camera
+from gevrm_cli.data.appender import ChunkAppender
+from gevrm_cli.data.chunks import FileMap, direct_camera
 from gevrm_cli.data.codecs import check_codec, encode_frames, filter_kwargs, lowdim_codec
 from gevrm_cli.data.stats import all_zero, array_stats, image_stats, sample_rows
 from gevrm_cli.errors import ConfigError, DatasetFormatError

@@ -15,14 +15,8 @@ import h5py
 import numpy as np
 import pytest
 
-from gevrm_cli.data.chunks import (
-    BLOSC_MAX_OVERHEAD,
-    ChunkAppender,
-    FileMap,
-    blosc_params,
-    compress_chunk,
-    direct_camera,
-)
+from gevrm_cli.data.appender import BLOSC_MAX_OVERHEAD, ChunkAppender, blosc_params, compress_chunk
+from gevrm_cli.data.chunks import FileMap, direct_camera
 from gevrm_cli.data.codecs import filter_kwargs
 from gevrm_cli.data.ingest import transfer
 from gevrm_cli.data.ingest.blocks import Block, Piece
@@ -86,16 +80,16 @@ def test_threaded_appender_reuses_a_bounded_ring_of_buffers(
     write their own bytes, while the outputs (and carry copies) come from a fixed ring."""
     import random
 
-    from gevrm_cli.data import chunks
+    from gevrm_cli.data import appender
 
-    real = chunks.compress_chunk
+    real = appender.compress_chunk
     rnd = random.Random(0)
 
     def jittered(*args: object) -> np.ndarray:
         time.sleep(rnd.random() * 0.002)  # threads finish in a shuffled order
         return real(*args)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(chunks, "compress_chunk", jittered)
+    monkeypatch.setattr(appender, "compress_chunk", jittered)
     data = _frames(403)
     cuts = [0, 2, 201, 202, 403]  # long blocks (many chunks in flight) and carried chunks
     with ThreadPoolExecutor(3) as pool, h5py.File(tmp_path / "r.h5", "w") as f:

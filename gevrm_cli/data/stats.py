@@ -36,7 +36,8 @@ def sample_rows(n: int, k: int) -> np.ndarray:
 
 
 def quantiles_linear(x: np.ndarray, qs: tuple[float, ...]) -> np.ndarray:
-    """``np.quantile(x, qs, axis=0)`` (its default "linear" method) for a finite (N, D) array.
+    """``np.quantile(x, qs, axis=0)`` (its default "linear" method) of an (N, D) float array,
+    NaN for columns holding a NaN, as numpy gives.
 
     Why not np.quantile: it calls np.unique, whose first call imports numpy.ma, 22 ms that were
     half of an ingest's finalize (every ingest pays it once, while the workers sit idle).
@@ -49,7 +50,9 @@ def quantiles_linear(x: np.ndarray, qs: tuple[float, ...]) -> np.ndarray:
     a, b = part[lo], part[hi]
     t = (pos - lo)[:, None]
     # numpy's _lerp: from the nearer end, so t = 0 and t = 1 give the order statistics exactly
-    return np.where(t >= 0.5, b - (b - a) * (1 - t), a + (b - a) * t)
+    out = np.where(t >= 0.5, b - (b - a) * (1 - t), a + (b - a) * t)
+    out[:, np.isnan(x).any(0)] = np.nan
+    return out
 
 
 def all_zero(frames: np.ndarray) -> bool:

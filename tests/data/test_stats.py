@@ -16,6 +16,7 @@ def test_quantiles_equal_numpys_linear_method_bit_for_bit(n: int) -> None:
     rng = np.random.default_rng(n)
     x = rng.normal(size=(n, 5)) * np.array([1e-3, 1.0, 7.0, 1e3, 0.0])
     x[: n // 3, 2] = 4.0  # ties
+    x[n // 2, 4] = np.nan  # a column with a NaN gives NaN, as numpy's does
     qs = (0.0, 0.01, 0.25, 0.5, 0.99, 1.0)
     np.testing.assert_array_equal(quantiles_linear(x, qs), np.quantile(x, list(qs), axis=0))
     st = array_stats(x)

@@ -271,6 +271,14 @@ def tsne_cmd(
     ] = 1000,
     perplexity: Annotated[float, typer.Option("--perplexity", min=1.0, help="t-SNE perplexity.")] = 30.0,
     iters: Annotated[int, typer.Option("--iters", min=1, help="t-SNE gradient steps.")] = 1000,
+    method: Annotated[
+        str,
+        typer.Option(
+            "--method",
+            help="t-SNE method: auto (exact in torch below 3000 points, openTSNE Barnes-Hut below "
+            "10 000, FFT above), exact (the numpy reference), torch, bh or fft.",
+        ),
+    ] = "auto",
     png: PngOpt = None,
     save: SaveOpt = None,
     serve: ServeOpt = False,
@@ -295,7 +303,7 @@ def tsne_cmd(
     from gevrm_cli.viz.blueprint import tsne_blueprint
     from gevrm_cli.viz.embeddings import embed_2d, load_embeddings, log_tsne, subsample, tsne_png
     from gevrm_cli.viz.sinks import open_recording
-    from gevrm_cli.viz.tsne import TSNEConfig
+    from gevrm_cli.viz.tsne import TSNEConfig, resolve_method
 
     ckpts = [p for p in (policy, compare) if p is not None]
     files = list(embeddings or [])
@@ -318,7 +326,7 @@ def tsne_cmd(
         raise ConfigError(
             "--perturb", perturb, "applies when embedding with --policy; files are used as they are"
         )
-    cfg = TSNEConfig(perplexity=perplexity, n_iter=iters, seed=seed)
+    cfg = TSNEConfig(perplexity=perplexity, n_iter=iters, seed=seed, method=method)
     opts = _sinks(save, serve, bind, port, connect, spawn, out_dir / f"tsne_{'_vs_'.join(names)}.rrd")
     t0 = time.perf_counter()
     layouts = {}
@@ -337,6 +345,9 @@ def tsne_cmd(
     ) as rec:
         summary = log_tsne(rec, layouts)
         _serve_wait(opts, rec)
+    for name, lay in layouts.items():  # the method each view ran with ("auto" picks by size)
+        points = len(lay.current) + (0 if lay.goal is None else len(lay.goal))
+        summary[f"{name}/method"] = resolve_method(method, points)
     if png is not None:
         summary["png"] = str(tsne_png(layouts, png / f"tsne_{'_vs_'.join(names)}.png"))
     _size(opts, summary)

@@ -91,8 +91,21 @@ def test_cli_two_views_side_by_side(tmp_path: Path) -> None:
         assert "Points2D:colors" in ents[f"/tsne/{name}/by_time/current"]["cols"]
     summary = json.loads(rrd.with_suffix(".json").read_text())
     assert summary["SA/current_points"] == 60 and summary["tasks"] == 2
+    assert summary["SA/method"] == "exact"  # auto, 120 points (current + goal)
     assert summary["SA/current_knn_task_acc"] >= 0.95 > summary["no-SA/current_knn_task_acc"]
     assert Path(summary["png"]).stat().st_size > 1000
+
+
+def test_cli_method_choice(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    emb = write_embeddings(tmp_path / "e.npz", gap=8.0)
+    base = ["viz", "tsne", "--embeddings", str(emb), "--iters", "60", "--perplexity", "10"]
+    rrd = tmp_path / "t.rrd"
+    assert run([*base, "--method", "torch", "--save", str(rrd)]) == 0
+    assert json.loads(rrd.with_suffix(".json").read_text())["e/method"] == "torch"
+    capsys.readouterr()
+    assert run([*base, "--method", "umap", "--save", str(rrd)]) == 2
+    err = capsys.readouterr().err
+    assert "tsne.method" in err and "must be one of auto, exact, torch, bh, fft" in err
 
 
 def test_cli_and_loader_errors(tmp_path: Path) -> None:

@@ -1,6 +1,6 @@
-"""t-SNE (van der Maaten & Hinton 2008): exact numpy for reference, openTSNE for speed.
+"""t-SNE (van der Maaten & Hinton 2008): exact numpy for reference, exact torch and openTSNE for speed.
 
-    xy = tsne(x, TSNEConfig(perplexity=30, seed=0))                 # method "auto": openTSNE
+    xy = tsne(x, TSNEConfig(perplexity=30, seed=0))                 # "auto": torch, openTSNE from 3000
     xy = tsne(x, TSNEConfig(perplexity=30, seed=0, method="exact"))  # the numpy reference
 
 Used for the GEVRM paper's Fig. "Comparison of state representations" (t-SNE of z and ẑ with and
@@ -178,7 +178,7 @@ def tsne(x: np.ndarray, cfg: TSNEConfig | None = None, progress: Progress | None
         raise ConfigError(
             "t-SNE points",
             n,
-            f"{method} t-SNE is limited to {MAX_POINTS}; subsample (e.g. --max-points) or use openTSNE (pip install openTSNE)",
+            f"{method} t-SNE is limited to {MAX_POINTS}; subsample (e.g. --max-points) or use --method bh (openTSNE)",
         )
     if n < 4:  # nothing to optimise: the PCA layout is as good as any
         return pca_init(x).astype(np.float32) * 1e4 if n > 1 else np.zeros((n, 2), np.float32)

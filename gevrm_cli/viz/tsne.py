@@ -242,9 +242,10 @@ def joint_probabilities(x: np.ndarray, perplexity: float) -> np.ndarray:
     return p
 
 
-def _initial_layout(x: np.ndarray, seed: int) -> np.ndarray:
+def _initial_layout(x: np.ndarray, seed: int, dtype: type = np.float32) -> np.ndarray:
+    """PCA initialisation plus a seeded 1e-6 jitter (every method starts from it)."""
     rng = np.random.default_rng(seed)
-    return (pca_init(x) + rng.normal(scale=1e-6, size=(len(x), 2))).astype(np.float32)
+    return (pca_init(x) + rng.normal(scale=1e-6, size=(len(x), 2))).astype(dtype)
 
 
 def _torch_exact(
@@ -321,8 +322,7 @@ def _opentsne(
         return False  # never stop early: the same number of steps as the exact method
 
     ee = min(cfg.exaggeration_iters, cfg.n_iter)
-    rng = np.random.default_rng(cfg.seed)
-    init = (pca_init(x) + rng.normal(scale=1e-6, size=(n, 2))).astype(np.float64)
+    init = _initial_layout(x, cfg.seed, np.float64)
     # Same schedule as the exact method: exaggerated phase with momentum 0.5, then 0.8.
     # Exact neighbours in the Barnes–Hut range: 1000 points 0.06 s against Annoy's 0.34-0.44 s
     # (openTSNE's "auto" picks Annoy from 1000 points on), and no approximation.

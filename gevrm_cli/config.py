@@ -112,13 +112,28 @@ def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
         raise ConfigError(
             prefix + unknown[0], data[unknown[0]], f"unknown key (known: {', '.join(sorted(fields))})"
         )
-    kwargs = {k: _coerce(v, hints[k], prefix + k) for k, v in data.items()}
+    kwargs = {k: _coerce(_onto_default(fields[k], v), hints[k], prefix + k) for k, v in data.items()}
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as e:
         if isinstance(e, ConfigError):
             raise
         raise ConfigError(prefix.rstrip(".") or cls.__name__, data, str(e)) from None
+
+
+def _onto_default(f: dataclasses.Field, value: Any) -> Any:
+    """A partial mapping for a field whose default is a dataclass overrides only the keys it names:
+    the rest keep that default's values (the default may differ from the nested class's own, e.g.
+    a policy's ``train`` block with Adam eps 1e-8 where ``TrainConfig`` says 1e-15)."""
+    if not isinstance(value, dict):
+        return value
+    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+        default = f.default_factory()  # type: ignore[misc]
+    else:
+        default = f.default
+    if not (dataclasses.is_dataclass(default) and not isinstance(default, type)):
+        return value
+    return deep_merge(to_dict(default), value)
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:

@@ -61,3 +61,44 @@ def test_errors_name_the_field(tmp_path: Path) -> None:
         parse_overrides(["oops"])
     with pytest.raises(ConfigError, match="file not found"):
         load_config(Cfg, tmp_path / "nope.yaml")
+
+
+@pytest.mark.parametrize(
+    ("stage", "block", "kept"),
+    [
+        ("policy", {"train": {"steps": 7}}, {("train", "eps"): 1e-8, ("train", "lr"): 3e-4, ("train", "steps"): 7}),
+        ("policy", {"model": {"encoder": {"base_width": 8}}}, {("model", "encoder", "depths"): (3, 4, 6, 3)}),
+        ("planner", {"planner": {"stdit": {"depth": 1}}}, {("planner", "stdit", "hidden_size"): 64,
+                                                          ("planner", "text", "kind"): "hash"}),
+        ("planner", {"train": {"lr": 0.5}}, {("train", "eps"): 1e-15, ("train", "steps"): None}),
+        ("vae", {"model": {"temporal": {"filters": 4}}}, {("model", "spatial", "norm_num_groups"): 4}),
+    ],
+)  # fmt: skip
+def test_a_partial_block_overrides_only_what_it_names(
+    tmp_path: Path, stage: str, block: dict, kept: dict
+) -> None:
+    """A recipe's partial block merges onto the stage's own default for that block (not the nested
+    class's defaults): e.g. a policy's ``train:`` keeps Adam eps 1e-8, not ``TrainConfig``'s 1e-15."""
+    import yaml
+
+    from gevrm_cli.train.planner import PlannerTrainConfig
+    from gevrm_cli.train.policy import PolicyTrainConfig
+    from gevrm_cli.train.vae import VAETrainConfig
+
+    cls, fixed = {
+        "policy": (PolicyTrainConfig, {"data": "x.h5"}),
+        "planner": (PlannerTrainConfig, {"data": "x.h5", "vae": "v"}),
+        "vae": (VAETrainConfig, {"data": "x.h5"}),
+    }[stage]
+    default = cls(**fixed)
+    p = tmp_path / "r.yaml"
+    p.write_text(yaml.safe_dump(block))
+    cfg = load_config(cls, p, **fixed)
+    for path, value in kept.items():
+        got, want = cfg, default
+        for part in path:
+            got, want = getattr(got, part), getattr(want, part)
+        if value is None:  # the default itself survives
+            assert got == want, path
+        else:
+            assert got == (tuple(value) if isinstance(got, tuple) else value), (path, got)

@@ -6,6 +6,7 @@ Examples:
     gevrm collect --scenes A,B,C --episodes 50 --out data/play_abc --resume      # after an interruption
     gevrm collect --scenes D --episodes 5 --out data/play_d --hdf5    # also data/play_d/training.h5
     gevrm collect --scenes A --episodes 100 --mode chains --out data/chains_a --workers 2   # task demos
+    gevrm collect --scenes A --episodes 100 --mode chains --action-noise 0.3 --out data/dart_a   # DART
 """
 
 from __future__ import annotations
@@ -44,6 +45,24 @@ def collect(
             "CALVIN's evaluation start states (task demos matched to evaluation).",
         ),
     ] = "play",
+    action_noise: Annotated[
+        float,
+        typer.Option(
+            "--action-noise",
+            min=0.0,
+            max=1.0,
+            help="DART-style collection: Gaussian noise of this std (normalised relative-action units, "
+            "1 = 2 cm / 0.05 rad) on each executed arm action; the expert's clean action is recorded.",
+        ),
+    ] = 0.0,
+    labels: Annotated[
+        str,
+        typer.Option(
+            "--labels",
+            help="realised: actions are the pose reached at t+1; command: the pose the expert "
+            "commanded (CALVIN's convention).",
+        ),
+    ] = "realised",
     hdf5: Annotated[
         bool, typer.Option("--hdf5", help="Also write the split as a gevrm HDF5 file, OUT/<split>.h5.")
     ] = False,
@@ -74,6 +93,8 @@ def collect(
         resume=resume,
         overwrite=overwrite,
         mode=mode,
+        action_noise=action_noise,
+        labels=labels,
     )
     with output_lock(out_dir):  # before --overwrite or --resume touch anything
         with progress("episodes", enabled=not as_json) as p:

@@ -68,6 +68,14 @@ def generate(
     seed: SeedOpt = 0,
     device: Annotated[str, typer.Option("--device", help="cpu, cuda, cuda:1, auto.")] = "auto",
     no_ema: Annotated[bool, typer.Option("--no-ema", help="Use the raw weights instead of the EMA.")] = False,
+    reconstruct: Annotated[
+        bool,
+        typer.Option(
+            "--reconstruct",
+            help="Write the planner VAE's reconstruction of each reference clip instead of a plan "
+            "(the ceiling of the plans' metrics: what the VAE alone loses).",
+        ),
+    ] = False,
     overwrite: OverwriteOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
@@ -80,6 +88,7 @@ def generate(
     Examples:
         gevrm generate --planner runs/planner --data mini.h5 --out gen.h5
         gevrm generate --planner runs/planner --data calvin_d.h5 --frames 51 --steps 50 --cfg 7 --out gen.h5
+        gevrm generate --planner runs/planner --data mini.h5 --reconstruct --out recon.h5   # VAE ceiling
     """
     from gevrm_cli.train.generate import GenerateConfig, generate_goals
 
@@ -98,6 +107,7 @@ def generate(
         device=device,
         ema=not no_ema,
         overwrite=overwrite,
+        reconstruct=reconstruct,
     )
     with output_lock(out_path):  # before --overwrite replaces anything
         with progress("clip", enabled=not as_json) as bar:

@@ -147,6 +147,14 @@ def policy(
     overrides: SetOpt = None,
     out_dir: OutOpt = Path("runs/policy"),
     init: InitOpt = None,
+    val_data: Annotated[
+        Optional[Path],
+        typer.Option(
+            "--val-data",
+            help="Held-out gevrm HDF5: log its first-action error at every checkpoint (val_* rows of "
+            "metrics.jsonl, beside the error of predicting the mean action).",
+        ),
+    ] = None,
     steps: StepsOpt = None,
     seed: TrainSeedOpt = None,
     device: TrainDeviceOpt = None,
@@ -159,13 +167,21 @@ def policy(
     Examples:
         gevrm train policy --recipe recipes/minicalvin/policy.yaml --data mini.h5 --out runs/policy
         gevrm train policy --recipe recipes/calvin_abc_d/policy.yaml --data calvin_abc.h5 --set model.sa_lambda=0
+        gevrm train policy --recipe recipes/minicalvin/policy.yaml --data mini.h5 --val-data heldout.h5
         torchrun --nproc_per_node 2 -m gevrm_cli train policy --recipe recipes/minicalvin/policy.yaml --data mini.h5
     """
     from gevrm_cli.config import load_config
     from gevrm_cli.train.policy import PolicyTrainConfig, train_policy
 
     fixed_train = {k: v for k, v in {"steps": steps, "seed": seed, "device": device}.items() if v is not None}
-    cfg = load_config(PolicyTrainConfig, recipe, overrides, data=str(data), init=str(init) if init else None)
+    cfg = load_config(
+        PolicyTrainConfig,
+        recipe,
+        overrides,
+        data=str(data),
+        init=str(init) if init else None,
+        val_data=str(val_data) if val_data else None,
+    )
     cfg = _apply_train(cfg, fixed_train, out_dir, resume, overwrite)
     # Rank 0 locks the run folder before --overwrite deletes or --resume reads anything.
     with output_lock(cfg.train.out), progress("step", enabled=not as_json and _main()) as bar:

@@ -40,8 +40,10 @@ class DemoConfig:
     planner_steps: int = 600
     policy_steps: int = 2000
     state_steps: int = 3000
-    chains: int = 20
-    """Evaluation chains per arm."""
+    chains: int = 50
+    """Evaluation chains per arm (50: a Wilson 95 % interval of about ±13 points at 30 % success)."""
+    envs_per_worker: int = 4
+    """Envs each evaluation worker steps in lockstep (one batched policy forward for all of them)."""
     eval_scene: str = "A"
     """Scene of the main evaluation (a training scene: the targets of issue 11)."""
     heldout_scene: str | None = None
@@ -63,7 +65,7 @@ class DemoConfig:
         if self.budget == "long":
             self.train_scenes, self.chains_per_scene, self.heldout_scene = "A,B,C", 100, "D"
             self.vae_steps, self.planner_steps, self.policy_steps, self.state_steps = 1000, 2000, 8000, 5000
-            self.chains = 30
+            self.chains = 50
         if self.quick:
             self.chains_per_scene, self.heldout_episodes = 1, 1
             self.vae_steps, self.planner_steps, self.policy_steps, self.state_steps = 10, 10, 10, 10
@@ -87,7 +89,8 @@ def _eval_stage(cfg: DemoConfig, name: str, agent: str | None, scene: str, after
         f"eval-{name}",
         ["eval", *policy, "--chains", str(cfg.chains), "--scene", scene, "--static-size", str(cfg.image_size),
          "--gripper-size", "32", "--ep-len", str(cfg.ep_len), "--perturb", perturb, "--out", f"eval/{name}",
-         "--workers", str(workers), "--seed", str(cfg.seed), *(extra or [])],
+         "--workers", str(workers), "--envs-per-worker", str(cfg.envs_per_worker), "--seed", str(cfg.seed),
+         *(extra or [])],
         [f"eval/{name}/results.json"],
         description,
         after=after,
@@ -167,6 +170,7 @@ def plan(cfg: DemoConfig) -> list[Stage]:
         _eval_stage(cfg, "expert", None, cfg.eval_scene, (), description="the scripted expert (upper bound)"),
         Stage("metrics", ["metrics", "goals.h5", "--metrics", "ssim,psnr", "--out", "metrics.json", "--force"],
               ["metrics.json"], after=("generate",)),
+        *goal_quality_stages(cfg),
         Stage("viz", ["viz", "goals", "goals.h5", "--save", "goals.rrd"], ["goals.rrd"],
               "generated vs real goals in rerun", after=("generate",)),
     ]  # fmt: skip
@@ -180,6 +184,33 @@ def plan(cfg: DemoConfig) -> list[Stage]:
                             description=f"{name} on held-out scene {cfg.heldout_scene}", cpus=both)
             )  # fmt: skip
     return stages + (table_stages(cfg, r) if cfg.tables else [])
+
+
+GOAL_QUALITY = {  # report key: (generated-goals file, dataset, --reconstruct)
+    "vae-train": ("recon_train.h5", "data/train.h5", True),
+    "planner-train": ("goals_train.h5", "data/train.h5", False),
+    "vae-heldout": ("recon_d.h5", "data/d.h5", True),
+}
+"""Goal quality split by source (the VAE's reconstruction vs the planner's prediction) and by scene
+(training vs held-out D; the planner on held-out D is the ``metrics`` stage): which one to fix."""
+
+
+def goal_quality_stages(cfg: DemoConfig) -> list[Stage]:
+    """generate (or --reconstruct) and SSIM/PSNR for each entry of :data:`GOAL_QUALITY`."""
+    stages = []
+    for key, (out, data, recon) in GOAL_QUALITY.items():
+        upstream = "ingest-heldout" if data == "data/d.h5" else "ingest"
+        name = out.removesuffix(".h5")
+        stages += [
+            Stage(f"generate-{key}",
+                  ["generate", "--planner", "planner", "--data", data, "--out", out, "--max-samples",
+                   str(cfg.generate_samples), "--seed", str(cfg.seed), "--overwrite",
+                   *(["--reconstruct"] if recon else [])],
+                  [out], f"goal quality: {key}", after=("train-planner", upstream)),
+            Stage(f"metrics-{key}", ["metrics", out, "--metrics", "ssim,psnr", "--out", f"metrics_{name}.json",
+                                     "--force"], [f"metrics_{name}.json"], after=(f"generate-{key}",)),
+        ]  # fmt: skip
+    return stages
 
 
 def write_gevrm_yaml(run_dir: Path, name: str = "gevrm", policy: str = "policy", **settings: Any) -> Path:
@@ -205,7 +236,7 @@ def write_gevrm_yaml(run_dir: Path, name: str = "gevrm", policy: str = "policy",
 # Closed-loop settings of every demo policy (measured choices: README "Results on the embedded benchmark").
 # The policy is trained on the language window's last frame as goal (recipes/minicalvin/policy.yaml), so
 # the goal is the plan's last frame: with oracle goals the subtask's final frame, with the planner its
-# last generated frame (17 frames, 4 steps apart: 64 steps ahead, about one subtask).
+# last generated frame (17 frames 4 steps apart, 5 of them the condition: 12 x 4 = 48 steps ahead).
 DEMO_AGENT: dict[str, Any] = {
     "replan_every": 20,
     "condition_frames": 5,

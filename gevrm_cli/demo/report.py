@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from gevrm_cli.demo.pipeline import DemoResult
-from gevrm_cli.demo.plan import SWEEP_ARM, DemoConfig
+from gevrm_cli.demo.plan import GOAL_QUALITY, SWEEP_ARM, DemoConfig
 from gevrm_cli.evaluation.report import md_row
 
 POLICY_COLUMNS = (
@@ -69,6 +69,18 @@ def _step_time(eval_dir: Path) -> float | None:
     return secs / steps if steps else None
 
 
+def _goal_quality(run: Path, heldout_plan: dict[str, Any] | None) -> dict[str, Any]:
+    """SSIM/PSNR of the VAE's reconstructions and the planner's predictions, training vs held-out."""
+    out: dict[str, Any] = {}
+    for key, (file, _, _) in GOAL_QUALITY.items():
+        m = _load(run / f"metrics_{file.removesuffix('.h5')}.json")
+        if m:
+            out[key] = m.get("metrics", {})
+    if heldout_plan:
+        out["planner-heldout"] = heldout_plan.get("metrics", {})
+    return out
+
+
 def build_report(cfg: DemoConfig, result: DemoResult) -> dict[str, Any]:
     run = result.run_dir
     metrics = _load(run / "metrics.json")
@@ -96,6 +108,7 @@ def build_report(cfg: DemoConfig, result: DemoResult) -> dict[str, Any]:
         "stages": [s.__dict__ for s in result.stages],
         "config": {k: str(v) if isinstance(v, Path) else v for k, v in cfg.__dict__.items()},
         "goal_metrics": (metrics or {}).get("metrics", {}),
+        "goal_quality": _goal_quality(run, metrics),
         "eval": evals,
         "artifacts": {"rrd": "goals.rrd", "videos": videos, "report_md": "report.md"},
     }
@@ -110,6 +123,28 @@ _TABLE2 = (("expert", "scripted expert (upper bound)"), ("state", "privileged-st
 
 def _row(label: str, a: dict[str, Any]) -> str:
     return md_row(_policy_cells(label, a))
+
+
+def _goal_quality_lines(gq: dict[str, Any]) -> list[str]:
+    if not gq:
+        return []
+
+    def cell(key: str, metric: str) -> str:
+        v = gq.get(key, {}).get(metric)
+        return f"{v['mean']:.3f}" if v and v.get("mean") is not None else "–"
+
+    lines = [
+        "### Goal quality by source: the VAE's reconstruction bounds what the planner can show",
+        "",
+        "| goals | SSIM train scene | SSIM held-out D | PSNR train scene | PSNR held-out D |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for src, label in (("vae", "VAE reconstruction (encode → decode)"), ("planner", "planner prediction")):
+        lines.append(
+            f"| {label} | {cell(src + '-train', 'ssim')} | {cell(src + '-heldout', 'ssim')} | "
+            f"{cell(src + '-train', 'psnr')} | {cell(src + '-heldout', 'psnr')} |"
+        )
+    return [*lines, ""]
 
 
 def report_markdown(rep: dict[str, Any]) -> str:
@@ -133,6 +168,7 @@ def report_markdown(rep: dict[str, Any]) -> str:
             "FID/FVD/LPIPS need pretrained weights (`gevrm doctor` lists them); SSIM/PSNR need none.",
             "",
         ]
+    lines += _goal_quality_lines(rep.get("goal_quality") or {})
     head = [md_row(list(POLICY_COLUMNS)), md_row(["---"] * len(POLICY_COLUMNS))]
     c = rep["config"]
     lines += [

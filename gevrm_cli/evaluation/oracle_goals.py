@@ -52,19 +52,21 @@ class OracleGoals:
         self.progress = 0
 
     def bind(self, env: Any, task: str) -> None:
-        """Record the scripted expert solving ``task`` from the env's current state, then restore it."""
-        from gevrm_cli.sim.expert import ScriptedExpert
+        """Record the scripted expert solving ``task`` from the env's current state, then restore it.
+
+        The recording ends on the frame before the step that solves the task: the last frame of the
+        language window `gevrm collect` writes, so ``goal_select=final`` shows the policy its training
+        goal (both come from :func:`gevrm_cli.sim.expert.expert_subtask`)."""
+        from gevrm_cli.sim.expert import ScriptedExpert, expert_subtask
 
         start = env.get_obs()
         robot, scene = np.array(start["robot_obs"], copy=True), np.array(start["scene_obs"], copy=True)
-        expert = ScriptedExpert(env)
-        expert.reset(task)
-        frames, obs = [static_image(start).copy()], start
-        for _ in range(self.config.oracle_max_steps):
-            obs = env.step(expert.act(obs))[0]
-            frames.append(static_image(obs).copy())
-            if expert.done:
+        frames = [static_image(start).copy()]
+        steps = expert_subtask(env, ScriptedExpert(env), task, start, self.config.oracle_max_steps)
+        for _, _, _, nxt, solved in steps:
+            if solved:
                 break
+            frames.append(static_image(nxt).copy())
         env.reset(robot_obs=robot, scene_obs=scene)
         self.record(frames)
 

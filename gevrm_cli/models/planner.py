@@ -202,6 +202,14 @@ class Planner(nn.Module):
         """(B, T, H, W, 3) frames -> normalised latents (B, 4, T_lat, h, w) (stochastic, as upstream)."""
         return self.vae.encode(frames_to_pixels(frames).to(self.device), generator=generator)
 
+    @torch.no_grad()
+    def reconstruct(self, frames: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """(B, T, H, W, 3) uint8 → the VAE's encode → decode of the same clip (posterior mode): the
+        best any plan can look through this VAE, which separates its error from the planner's."""
+        x = frames_to_pixels(frames).to(self.device)
+        z = self.vae.encode(x, sample=False)
+        return pixels_to_frames(self.vae.decode(z, x.shape[2])).cpu()
+
     def _fps(self, b: int, fps: float | None) -> torch.Tensor:
         return torch.full((b,), float(fps if fps is not None else self.cfg.fps), device=self.device)
 

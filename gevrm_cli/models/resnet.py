@@ -45,6 +45,8 @@ class ResNetConfig:
     """Append row/column coordinate channels in [-1, 1] to the input (bridge: True)."""
     input_norm: str = "bridge"
     """How [0, 1] pixels are scaled: bridge (x*2-1, i.e. x/127.5-1 on uint8) or imagenet (mean/std)."""
+    in_channels: int = 3
+    """Image channels (6: observation and goal stacked, the bridge policy's early goal fusion)."""
     pooling: str = "avg"
     """Feature head: avg (bridge: global average pooling, ``widths[-1]`` features) or spatial_softmax
     (expected image x/y of each channel's softmax map, ``2 * widths[-1]`` features; Levine et al. 2016).
@@ -52,6 +54,8 @@ class ResNetConfig:
 
     def __post_init__(self) -> None:
         self.depths = tuple(int(d) for d in self.depths)
+        if self.in_channels not in (3, 6):
+            raise ValueError(f"in_channels={self.in_channels}: must be 3 (one image) or 6 (image and goal)")
         if not self.depths or any(d < 1 for d in self.depths):
             raise ValueError(f"depths={self.depths!r}: need at least one stage, each with >= 1 block")
         if self.base_width < self.groups or self.base_width % self.groups:
@@ -101,12 +105,13 @@ class BasicBlock(nn.Module):
 
 
 class ResNetEncoder(nn.Module):
-    """Images (B, 3, H, W) float in [0, 1] → features (B, out_dim) (spatial average pooling)."""
+    """Images (B, C, H, W) float in [0, 1] → features (B, out_dim): global average pooling, or
+    spatial-softmax keypoints with ``pooling="spatial_softmax"`` (C = ``in_channels``, 3 or 6)."""
 
     def __init__(self, config: ResNetConfig | None = None) -> None:
         super().__init__()
         self.config = cfg = config or ResNetConfig()
-        c_in = 3 + (2 if cfg.add_spatial_coordinates else 0)
+        c_in = cfg.in_channels + (2 if cfg.add_spatial_coordinates else 0)
         w = cfg.widths
         self.conv1 = nn.Conv2d(c_in, w[0], 7, 2, 3, bias=False)
         self.bn1 = nn.GroupNorm(cfg.groups, w[0], eps=1e-5)
@@ -137,9 +142,11 @@ class ResNetEncoder(nn.Module):
         return self.config.out_dim
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        if images.ndim != 4 or images.shape[1] != 3:
-            raise ValueError(f"expected images of shape (B, 3, H, W), got {tuple(images.shape)}")
-        x = (images - self.pixel_mean) / self.pixel_std  # (B, 3, H, W)
+        c = self.config.in_channels
+        if images.ndim != 4 or images.shape[1] != c:
+            raise ValueError(f"expected images of shape (B, {c}, H, W), got {tuple(images.shape)}")
+        reps = c // 3
+        x = (images - self.pixel_mean.repeat(1, reps, 1, 1)) / self.pixel_std.repeat(1, reps, 1, 1)
         if self.config.add_spatial_coordinates:
             b, _, h, w = x.shape
             # bridge AddSpatialCoordinates: channel 0 = row (y), channel 1 = column (x), each in [-1, 1]

@@ -39,7 +39,6 @@ from gevrm_cli.errors import ConfigError, DatasetFormatError
 from gevrm_cli.instructions import TRAIN_INSTRUCTIONS
 from gevrm_cli.progress import Progress, ensure
 from gevrm_cli.sim import scene as sc
-from gevrm_cli.sim.tasks import Tasks
 from gevrm_cli.task_table import TASK_NAMES
 from gevrm_cli.utils import atomic_path, run_metadata, write_json
 
@@ -85,6 +84,14 @@ class CollectConfig:
     first failure -- demonstrations that match what evaluation asks for (first subtasks from start
     states), which short CPU runs need: play covers each task ~1.3 times per 8 episodes."""
 
+    action_noise: float = 0.0
+    """DART-style noise injection: Gaussian noise of this std (in normalised relative-action units,
+    1 = 2 cm / 0.05 rad) is added to the arm part of each executed expert action, so the data visits
+    states slightly off the expert's path; the expert's clean action is what gets recorded. 0: off."""
+    labels: str = "realised"
+    """realised: ``actions`` is the TCP pose reached at t+1 (the arm's actual motion); command: the
+    pose the expert commanded (CALVIN's convention: ``rel_actions`` is the commanded relative action)."""
+
     def __post_init__(self) -> None:
         self.out = Path(self.out)
         self.scenes = tuple(s.upper() for s in self.scenes)
@@ -104,6 +111,10 @@ class CollectConfig:
             raise ConfigError("resume", True, "cannot be combined with overwrite")
         if self.mode not in ("play", "chains"):
             raise ConfigError("mode", self.mode, "expected play or chains")
+        if not 0.0 <= self.action_noise <= 1.0:
+            raise ConfigError("action_noise", self.action_noise, "expected a std in [0, 1]")
+        if self.labels not in ("realised", "command"):
+            raise ConfigError("labels", self.labels, "expected realised or command")
 
 
 @dataclass
@@ -131,6 +142,38 @@ def to_relative_action(actions: np.ndarray, robot_obs: np.ndarray) -> np.ndarray
     return np.concatenate([rel_pos, rel_orn, actions[6:7]])
 
 
+def frame_actions(
+    robot_obs: np.ndarray, next_pose: np.ndarray, command: np.ndarray, labels: str = "realised"
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(actions, rel_actions)`` of one frame: the absolute target (realised next pose or the
+    commanded one) with the binarised gripper command, and its relative form."""
+    g = float(command[6] > 0) * 2 - 1
+    if labels == "command":
+        target = np.concatenate(
+            [robot_obs[:3] + command[:3] * MAX_REL_POS, robot_obs[3:6] + command[3:6] * MAX_REL_ORN]
+        )
+        target[3:6] = (target[3:6] + np.pi) % (2 * np.pi) - np.pi
+    else:
+        target = np.asarray(next_pose, dtype=np.float64)
+    actions = np.concatenate([target, [g]]).astype(np.float64)
+    return actions, to_relative_action(actions, robot_obs).astype(np.float64)
+
+
+def _noise_fn(cfg: CollectConfig, scene: str, k: int):
+    """The executed action for DART-style collection (None when ``action_noise`` is 0). Its own
+    stream, so start states and task choices are those of the same episode without noise."""
+    if cfg.action_noise <= 0:
+        return None
+    noise_rng = np.random.default_rng([cfg.seed, sc.SCENES.index(scene), k, 1])
+
+    def noisy(action: np.ndarray) -> np.ndarray:
+        out = np.array(action, dtype=np.float64, copy=True)
+        out[:6] = np.clip(out[:6] + noise_rng.normal(0.0, cfg.action_noise, 6), -1.0, 1.0)
+        return out
+
+    return noisy
+
+
 # ---------------------------------------------------------------------------- one episode
 
 _ENVS: dict[tuple, Any] = {}
@@ -151,7 +194,7 @@ def _stage_dir(cfg: CollectConfig, scene: str, k: int) -> Path:
 
 def rollout_episode(cfg: CollectConfig, scene: str, k: int) -> dict[str, Any]:
     """Roll out and stage episode ``k`` of ``scene``; returns its summary (also saved as done.json)."""
-    from gevrm_cli.sim.expert import ScriptedExpert
+    from gevrm_cli.sim.expert import ScriptedExpert, expert_subtask
     from gevrm_cli.sim.play import feasible_tasks
     from gevrm_cli.sim.scene import calvin_initial_states
 
@@ -178,19 +221,20 @@ def rollout_episode(cfg: CollectConfig, scene: str, k: int) -> dict[str, Any]:
         env.rng = np.random.default_rng(rng.integers(2**63))
         robot_obs, scene_obs = sc.DEFAULT_ROBOT_OBS.copy(), env.random_scene_obs()
     obs = env.reset(robot_obs, scene_obs)
-    expert, oracle = ScriptedExpert(env), Tasks()
+    expert = ScriptedExpert(env)
+    noise = _noise_fn(cfg, scene, k)
     frames: list[dict[str, np.ndarray]] = []
     windows: list[dict[str, Any]] = []
     attempts: list[str] = []
     last_task = None
 
-    def record(obs_t: dict, action_g: float) -> dict:
+    def record(obs_t: dict, action: np.ndarray) -> dict:
         return {
             "rgb_static": obs_t["rgb_obs"]["rgb_static"],
             "rgb_gripper": obs_t["rgb_obs"]["rgb_gripper"],
             "robot_obs": obs_t["robot_obs"].astype(np.float64),
             "scene_obs": obs_t["scene_obs"].astype(np.float64),
-            "g": action_g,
+            "command": np.asarray(action, dtype=np.float64).copy(),
         }
 
     for _ in range(cfg.tasks_per_episode):
@@ -200,30 +244,26 @@ def rollout_episode(cfg: CollectConfig, scene: str, k: int) -> dict[str, Any]:
         task = options[int(rng.integers(len(options)))]
         attempts.append(task)
         last_task = task
-        expert.reset(task)
-        start_info, start_frame, solved_at = env.get_info(), len(frames), None
-        for _t in range(cfg.max_steps_per_task):
-            a = expert.act(obs)
-            row = record(obs, float(a[6] > 0) * 2 - 1)
-            obs, _, _, info = env.step(a)
-            row["next_pose"] = obs["robot_obs"][:6].copy()
+        start_frame, solved_at = len(frames), None
+        for o, a, _, nxt, solved in expert_subtask(env, expert, task, obs, cfg.max_steps_per_task, 90, noise):
+            row = record(o, a)
+            row["next_pose"] = nxt["robot_obs"][:6].copy()
             frames.append(row)
-            if solved_at is None and oracle.get_task_info_for_set(start_info, info, {task}):
+            if solved:
                 solved_at = len(frames)
-            if expert.done or (solved_at is not None and len(frames) - solved_at > 90):
-                break
+            obs = nxt
         if solved_at is None:
             break  # a failed subtask can leave the arm wedged: end the play episode here
         ann = TRAIN_INSTRUCTIONS[task][int(rng.integers(len(TRAIN_INSTRUCTIONS[task])))]
         windows.append({"start": start_frame, "end": solved_at, "task": task, "ann": ann})
     for t, row in enumerate(frames):
-        actions = np.concatenate([row["next_pose"], [row["g"]]]).astype(np.float64)
+        actions, rel = frame_actions(row["robot_obs"], row["next_pose"], row["command"], cfg.labels)
         np.savez_compressed(
             stage / f"frame_{t:05d}.npz",
             rgb_static=row["rgb_static"],
             rgb_gripper=row["rgb_gripper"],
             actions=actions,
-            rel_actions=to_relative_action(actions, row["robot_obs"]).astype(np.float64),
+            rel_actions=rel,
             robot_obs=row["robot_obs"],
             scene_obs=row["scene_obs"],
         )

@@ -9,6 +9,7 @@ under the pinned button bug.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -348,3 +349,38 @@ class ScriptedExpert:
                 _Step("move", _dz(drop, 0.12), yaw, OPEN, tol=0.015),
             ]
         raise ValueError(f"no expert for task {task!r}")
+
+
+def expert_subtask(
+    env: TabletopEnv,
+    expert: ScriptedExpert,
+    task: str,
+    obs: dict,
+    max_steps: int,
+    settle_steps: int = 90,
+    noise: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> Iterator[tuple[dict, np.ndarray, np.ndarray, dict, bool]]:
+    """Roll ``expert`` through ``task`` from ``obs``: yields ``(obs, action, executed, next_obs,
+    solved)`` per step, where ``solved`` is True on the one step after which the oracle first reports
+    ``task``. That step's ``obs`` is the last frame of the language window `gevrm collect` writes
+    (its end is exclusive), i.e. the goal a policy trained with ``goal: last`` sees; oracle goals in
+    evaluation stop on the same step, so the two are one frame by construction.
+
+    Stops when the expert is done, more than ``settle_steps`` steps after success, or after
+    ``max_steps``. ``noise(action)`` gives the action actually executed (DART-style collection; the
+    expert's clean ``action`` is what gets recorded)."""
+    expert.reset(task)
+    oracle = Tasks()
+    start_info = env.get_info()
+    solved_at: int | None = None
+    for t in range(max_steps):
+        action = expert.act(obs)
+        executed = action if noise is None else noise(action)
+        nxt, _, _, info = env.step(executed)
+        solved = solved_at is None and bool(oracle.get_task_info_for_set(start_info, info, {task}))
+        if solved:
+            solved_at = t
+        yield obs, action, executed, nxt, solved
+        obs = nxt
+        if expert.done or (solved_at is not None and t - solved_at > settle_steps):
+            return

@@ -83,6 +83,9 @@ class GenerateConfig:
     """Sample with the EMA weights when the checkpoint has them."""
     overwrite: bool = False
     """Replace an existing output file."""
+    reconstruct: bool = False
+    """Write the planner's VAE reconstruction of each reference clip instead of a sampled plan (its
+    metrics are the ceiling of the planner's: what the VAE alone loses)."""
 
     def __post_init__(self) -> None:
         if self.condition_frames < 1:
@@ -173,6 +176,7 @@ def generate_goals(cfg: GenerateConfig, progress: Progress | None = None) -> Gen
                 "seed": int(cfg.seed),
                 # Where the sampler departs from Open-Sora's on purpose (models/flow.py docstring).
                 "sampler_deviations": "; ".join(SAMPLER_DEVIATIONS),
+                "content": "vae-reconstruction" if cfg.reconstruct else "planner",
             }
         )
         for b0 in range(0, n, cfg.batch_size):
@@ -180,14 +184,17 @@ def generate_goals(cfg: GenerateConfig, progress: Progress | None = None) -> Gen
             truth = np.stack([clips.read_video(int(clips.starts[i])) for i in idx])  # (B, T, H, W, 3)
             truth = resize_frames(truth, size)
             g = torch.Generator(device).manual_seed(cfg.seed + b0)
-            out_frames = planner.generate(
-                truth[:, : cfg.condition_frames],
-                [clips.texts[i] for i in idx],
-                num_frames=frames,
-                steps=steps,
-                cfg_scale=cfg_scale,
-                generator=g,
-            )  # (B, T, s, s, 3) uint8
+            if cfg.reconstruct:
+                out_frames = planner.reconstruct(truth)
+            else:
+                out_frames = planner.generate(
+                    truth[:, : cfg.condition_frames],
+                    [clips.texts[i] for i in idx],
+                    num_frames=frames,
+                    steps=steps,
+                    cfg_scale=cfg_scale,
+                    generator=g,
+                )  # (B, T, s, s, 3) uint8
             gen[b0 : b0 + len(idx)] = out_frames.numpy()
             ref[b0 : b0 + len(idx)] = truth.numpy()
             diff = out_frames[:, cfg.condition_frames :].float() - truth[:, cfg.condition_frames :].float()

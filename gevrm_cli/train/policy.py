@@ -17,13 +17,11 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from gevrm_cli import checkpoint as ckpt
 from gevrm_cli.config import from_dict, to_dict
@@ -35,32 +33,19 @@ from gevrm_cli.instructions import task_one_hot
 from gevrm_cli.models.resnet import load_torchvision_file
 from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig
 from gevrm_cli.policies.gevrm.factory import build_policy_model
-from gevrm_cli.policies.gevrm.modeling import GoalConditionedPolicy, robot_delta
+from gevrm_cli.policies.gevrm.modeling import (
+    GoalConditionedPolicy,
+    lowdim_vector,
+    robot_features,
+    scene_features,
+)
 from gevrm_cli.progress import Progress
+from gevrm_cli.train.augment import AugmentConfig, augment_pair
 from gevrm_cli.train.config import TrainConfig, TrainResult
+from gevrm_cli.train.policy_val import action_error, heldout_batch
 from gevrm_cli.train.trainer import train
 
 log = logging.getLogger(__name__)
-
-
-@dataclasses.dataclass
-class AugmentConfig:
-    """Bridge training augmentations, identical for obs and goal (bridge_policy.md B.1)."""
-
-    enabled: bool = True
-    """Apply augmentations during training."""
-    crop_scale: tuple[float, float] = (0.8, 1.0)
-    """Area fraction of the random resized crop."""
-    crop_ratio: tuple[float, float] = (0.9, 1.1)
-    """Aspect ratio range of the crop (log-uniform)."""
-    brightness: float = 0.2
-    """Additive brightness delta in [-b, b]."""
-    contrast: tuple[float, float] = (0.8, 1.2)
-    """Contrast factor range."""
-    saturation: tuple[float, float] = (0.8, 1.2)
-    """Saturation factor range."""
-    hue: float = 0.1
-    """Hue shift in [-h, h] (fraction of a full turn)."""
 
 
 @dataclasses.dataclass
@@ -89,6 +74,11 @@ class PolicyTrainConfig:
 
     data: str = ""
     """gevrm HDF5 dataset."""
+    val_data: str | None = None
+    """Held-out gevrm HDF5 dataset: its first-action error is logged at every checkpoint
+    (``val_*`` rows of metrics.jsonl; train/policy_val.py)."""
+    val_samples: int = 512
+    """Held-out samples scored at each checkpoint (evenly spread over the file)."""
     init: str | None = None
     """Start from this policy checkpoint (its architecture wins over `model`)."""
     encoder_weights: str | None = None
@@ -174,22 +164,28 @@ class PolicyDataset(torch.utils.data.Dataset):
                 self._low = {k: np.asarray(f.read(k), dtype=np.float32) for k in keys}
         return self._low
 
-    def lowdim_vector(self, row: int, ep: int, task: str) -> np.ndarray:
-        """The concatenated lowdim input of frame ``row`` (order of ``self.lowdim``)."""
+    def lowdim_vector(self, row: int, ep: int, task: str, window_start: int | None = None) -> np.ndarray:
+        """The lowdim input of frame ``row`` (order of ``self.lowdim``; modeling.lowdim_vector).
+
+        robot_delta is zero on the first frame of the episode and of the language window
+        (``window_start``), as in the closed loop, whose policy is reset at every subtask."""
         low = self._lowdim_arrays()
-        parts = []
-        for key in self.lowdim:
-            if key == "robot_obs":
-                parts.append(low["robot_obs"][row])
-            elif key == "scene_obs":
-                parts.append(low["scene_obs"][row])
-            elif key == "robot_delta":
-                first = row <= int(self.windows.ep_start[ep])
-                prev = low["robot_obs"][row if first else row - 1]
-                parts.append(robot_delta(low["robot_obs"][row], prev))
-            elif key == "task":
-                parts.append(task_one_hot(task))
-        return np.concatenate(parts).astype(np.float32)
+        first = row <= int(self.windows.ep_start[ep]) or (window_start is not None and row <= window_start)
+        robot = low["robot_obs"][row] if "robot_obs" in low else None
+        return lowdim_vector(
+            self.lowdim,
+            robot,
+            None if first or robot is None else low["robot_obs"][row - 1],
+            low["scene_obs"][row] if "scene_obs" in low else None,
+            task_one_hot(task) if "task" in self.lowdim else None,
+        )
+
+    def _starts(self, n: int) -> np.ndarray:
+        """Frames where robot_delta is zero: episode starts and language window starts."""
+        starts = np.zeros(n, bool)
+        starts[self.windows.ep_start] = True
+        starts[np.asarray(self.windows.lang_start, dtype=np.int64)] = True
+        return starts
 
     def lowdim_stats(self) -> tuple[list[float], list[float]]:
         """Mean/std of the lowdim vector over every frame (the task one-hot is left unscaled)."""
@@ -202,12 +198,14 @@ class PolicyDataset(torch.utils.data.Dataset):
                 continue
             if key == "robot_delta":
                 x = low["robot_obs"]
-                starts = np.zeros(len(x), bool)
-                starts[self.windows.ep_start] = True
-                prev = np.where(starts[:, None], x, np.roll(x, 1, axis=0))
-                x = np.stack([robot_delta(a, b) for a, b in zip(x, prev)])
+                d = x[:, :7].astype(np.float64) - np.roll(x, 1, axis=0)[:, :7]
+                d[:, 3:6] = (d[:, 3:6] + np.pi) % (2 * np.pi) - np.pi
+                d[self._starts(len(x))] = 0.0
+                x = d
+            elif key == "robot_obs":
+                x = robot_features(low["robot_obs"])
             else:
-                x = low[key]
+                x = scene_features(low["scene_obs"])
             means += x.mean(0).tolist()
             stds += [float(v) if v > 1e-6 else 1.0 for v in x.std(0)]
         return means, stds
@@ -238,71 +236,14 @@ class PolicyDataset(torch.utils.data.Dataset):
             "goal_offset": int(w["goal_offset"]),
         }
         if self.lowdim:
-            out["lowdim"] = torch.from_numpy(self.lowdim_vector(row, ep, str(w.get("task", ""))))
+            li = int(self.windows.row_lang[i])
+            start = int(self.windows.lang_start[li]) if li >= 0 else None
+            out["lowdim"] = torch.from_numpy(self.lowdim_vector(row, ep, str(w.get("task", "")), start))
         return out
 
 
 LOWDIM_SOURCE = {"robot_obs": "robot_obs", "robot_delta": "robot_obs", "scene_obs": "scene_obs"}
 """The per-frame dataset key each lowdim input is computed from (task comes from the language window)."""
-
-
-# --------------------------------------------------------------------------------------------------
-# Augmentation (torch, batched; one parameter draw per sample shared by its obs and goal)
-
-
-def _gray(x: torch.Tensor) -> torch.Tensor:
-    return (0.299 * x[:, 0:1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:3]).expand_as(x)
-
-
-def _rotate_hue(x: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
-    """Rotate chroma in YIQ space by 2π·delta (a cheap hue shift; TF's random_hue goes through HSV)."""
-    m = x.new_tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]])
-    yiq = torch.einsum("ij,bjhw->bihw", m, x)
-    a = 2 * math.pi * delta.view(-1, 1, 1)
-    cos, sin = torch.cos(a), torch.sin(a)
-    i, q = yiq[:, 1], yiq[:, 2]
-    yiq = torch.stack([yiq[:, 0], cos * i - sin * q, sin * i + cos * q], dim=1)
-    return torch.einsum("ij,bjhw->bihw", torch.linalg.inv(m), yiq)
-
-
-def augment_pair(
-    obs: torch.Tensor, goal: torch.Tensor, cfg: AugmentConfig, generator: torch.Generator | None = None
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Bridge augmentations on float (B, 3, H, W) in [0, 1]; obs[b] and goal[b] get the same parameters.
-
-    Order as bridge's augment_order: crop → brightness → contrast → saturation → hue, each followed by
-    a clip to [0, 1]. Draws come from ``generator`` (default: torch's global generator, which the
-    trainer seeds per rank and restores on resume).
-    """
-    b = obs.shape[0]
-    dev = obs.device
-
-    def u(lo: float, hi: float) -> torch.Tensor:
-        gdev = generator.device if generator is not None else dev
-        return (torch.rand(b, generator=generator, device=gdev) * (hi - lo) + lo).to(dev)
-
-    x = torch.cat([obs, goal], dim=0)  # (2B, 3, H, W): row b and B + b share parameters
-    s = u(*cfg.crop_scale)
-    r = torch.exp(u(math.log(cfg.crop_ratio[0]), math.log(cfg.crop_ratio[1])))
-    h, w = torch.sqrt(s / r).clamp(max=1.0), torch.sqrt(s * r).clamp(max=1.0)
-    y0, x0 = u(0, 1) * (1 - h), u(0, 1) * (1 - w)
-    theta = torch.zeros(b, 2, 3, device=dev, dtype=x.dtype)
-    theta[:, 0, 0], theta[:, 0, 2] = w, 2 * x0 + w - 1
-    theta[:, 1, 1], theta[:, 1, 2] = h, 2 * y0 + h - 1
-    theta = theta.repeat(2, 1, 1)
-    grid = F.affine_grid(theta, list(x.shape), align_corners=False)
-    x = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False).clamp(0, 1)
-
-    def rep(v: torch.Tensor) -> torch.Tensor:
-        return v.repeat(2).view(-1, 1, 1, 1)
-
-    x = (x + rep(u(-cfg.brightness, cfg.brightness))).clamp(0, 1)
-    mean = x.mean(dim=(2, 3), keepdim=True)
-    x = ((x - mean) * rep(u(*cfg.contrast)) + mean).clamp(0, 1)
-    gray = _gray(x)
-    x = (gray + (x - gray) * rep(u(*cfg.saturation))).clamp(0, 1)
-    x = _rotate_hue(x, u(-cfg.hue, cfg.hue).repeat(2)).clamp(0, 1)
-    return x[:b], x[b:]
 
 
 def make_loss(aug: AugmentConfig):
@@ -427,7 +368,33 @@ def train_policy(cfg: PolicyTrainConfig, progress: Progress | None = None) -> Tr
         action_space[S.GRIPPER_CONVENTION] = ACTION_SPACE[S.GRIPPER_CONVENTION]
     model = build_policy(cfg, data.stats, action_space, data)
     stage = {**to_dict(dataclasses.replace(cfg, model=model.config)), "kind": "policy"}
-    return train(model, make_loss(cfg.dataset.augment), data, cfg.train, config=stage, progress=progress)
+    evaluate = None
+    if cfg.val_data:
+        no_aug = dataclasses.replace(cfg.dataset.augment, enabled=False)
+        held = PolicyDataset(
+            cfg.val_data,
+            dataclasses.replace(cfg.dataset, augment=no_aug),
+            cfg.model.horizon,
+            cfg.model.image_size,
+            seed=cfg.train.seed,
+            lowdim=cfg.model.lowdim,
+            images=cfg.model.kind != "state",
+            resample_goals=False,
+        )
+        val = heldout_batch(held, cfg.val_samples)
+
+        def evaluate(m: torch.nn.Module) -> dict[str, float]:
+            return action_error(m, val)
+
+    return train(
+        model,
+        make_loss(cfg.dataset.augment),
+        data,
+        cfg.train,
+        config=stage,
+        progress=progress,
+        evaluate=evaluate,
+    )
 
 
 __all__ = [

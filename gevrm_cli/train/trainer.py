@@ -17,6 +17,7 @@ Numbers (TrainConfig's defaults): lr 1e-4, eps 1e-15, warm-up 1000, EMA 0.99, ba
 from __future__ import annotations
 
 import contextlib
+import copy
 import csv
 import dataclasses
 import json
@@ -215,8 +216,10 @@ class Trainer:
         collate_fn: Callable[[list[Any]], Any] | None = None,
         progress: Progress | None = None,
         info: DistInfo | None = None,
+        evaluate: Callable[[nn.Module], dict[str, float]] | None = None,
     ) -> None:
         self.cfg, self.loss_fn = cfg, loss_fn
+        self.evaluate = evaluate
         self.info = info = info or setup_distributed(cfg.device)
         self.out = Path(cfg.out)
         if info.is_main:
@@ -387,7 +390,18 @@ class Trainer:
                 keep_last=self.cfg.keep_last,
                 keep_top_k=self.cfg.keep_top_k,
             )
+            if self.evaluate is not None:
+                self._evaluate(model_sd)
         barrier(self.info)
+
+    def _evaluate(self, model_sd: dict[str, torch.Tensor]) -> None:
+        """``evaluate`` on the weights just saved (the EMA's, as sampling uses them); a metrics row."""
+        model = copy.deepcopy(self.base)
+        if self.ema is not None:
+            model.load_state_dict(self.ema.state_dict(model_sd))
+        row = {"step": self.step_num, **self.evaluate(model)}  # type: ignore[misc]
+        self.history.append(row)
+        self.metrics.write(row)
 
     def fit(self) -> TrainResult:
         """Train until ``cfg.steps`` (or ``cfg.stop_after``), checkpointing every ``ckpt_every`` and at the end."""
@@ -423,19 +437,9 @@ class Trainer:
 
 
 def train(
-    model: nn.Module,
-    loss_fn: LossFn,
-    data: Dataset | DataLoader,
-    cfg: TrainConfig,
-    *,
-    config: Any = None,
-    collate_fn: Callable[[list[Any]], Any] | None = None,
-    progress: Progress | None = None,
-    info: DistInfo | None = None,
+    model: nn.Module, loss_fn: LossFn, data: Dataset | DataLoader, cfg: TrainConfig, **kwargs: Any
 ) -> TrainResult:
-    """Train ``model`` for ``cfg.steps`` optimizer steps; checkpoints and metrics go to ``cfg.out``
-    (see :class:`Trainer`, which this builds and runs)."""
-    trainer = Trainer(
-        model, loss_fn, data, cfg, config=config, collate_fn=collate_fn, progress=progress, info=info
-    )
-    return trainer.fit()
+    """Train ``model`` for ``cfg.steps`` optimizer steps; checkpoints and metrics go to ``cfg.out``.
+    Keyword arguments are :class:`Trainer`'s (``config``, ``collate_fn``, ``progress``, ``info``,
+    ``evaluate``: run on rank 0 after each checkpoint with its weights, its numbers a metrics row)."""
+    return Trainer(model, loss_fn, data, cfg, **kwargs).fit()

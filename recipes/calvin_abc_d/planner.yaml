@@ -13,12 +13,17 @@ model:
   vae_init: null
   stdit_allow_fresh: []  # e.g. [y_embedder.] for a text encoder of another width than T5-XXL's 4096
 planner:
-  vae:  # replaced by the --vae checkpoint's architecture
-    temporal: {causal_norm: false}
-  stdit: {hidden_size: 1152, depth: 28, num_heads: 16, patch_size: [1, 2, 2], qk_norm: true, freeze_y_embedder: true}
+  vae:  # replaced by the --vae checkpoint's architecture (a partial block overrides the tiny CPU default)
+    spatial: {block_out_channels: [128, 256, 512, 512], layers_per_block: 2, norm_num_groups: 32}
+    temporal: {filters: 128, num_res_blocks: 4, num_groups: 32, causal_norm: false}
+    shift: [-0.1, 0.34, 0.27, 0.98]
+    scale: [3.85, 2.32, 2.33, 3.06]
+  stdit: {hidden_size: 1152, depth: 28, num_heads: 16, patch_size: [1, 2, 2], qk_norm: true, freeze_y_embedder: true,
+          caption_channels: 4096, model_max_length: 300}
   text:
     kind: t5
     t5_path: null  # a local DeepFloyd/t5-v1_1-xxl folder (required)
+    hash: {dim: 4096, max_length: 300}
   flow: {sample_method: logit-normal, use_timestep_transform: true, num_sampling_steps: 50, cfg_scale: 7.0}
   masks:  # GEVRM appendix "Random Mask settings"
     random: 0.025

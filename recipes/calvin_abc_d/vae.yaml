@@ -2,8 +2,11 @@
 # the real-robot VAE trains for 30,000 iterations). 256x256, 17-frame micro chunks, bf16.
 #   gevrm train vae --recipe recipes/calvin_abc_d/vae.yaml --data calvin_abc.h5 \
 #       --init /weights/opensora_vae_v1_2 --out runs/calvin/vae
-model:
-  temporal: {causal_norm: false}  # upstream numerics, so released weights fit
+model:  # Open-Sora v1.2's VideoAutoencoderPipeline (a partial block overrides the tiny CPU default)
+  spatial: {block_out_channels: [128, 256, 512, 512], layers_per_block: 2, norm_num_groups: 32}
+  temporal: {filters: 128, num_res_blocks: 4, num_groups: 32, causal_norm: false}  # upstream numerics, so released weights fit
+  shift: [-0.1, 0.34, 0.27, 0.98]
+  scale: [3.85, 2.32, 2.33, 3.06]
 clips:
   camera: rgb_static
   frames: 17

@@ -27,7 +27,7 @@ planner:
 clips:
   camera: rgb_static
   frames: 17
-  # 4 control steps between frames: 16 generated frames reach 48-64 steps ahead, about one subtask
+  # 4 control steps between frames: after the 5 condition frames, 12 generated ones reach 48 steps ahead
   # (the policy tracks the plan's last frame; with frame_interval 1 the plan ended 12 steps ahead).
   # The closed loop reads this interval from the checkpoint (GevrmPolicyConfig.plan_stride).
   frame_interval: 4

@@ -46,6 +46,9 @@ def test_quick_demo_artifacts_and_reuse(tmp_path: Path, capsys: pytest.CaptureFi
     assert names[:4] == ["collect", "collect-heldout", "ingest", "ingest-heldout"] and "eval-gevrm" in names
     assert all(s["status"] == "done" for s in rep["stages"])
     assert {"ssim", "psnr"} <= set(rep["goal_metrics"])
+    gq = rep["goal_quality"]  # VAE reconstruction vs planner prediction, training vs held-out scene
+    assert {"vae-train", "planner-train", "vae-heldout", "planner-heldout"} <= set(gq)
+    assert all(0.0 <= gq[k]["ssim"]["mean"] <= 1.0 for k in gq)
     assert {"expert", "gevrm", "state", "oracle-goals"} <= set(rep["eval"])
     for ev in rep["eval"].values():
         assert "clean" in ev["arms"] and 0.0 <= ev["arms"]["clean"]["avg_len"] <= 5.0
@@ -55,6 +58,7 @@ def test_quick_demo_artifacts_and_reuse(tmp_path: Path, capsys: pytest.CaptureFi
     md = (out / "report.md").read_text()
     assert (
         "Smoke run" in md
+        and "Goal quality by source" in md
         and "gevrm collect --scenes A --mode chains" in md
         and "| GEVRM" not in md.splitlines()[0]
     )

@@ -76,7 +76,7 @@ def test_every_kind_saves_loads_to_the_same_actions_and_acts(kind: str, tmp_path
     folder = _save(model, tmp_path)
     loaded = load_policy_model(folder)
     x = torch.rand(2, 3, 16, 16)
-    low = torch.rand(2, 15) if kind == "state" else None
+    low = torch.rand(2, 18) if kind == "state" else None
     imgs = (None, None) if kind == "state" else (x, x)
     want = model.sample(*imgs, generator=torch.Generator().manual_seed(1), lowdim=low)
     got = loaded.sample(*imgs, generator=torch.Generator().manual_seed(1), lowdim=low)
@@ -143,3 +143,37 @@ def test_the_policy_package_knows_no_simulator_evaluation_or_training() -> None:
         f"{p.relative_to(PKG)}: {m}" for p in PKG.rglob("*.py") for m in _imports(p) if m.startswith(banned)
     ]
     assert not offenders, offenders
+
+
+@pytest.mark.parametrize("fusion", ["early", "late"])
+def test_goal_fusion_and_feature_scale_options_learn_a_goal_dependent_action(fusion: str) -> None:
+    """A tiny policy must read the goal image to fit actions that depend only on the goal."""
+    from gevrm_cli.models.resnet import ResNetConfig
+    from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig, ScoreNetConfig
+
+    torch.manual_seed(0)
+    cfg = PolicyModelConfig(
+        kind="mlp", goal_fusion=fusion, sa_lambda=0.0, feature_scale=8.0, image_size=16, horizon=1,
+        encoder=ResNetConfig(depths=(1,), base_width=8, groups=4, pooling="spatial_softmax"),
+        score=ScoreNetConfig(num_blocks=1, hidden_dim=32),
+    )  # fmt: skip
+    model = build_policy_model(cfg)
+    assert model.cond_dim == (1 if fusion == "early" else 2) * cfg.encoder.out_dim
+    obs = torch.rand(8, 3, 16, 16)
+    goal = torch.zeros(8, 3, 16, 16)
+    goal[:4, :, :8] = 1.0  # goal: bright top half → action +0.5, bright bottom half → -0.5
+    goal[4:, :, 8:] = 1.0
+    actions = torch.zeros(8, 1, 7)
+    actions[:4, :, :6], actions[4:, :, :6] = 0.5, -0.5
+    actions[..., 6] = 1.0
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(150):
+        loss, _ = model(obs, goal, actions)
+        first = loss.item() if first is None else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < first / 10
+    with pytest.raises(ValueError, match="sa_lambda"):
+        PolicyModelConfig(goal_fusion="early", sa_lambda=1.0)

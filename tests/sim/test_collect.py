@@ -118,3 +118,55 @@ def test_chains_mode_starts_every_episode_from_an_evaluation_start_state(tmp_pat
         assert summary["windows"] and summary["windows"][0]["start"] == 0
     with pytest.raises(ConfigError, match="mode"):
         CollectConfig(out=tmp_path, mode="random")
+
+
+def test_oracle_goal_is_the_training_goal_frame(tmp_path):
+    """goals=oracle with goal_select=final shows the frame a `goal: last` policy was trained on."""
+    from gevrm_cli.evaluation.oracle_goals import OracleGoals
+    from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig
+    from gevrm_cli.sim import scene as sc
+    from gevrm_cli.sim.collect import _env_for
+    from gevrm_cli.sim.scene import calvin_initial_states, state_for_initial_condition
+
+    cfg = CollectConfig(out=tmp_path, scenes=("A",), episodes=1, seed=2, mode="chains", **TINY)
+    summary = rollout_episode(cfg, "A", 0)
+    w = summary["windows"][0]
+    goal = np.load(tmp_path / ".staging" / "A_00000" / f"frame_{w['end'] - 1:05d}.npz")["rgb_static"]
+    rng = np.random.default_rng([cfg.seed, sc.SCENES.index("A"), 0])  # the start state collect drew
+    states = calvin_initial_states()
+    robot_obs, scene_obs = state_for_initial_condition("A", states[int(rng.integers(len(states)))], None)
+    env = _env_for(cfg, "A")
+    env.reset(robot_obs, scene_obs)
+    oracle = OracleGoals(GevrmPolicyConfig(goals="oracle", goal_select="final"))
+    oracle.bind(env, w["task"])
+    # one recorded frame per frame of the training window, the last one the window's last frame
+    assert len(oracle.frames) == w["end"] - w["start"]
+    assert np.abs(oracle.frames[-1].astype(int) - goal.astype(int)).mean() < 0.5
+
+
+def test_dart_noise_and_command_labels(tmp_path):
+    from gevrm_cli.sim.collect import MAX_REL_POS, frame_actions
+
+    robot = np.zeros(15)
+    robot[3:6] = [3.1, 0.0, 0.0]
+    command = np.array([0.5, -1.0, 0.0, 1.0, 0.0, 0.0, 1.0])
+    actions, rel = frame_actions(robot, np.zeros(6), command, "command")
+    assert np.allclose(actions[:3], [0.5 * MAX_REL_POS, -MAX_REL_POS, 0.0])
+    assert actions[3] < 0  # 3.1 + 0.05 wraps past pi
+    assert np.allclose(rel, [0.5, -1.0, 0.0, 1.0, 0.0, 0.0, 1.0], atol=1e-6)
+    clean = rollout_episode(CollectConfig(out=tmp_path / "a", scenes=("A",), episodes=1, seed=4, mode="chains",
+                                          **TINY), "A", 0)  # fmt: skip
+    noisy_cfg = CollectConfig(out=tmp_path / "b", scenes=("A",), episodes=1, seed=4, mode="chains",
+                              action_noise=0.3, **TINY)  # fmt: skip
+    noisy = rollout_episode(noisy_cfg, "A", 0)
+    za = np.load(tmp_path / "a" / ".staging" / "A_00000" / "frame_00005.npz")
+    zb = np.load(tmp_path / "b" / ".staging" / "A_00000" / "frame_00005.npz")
+    assert not np.allclose(za["robot_obs"][:3], zb["robot_obs"][:3], atol=1e-4)  # noise moved the arm
+    z0a = np.load(tmp_path / "a" / ".staging" / "A_00000" / "frame_00000.npz")
+    z0b = np.load(tmp_path / "b" / ".staging" / "A_00000" / "frame_00000.npz")
+    np.testing.assert_array_equal(z0a["scene_obs"], z0b["scene_obs"])  # same start state ...
+    assert clean["attempts"][0] == noisy["attempts"][0]  # ... and task: the noise has its own stream
+    with pytest.raises(ConfigError, match="action_noise"):
+        CollectConfig(out=tmp_path, action_noise=2.0)
+    with pytest.raises(ConfigError, match="labels"):
+        CollectConfig(out=tmp_path, labels="target")

@@ -80,3 +80,36 @@ def test_load_planner_api(tiny_planner) -> None:
 
 def _vae_dir(planner_dir: Path) -> Path:
     return Path(json.loads((planner_dir / "checkpoints/last/config.json").read_text())["vae"])
+
+
+def test_reconstruct_writes_the_vae_round_trip(tiny_h5: Path, tiny_planner, tmp_path: Path) -> None:
+    """--reconstruct: encode → decode of the reference through the planner's VAE (no sampling), so
+    its error is the VAE's alone, and deterministic."""
+    ckpt_dir, _ = tiny_planner
+    base = [
+        "generate",
+        "--planner",
+        str(ckpt_dir),
+        "--data",
+        str(tiny_h5),
+        "--episodes",
+        "0-1",
+        "--device",
+        "cpu",
+    ]
+    base += ["--condition-frames", "5", "--steps", "2", "--json"]
+    assert run([*base, "--out", str(tmp_path / "plan.h5")]) == 0
+    assert run([*base, "--reconstruct", "--out", str(tmp_path / "a.h5")]) == 0
+    assert run([*base, "--reconstruct", "--out", str(tmp_path / "b.h5"), "--seed", "7"]) == 0
+    with (
+        h5py.File(tmp_path / "a.h5") as a,
+        h5py.File(tmp_path / "b.h5") as b,
+        h5py.File(tmp_path / "plan.h5") as p,
+    ):
+        assert a.attrs["content"] == "vae-reconstruction" and p.attrs["content"] == "planner"
+        np.testing.assert_array_equal(a[S.GEN_GENERATED][...], b[S.GEN_GENERATED][...])  # no noise drawn
+        ref = a[S.GEN_REFERENCE][...]
+        np.testing.assert_array_equal(ref, p[S.GEN_REFERENCE][...])
+        want = load_planner(ckpt_dir).reconstruct(ref).numpy()
+        np.testing.assert_array_equal(a[S.GEN_GENERATED][...], want)
+        assert not np.array_equal(a[S.GEN_GENERATED][:, 5:], p[S.GEN_GENERATED][:, 5:])

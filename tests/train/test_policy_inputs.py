@@ -21,7 +21,7 @@ from gevrm_cli.instructions import (
 from gevrm_cli.policies.gevrm.agent import GevrmPolicy
 from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig, PolicyModelConfig, ScoreNetConfig
 from gevrm_cli.policies.gevrm.factory import build_policy_model, load_policy_model
-from gevrm_cli.policies.gevrm.modeling import robot_delta
+from gevrm_cli.policies.gevrm.modeling import robot_delta, robot_features, scene_features
 from gevrm_cli.task_table import TASK_NAMES
 from gevrm_cli.train.policy import PolicyDataConfig, PolicyDataset, PolicyTrainConfig, train_policy
 from tests.train.conftest import one_thread
@@ -77,19 +77,71 @@ def test_lowdim_vectors_follow_the_documented_layout(state_h5: Path) -> None:
     with GevrmFile(state_h5) as f:
         robot, scene = f.read("robot_obs"), f.read("scene_obs")
     v0 = ds.lowdim_vector(0, 0, "open_drawer")  # first frame of an episode: no previous move
-    assert v0.shape == (15 + 7 + 24 + 34,)
-    np.testing.assert_allclose(v0[:15], robot[0])
-    np.testing.assert_array_equal(v0[15:22], 0)
-    np.testing.assert_allclose(v0[22:46], scene[0])
-    assert v0[46 + TASK_NAMES.index("open_drawer")] == 1 and v0[46:].sum() == 1
+    assert v0.shape == (18 + 7 + 33 + 34,)
+    np.testing.assert_allclose(v0[:18], robot_features(robot[0]), atol=1e-6)
+    np.testing.assert_allclose(v0[:3], robot[0, :3], atol=1e-6)
+    np.testing.assert_allclose(v0[3:9], np.r_[np.sin(robot[0, 3:6]), np.cos(robot[0, 3:6])], atol=1e-6)
+    np.testing.assert_allclose(v0[9:18], robot[0, 6:], atol=1e-6)
+    np.testing.assert_array_equal(v0[18:25], 0)
+    np.testing.assert_allclose(v0[25:58], scene_features(scene[0]), atol=1e-6)
+    np.testing.assert_allclose(v0[25:34], scene[0, :9], atol=1e-6)
+    assert v0[58 + TASK_NAMES.index("open_drawer")] == 1 and v0[58:].sum() == 1
     v5 = ds.lowdim_vector(5, 0, "open_drawer")
-    np.testing.assert_allclose(v5[15:22], robot_delta(robot[5], robot[4]), atol=1e-6)
+    np.testing.assert_allclose(v5[18:25], robot_delta(robot[5], robot[4]), atol=1e-6)
     v24 = ds.lowdim_vector(24, 1, "turn_on_led")  # second episode starts at row 24: delta resets
-    np.testing.assert_array_equal(v24[15:22], 0)
+    np.testing.assert_array_equal(v24[18:25], 0)
     item = ds[0]
-    assert item["obs"].numel() == 0 and item["lowdim"].shape == (80,)
+    assert item["obs"].numel() == 0 and item["lowdim"].shape == (92,)
     mean, std = ds.lowdim_stats()
-    assert len(mean) == len(std) == 80 and all(s > 0 for s in std) and mean[46:] == [0.0] * 34
+    assert len(mean) == len(std) == 92 and all(s > 0 for s in std) and mean[58:] == [0.0] * 34
+
+
+def test_euler_angles_are_continuous_across_plus_minus_pi() -> None:
+    a, b = np.zeros(15), np.zeros(15)
+    a[3], b[3] = np.pi - 0.005, -np.pi + 0.005  # one pose, two raw values 2π apart
+    assert np.abs(robot_features(a) - robot_features(b)).max() < 0.02
+    s1, s2 = np.zeros(24), np.zeros(24)
+    s1[11], s2[11] = np.pi - 0.005, -np.pi + 0.005  # the red block's yaw
+    assert np.abs(scene_features(s1) - scene_features(s2)).max() < 0.02
+
+
+def test_robot_delta_restarts_at_each_subtask_in_training_and_closed_loop(tmp_path: Path) -> None:
+    """Two subtasks in one episode: training zeroes the delta at the second window's first frame, as
+    the closed loop does after the reset at every subtask; the two build the same vectors."""
+    from gevrm_cli.data.ingest.calvin import ACTION_SPACE
+
+    rng = np.random.default_rng(1)
+    n = 20
+    robot = rng.normal(0, 0.2, (n, 15)).astype(np.float32)
+    robot[:, 3] = np.where(np.arange(n) % 2 == 0, 3.1, -3.1)  # roll flips sign every frame
+    scene = rng.normal(0, 0.2, (n, 24)).astype(np.float32)
+    w = DatasetWriter(
+        tmp_path / "two.h5", source_format="calvin", fps=30, codec="none", action_space=ACTION_SPACE
+    )
+    w.add_episode(
+        {"rel_actions": np.zeros((n, 7), np.float32), "robot_obs": robot, "scene_obs": scene},
+        {"rgb_static": np.zeros((n, 16, 16, 3), np.uint8)},
+        source="ep0",
+        scene="A",
+    )
+    w.add_lang(episode=0, start=0, end=8, ann=VAL_INSTRUCTIONS["open_drawer"], task="open_drawer")
+    w.add_lang(episode=0, start=8, end=n, ann=VAL_INSTRUCTIONS["turn_on_led"], task="turn_on_led")
+    path = w.finalize()
+    keys = ["robot_obs", "robot_delta", "scene_obs", "task"]
+    ds = PolicyDataset(path, PolicyDataConfig(lang_only=True), 1, 16, lowdim=keys, images=False)
+    rows = {int(ds.windows.rows[i]): i for i in range(len(ds))}
+    train_vecs = {r: ds[i]["lowdim"].numpy() for r, i in rows.items()}
+    np.testing.assert_array_equal(train_vecs[8][18:25], 0)  # first frame of the second subtask
+    assert abs(train_vecs[9][21]) < 0.1  # the roll flip is a small move (0.08 rad), not 2π
+    cfg = PolicyModelConfig(kind="state", lowdim=keys, action_dim=7, horizon=1)
+    policy = GevrmPolicy(
+        build_policy_model(cfg), GevrmPolicyConfig(goals="oracle"), task_vector=instruction_one_hot
+    )
+    for start, end, task in ((0, 8, "open_drawer"), (8, n, "turn_on_led")):
+        policy.reset()  # the evaluator resets the policy at every subtask
+        for r in range(start, end):
+            loop = policy._lowdim({"robot_obs": robot[r], "scene_obs": scene[r]}, VAL_INSTRUCTIONS[task])
+            np.testing.assert_allclose(loop[0].numpy(), train_vecs[r], atol=1e-6, err_msg=f"row {r}")
 
 
 def test_robot_delta_wraps_euler_angles() -> None:
@@ -127,15 +179,24 @@ def test_state_baseline_learns_the_task_to_action_map_and_runs_closed_loop(
             "train.schedule=constant",
             "train.batch_size=16",
             "train.log_every=10",
-            "train.ckpt_every=300",
+            "train.ckpt_every=150",
             "train.warmup_steps=1",
             "train.ema_decay=null",
             f"train.out={tmp_path / 'state'}",
         ],
+        val_data=str(state_h5),
     )
     with one_thread():
         res = train_policy(cfg)
     assert res.final_loss < res.first_loss / 20, (res.first_loss, res.final_loss)
+    # --val-data: a held-out error row at each checkpoint, far below predicting the mean action
+    import json
+
+    rows = [json.loads(x) for x in (tmp_path / "state" / "metrics.jsonl").read_text().splitlines()]
+    val = [r for r in rows if "val_arm_mae" in r]
+    assert [r["step"] for r in val] == [150, 300]
+    assert val[-1]["val_arm_mae"] < 0.2 * val[-1]["val_arm_mae_mean_action"], val[-1]
+    assert val[-1]["val_gripper_acc"] == 1.0 and val[-1]["val_samples"] == 3 * 24
     model = load_policy_model(res.checkpoint)
     assert model.encoder is None and model.alignment is None  # no images at all
     agent = GevrmPolicy(

@@ -16,7 +16,8 @@ Which frame of a plan is the goal is ``goal_select`` (recorded in results):
 ``next`` is Algorithm 1 literally (local step l tracks generated frame l, one step ahead);
 ``offset:k`` tracks the frame k steps ahead of now; ``hold`` holds the frame ``replan_every`` steps
 after the plan's start for the whole interval (SuSIE's subgoal); ``final`` is the plan's last frame
-(with oracle goals: the subtask's final frame). The policy should be trained on the same goal
+(with oracle goals: the last frame of the subtask's training window, the frame before the step that
+solves it). The policy should be trained on the same goal
 distribution (``dataset.goal`` of its recipe: ``last`` for final, ``uniform`` 1..k otherwise).
 ``ensemble`` averages the overlapping predictions of the chunks queried at each step with ACT's
 exponential weights (temporal ensembling, Zhao et al. 2023) instead of executing chunks open loop.
@@ -37,7 +38,7 @@ import numpy as np
 import torch
 
 from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig
-from gevrm_cli.policies.gevrm.modeling import GoalConditionedPolicy, preprocess_images, robot_delta
+from gevrm_cli.policies.gevrm.modeling import GoalConditionedPolicy, lowdim_vector, preprocess_images
 
 
 class GoalPlanner(Protocol):
@@ -296,19 +297,15 @@ class GevrmPolicy:
         if not keys:
             return None
         robot = np.asarray(obs["robot_obs"], dtype=np.float64)
-        prev = robot if self._prev_robot is None else self._prev_robot
-        self._prev_robot = robot.copy()
-        parts = []
-        for key in keys:
-            if key == "robot_obs":
-                parts.append(robot)
-            elif key == "scene_obs":
-                parts.append(np.asarray(obs["scene_obs"], dtype=np.float64))
-            elif key == "robot_delta":
-                parts.append(robot_delta(robot, prev))
-            elif key == "task":
-                parts.append(self.task_vector(instruction))  # type: ignore[misc]
-        return torch.from_numpy(np.concatenate(parts).astype(np.float32))[None].to(self.device)
+        prev, self._prev_robot = self._prev_robot, robot.copy()  # None on a subtask's first step
+        vec = lowdim_vector(
+            keys,
+            robot,
+            prev,
+            np.asarray(obs["scene_obs"], dtype=np.float64) if "scene_obs" in keys else None,
+            self.task_vector(instruction) if "task" in keys else None,  # type: ignore[misc]
+        )
+        return torch.from_numpy(vec)[None].to(self.device)
 
     def _plan(self, instruction: str, img: np.ndarray) -> torch.Tensor:
         """Goals {x_{m,goal}} of a new plan as (M, 3, S, S) floats in [0, 1] (``img`` is history[-1])."""

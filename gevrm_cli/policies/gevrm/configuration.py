@@ -72,6 +72,14 @@ class PolicyModelConfig:
     """Architecture of f_ψ and f_ψ'."""
     shared_encoder: bool = False
     """Use one encoder for current and goal state (the paper uses two)."""
+    goal_fusion: Literal["late", "early"] = "late"
+    """late: z and ẑ from separate encoders, joined in the head (the paper); early: observation and
+    goal stacked into one 6-channel image for a single encoder (bridge_data_v2's goal-conditioned
+    CALVIN policies); early has no ẑ, so it needs ``sa_lambda: 0``."""
+    feature_scale: float = 1.0
+    """Scale of the unit-norm z, ẑ in the head's input (state alignment still sees them unit-norm).
+    1 is Eq. 1 as written; at sqrt(feature dim) each feature has the unit scale of the normalised
+    lowdim and noisy-action inputs beside it."""
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
     """State alignment (prototypes, Sinkhorn)."""
     sa_lambda: float = 1.0
@@ -105,9 +113,11 @@ class PolicyModelConfig:
     """Values on the open side of this (inclusive) become ``gripper_open`` (CALVIN: >= 0 is open)."""
     lowdim: list[str] = field(default_factory=list)
     """Vector inputs concatenated to [z, ẑ] (the paper: none, one static image). Any of
-    robot_obs (15-d proprioception), robot_delta (robot_obs[t] - robot_obs[t-1], first 7 dims: the
-    arm's last move, which exposes the unobserved target-pose lag of relative control), and the
-    privileged scene_obs (24-d) and task (one-hot over the 34 CALVIN tasks, from the instruction)."""
+    robot_obs (15-d proprioception, its Euler angles as sin/cos: 18 inputs), robot_delta
+    (robot_obs[t] - robot_obs[t-1], first 7 dims: the arm's last move, which exposes the unobserved
+    target-pose lag of relative control; zero on the first frame of a subtask), and the privileged
+    scene_obs (24-d, block angles as sin/cos: 33 inputs) and task (one-hot over the 34 CALVIN tasks,
+    from the instruction)."""
     lowdim_mean: list[float] | None = None
     """Per-dimension mean of the concatenated lowdim vector (training fills it from the dataset)."""
     lowdim_std: list[float] | None = None
@@ -126,13 +136,22 @@ class PolicyModelConfig:
         for name in ("lowdim_mean", "lowdim_std"):
             v = getattr(self, name)
             if v is not None and len(v) != n_low:
-                raise ValueError(f"{name}: needs {n_low} values for lowdim={self.lowdim!r}, got {len(v)}")
+                raise ValueError(
+                    f"{name}: needs {n_low} values for lowdim={self.lowdim!r}, got {len(v)} (a policy "
+                    "trained before angles were encoded as sin/cos: retrain it)"
+                )
         if self.horizon < 1 or self.action_dim < 1 or self.image_size < 8:
             raise ValueError(
                 f"horizon={self.horizon}, action_dim={self.action_dim}, image_size={self.image_size}"
             )
         if self.sa_lambda < 0:
             raise ValueError(f"sa_lambda={self.sa_lambda}: must be >= 0")
+        if self.goal_fusion == "early" and self.sa_lambda > 0:
+            raise ValueError("goal_fusion=early has no goal feature ẑ to align: set sa_lambda: 0")
+        if self.goal_fusion == "early" and self.shared_encoder:
+            raise ValueError("goal_fusion=early uses one encoder already: shared_encoder must be false")
+        if self.feature_scale <= 0:
+            raise ValueError(f"feature_scale={self.feature_scale}: must be > 0")
         # action_norm=normal with no stats yet is allowed: training fills them from the dataset.
         if (self.action_mean is None) != (self.action_std is None):
             raise ValueError("action_mean and action_std must be given together")
@@ -152,8 +171,9 @@ class PolicyModelConfig:
             )
 
 
-LOWDIM_DIMS = {"robot_obs": 15, "robot_delta": 7, "scene_obs": 24, "task": 34}
-"""Size of each lowdim input (CALVIN layouts, calvin.md §1.3; 34 tasks)."""
+LOWDIM_DIMS = {"robot_obs": 18, "robot_delta": 7, "scene_obs": 33, "task": 34}
+"""Size of each lowdim input as the network sees it (CALVIN layouts, calvin.md §1.3, with every Euler
+angle as sin/cos: robot_obs 15 → 18, scene_obs 24 → 33; 34 tasks)."""
 
 
 def lowdim_dim(keys: list[str]) -> int:

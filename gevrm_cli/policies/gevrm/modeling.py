@@ -17,6 +17,7 @@ taken at execution); Bridge/teleop actions are normalised by the dataset statist
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
@@ -29,11 +30,68 @@ from gevrm_cli.models.resnet import ResNetEncoder
 from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig, ScoreNetConfig, lowdim_dim
 
 
-def robot_delta(robot_obs: np.ndarray, prev: np.ndarray) -> np.ndarray:
-    """The arm's last move: first 7 dims of robot_obs[t] - robot_obs[t-1], Euler angles wrapped to ±π."""
+def robot_delta(robot_obs: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
+    """The arm's last move: first 7 dims of robot_obs[t] - robot_obs[t-1], Euler angles wrapped to ±π.
+
+    ``prev=None`` (the first frame of an episode or a subtask, where a policy is reset) gives zeros."""
+    if prev is None:
+        return np.zeros(7, np.float32)
     d = np.asarray(robot_obs[:7], dtype=np.float64) - np.asarray(prev[:7], dtype=np.float64)
     d[3:6] = (d[3:6] + np.pi) % (2 * np.pi) - np.pi
     return d.astype(np.float32)
+
+
+ROBOT_EULER = (slice(3, 6),)
+"""Euler angles in robot_obs (TCP orientation; docs/calvin.md "Observations")."""
+SCENE_EULER = (slice(9, 12), slice(15, 18), slice(21, 24))
+"""Euler angles in scene_obs (the red, blue and pink blocks' orientation)."""
+
+
+def _sincos(x: np.ndarray, angles: tuple[slice, ...]) -> np.ndarray:
+    """``x`` (..., D) with each angle slice replaced by its sine and cosine: a roll of +π and one of
+    −π are one pose, and must be one input (raw, 39 % of the demo's frames sit on the −π side)."""
+    x = np.asarray(x, dtype=np.float64)
+    parts, at = [], 0
+    for sl in angles:
+        parts += [x[..., at : sl.start], np.sin(x[..., sl]), np.cos(x[..., sl])]
+        at = sl.stop
+    parts.append(x[..., at:])
+    return np.concatenate(parts, axis=-1).astype(np.float32)
+
+
+def robot_features(robot_obs: np.ndarray) -> np.ndarray:
+    """robot_obs (..., 15) → (..., 18): the TCP Euler angles as sin/cos."""
+    return _sincos(robot_obs, ROBOT_EULER)
+
+
+def scene_features(scene_obs: np.ndarray) -> np.ndarray:
+    """scene_obs (..., 24) → (..., 33): each block's Euler angles as sin/cos."""
+    return _sincos(scene_obs, SCENE_EULER)
+
+
+def lowdim_vector(
+    keys: Sequence[str],
+    robot_obs: np.ndarray | None,
+    prev_robot: np.ndarray | None = None,
+    scene_obs: np.ndarray | None = None,
+    task: np.ndarray | None = None,
+) -> np.ndarray:
+    """The policy's lowdim input, in ``keys`` order: the one builder for training
+    (``train.policy.PolicyDataset``) and the closed loop (``agent.GevrmPolicy``), so both see the same
+    vector. ``prev_robot`` is the previous frame's robot_obs in the same subtask (None at its start)."""
+    parts = []
+    for key in keys:
+        if key == "robot_obs":
+            parts.append(robot_features(robot_obs))  # type: ignore[arg-type]
+        elif key == "robot_delta":
+            parts.append(robot_delta(robot_obs, prev_robot))  # type: ignore[arg-type]
+        elif key == "scene_obs":
+            parts.append(scene_features(scene_obs))  # type: ignore[arg-type]
+        elif key == "task":
+            parts.append(np.asarray(task, dtype=np.float32))
+        else:
+            raise ValueError(f"unknown lowdim input {key!r}")
+    return np.concatenate(parts).astype(np.float32)
 
 
 class ActionNormalizer(nn.Module):
@@ -113,9 +171,13 @@ class GoalConditionedPolicy(nn.Module):
         super().__init__()
         self.config = config
         self.uses_images = config.kind != "state"
-        self.encoder = ResNetEncoder(config.encoder) if self.uses_images else None  # f_ψ, current state
+        self.early = config.goal_fusion == "early"
+        enc_cfg = dataclasses.replace(config.encoder, in_channels=6) if self.early else config.encoder
+        self.encoder = ResNetEncoder(enc_cfg) if self.uses_images else None  # f_ψ, current state
         self.goal_encoder = (  # f_ψ'
-            ResNetEncoder(config.encoder) if self.uses_images and not config.shared_encoder else None
+            ResNetEncoder(config.encoder)
+            if self.uses_images and not (config.shared_encoder or self.early)
+            else None
         )
         d = config.encoder.out_dim
         self.alignment = (
@@ -135,7 +197,8 @@ class GoalConditionedPolicy(nn.Module):
     @property
     def cond_dim(self) -> int:
         """Width of the head's input: [z, ẑ] (two image features) plus the normalised lowdim vector."""
-        return (2 * self.feature_dim if self.uses_images else 0) + lowdim_dim(self.config.lowdim)
+        n_img = 0 if not self.uses_images else (1 if self.early else 2)
+        return n_img * self.feature_dim + lowdim_dim(self.config.lowdim)
 
     def condition(
         self, obs: torch.Tensor | None, goal: torch.Tensor | None, lowdim: torch.Tensor | None
@@ -146,8 +209,12 @@ class GoalConditionedPolicy(nn.Module):
         if self.uses_images:
             if obs is None or goal is None:
                 raise ValueError("this policy needs obs and goal images")
-            z, z_hat = self.encode(obs, goal)
-            parts += [z, z_hat]
+            s = self.config.feature_scale
+            if self.early:
+                parts.append(s * F.normalize(self.encoder(torch.cat([obs, goal], dim=1)), dim=1))  # type: ignore[misc]
+            else:
+                z, z_hat = self.encode(obs, goal)
+                parts += [s * z, s * z_hat]
         if self.config.lowdim:
             want = lowdim_dim(self.config.lowdim)
             if lowdim is None or lowdim.ndim != 2 or lowdim.shape[1] != want:
@@ -160,6 +227,8 @@ class GoalConditionedPolicy(nn.Module):
         """z = f_ψ(x)/‖f_ψ(x)‖, ẑ = f_ψ'(x_goal)/‖f_ψ'(x_goal)‖ (GEVRM paper, Eq. 1), each (B, D)."""
         if self.encoder is None:
             raise ValueError("the state baseline has no image encoders")
+        if self.early:
+            raise ValueError("goal_fusion=early encodes image and goal together: there is no separate z, ẑ")
         z = F.normalize(self.encoder(obs), dim=1)
         genc = self.goal_encoder if self.goal_encoder is not None else self.encoder
         return z, F.normalize(genc(goal), dim=1)

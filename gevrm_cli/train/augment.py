@@ -1,0 +1,88 @@
+"""Bridge training augmentations for the goal-guided policy (torch, batched; one parameter draw per
+sample shared by its observation and goal images)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+import torch.nn.functional as F
+
+
+@dataclasses.dataclass
+class AugmentConfig:
+    """Bridge training augmentations, identical for obs and goal (bridge_policy.md B.1)."""
+
+    enabled: bool = True
+    """Apply augmentations during training."""
+    crop_scale: tuple[float, float] = (0.8, 1.0)
+    """Area fraction of the random resized crop."""
+    crop_ratio: tuple[float, float] = (0.9, 1.1)
+    """Aspect ratio range of the crop (log-uniform)."""
+    brightness: float = 0.2
+    """Additive brightness delta in [-b, b]."""
+    contrast: tuple[float, float] = (0.8, 1.2)
+    """Contrast factor range."""
+    saturation: tuple[float, float] = (0.8, 1.2)
+    """Saturation factor range."""
+    hue: float = 0.1
+    """Hue shift in [-h, h] (fraction of a full turn)."""
+
+
+def _gray(x: torch.Tensor) -> torch.Tensor:
+    return (0.299 * x[:, 0:1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:3]).expand_as(x)
+
+
+def _rotate_hue(x: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """Rotate chroma in YIQ space by 2π·delta (a cheap hue shift; TF's random_hue goes through HSV)."""
+    m = x.new_tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]])
+    yiq = torch.einsum("ij,bjhw->bihw", m, x)
+    a = 2 * math.pi * delta.view(-1, 1, 1)
+    cos, sin = torch.cos(a), torch.sin(a)
+    i, q = yiq[:, 1], yiq[:, 2]
+    yiq = torch.stack([yiq[:, 0], cos * i - sin * q, sin * i + cos * q], dim=1)
+    return torch.einsum("ij,bjhw->bihw", torch.linalg.inv(m), yiq)
+
+
+def augment_pair(
+    obs: torch.Tensor, goal: torch.Tensor, cfg: AugmentConfig, generator: torch.Generator | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bridge augmentations on float (B, 3, H, W) in [0, 1]; obs[b] and goal[b] get the same parameters.
+
+    Order as bridge's augment_order: crop → brightness → contrast → saturation → hue, each followed by
+    a clip to [0, 1]. Draws come from ``generator`` (default: torch's global generator, which the
+    trainer seeds per rank and restores on resume).
+    """
+    b = obs.shape[0]
+    dev = obs.device
+
+    def u(lo: float, hi: float) -> torch.Tensor:
+        gdev = generator.device if generator is not None else dev
+        return (torch.rand(b, generator=generator, device=gdev) * (hi - lo) + lo).to(dev)
+
+    x = torch.cat([obs, goal], dim=0)  # (2B, 3, H, W): row b and B + b share parameters
+    s = u(*cfg.crop_scale)
+    r = torch.exp(u(math.log(cfg.crop_ratio[0]), math.log(cfg.crop_ratio[1])))
+    h, w = torch.sqrt(s / r).clamp(max=1.0), torch.sqrt(s * r).clamp(max=1.0)
+    y0, x0 = u(0, 1) * (1 - h), u(0, 1) * (1 - w)
+    theta = torch.zeros(b, 2, 3, device=dev, dtype=x.dtype)
+    theta[:, 0, 0], theta[:, 0, 2] = w, 2 * x0 + w - 1
+    theta[:, 1, 1], theta[:, 1, 2] = h, 2 * y0 + h - 1
+    theta = theta.repeat(2, 1, 1)
+    grid = F.affine_grid(theta, list(x.shape), align_corners=False)
+    x = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False).clamp(0, 1)
+
+    def rep(v: torch.Tensor) -> torch.Tensor:
+        return v.repeat(2).view(-1, 1, 1, 1)
+
+    x = (x + rep(u(-cfg.brightness, cfg.brightness))).clamp(0, 1)
+    mean = x.mean(dim=(2, 3), keepdim=True)
+    x = ((x - mean) * rep(u(*cfg.contrast)) + mean).clamp(0, 1)
+    gray = _gray(x)
+    x = (gray + (x - gray) * rep(u(*cfg.saturation))).clamp(0, 1)
+    x = _rotate_hue(x, u(-cfg.hue, cfg.hue).repeat(2)).clamp(0, 1)
+    return x[:b], x[b:]
+
+
+__all__ = ["AugmentConfig", "augment_pair"]

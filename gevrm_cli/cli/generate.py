@@ -76,6 +76,14 @@ def generate(
             "(the ceiling of the plans' metrics: what the VAE alone loses).",
         ),
     ] = False,
+    copy_last: Annotated[
+        bool,
+        typer.Option(
+            "--copy-last",
+            help="Write the last condition frame repeated, a no-motion plan: the bar a planner's "
+            "per-frame SSIM/PSNR must clear.",
+        ),
+    ] = False,
     overwrite: OverwriteOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
@@ -108,6 +116,7 @@ def generate(
         ema=not no_ema,
         overwrite=overwrite,
         reconstruct=reconstruct,
+        copy_last=copy_last,
     )
     with output_lock(out_path):  # before --overwrite replaces anything
         with progress("clip", enabled=not as_json) as bar:

@@ -32,6 +32,8 @@ class DemoConfig:
     """Scenes the training chains are collected in."""
     chains_per_scene: int = 90
     """Expert chains (up to 5 subtasks each) collected per training scene."""
+    action_noise: float = 0.0
+    """DART-style noise on the training chains' executed actions (`gevrm collect --action-noise`)."""
     heldout_episodes: int = 2
     """Scene-D play episodes for goal generation and metrics."""
     image_size: int = 64
@@ -128,7 +130,8 @@ def plan(cfg: DemoConfig) -> list[Stage]:
         Stage(
             "collect",
             ["collect", "--scenes", cfg.train_scenes, "--mode", "chains", "--episodes", str(cfg.chains_per_scene),
-             "--tasks-per-episode", "5", "--out", "data/train", "--workers", str(cfg.workers), *cam, *seed],
+             "--tasks-per-episode", "5", "--out", "data/train", "--workers", str(cfg.workers), *cam, *seed,
+             *(["--action-noise", str(cfg.action_noise)] if cfg.action_noise else [])],
             ["data/train/training/ep_start_end_ids.npy"],
             f"expert chains from CALVIN's start states on scenes {cfg.train_scenes}",
             cpus=cfg.workers,
@@ -186,26 +189,29 @@ def plan(cfg: DemoConfig) -> list[Stage]:
     return stages + (table_stages(cfg, r) if cfg.tables else [])
 
 
-GOAL_QUALITY = {  # report key: (generated-goals file, dataset, --reconstruct)
-    "vae-train": ("recon_train.h5", "data/train.h5", True),
-    "planner-train": ("goals_train.h5", "data/train.h5", False),
-    "vae-heldout": ("recon_d.h5", "data/d.h5", True),
+GOAL_QUALITY = {  # report key: (generated-goals file, dataset, extra generate flags)
+    "vae-train": ("recon_train.h5", "data/train.h5", ("--reconstruct",)),
+    "planner-train": ("goals_train.h5", "data/train.h5", ()),
+    "vae-heldout": ("recon_d.h5", "data/d.h5", ("--reconstruct",)),
+    "copy-train": ("copy_train.h5", "data/train.h5", ("--copy-last",)),
+    "copy-heldout": ("copy_d.h5", "data/d.h5", ("--copy-last",)),
 }
 """Goal quality split by source (the VAE's reconstruction vs the planner's prediction) and by scene
-(training vs held-out D; the planner on held-out D is the ``metrics`` stage): which one to fix."""
+(training vs held-out D; the planner on held-out D is the ``metrics`` stage): which one to fix. The
+last condition frame repeated is the bar a prediction must clear."""
 
 
 def goal_quality_stages(cfg: DemoConfig) -> list[Stage]:
     """generate (or --reconstruct) and SSIM/PSNR for each entry of :data:`GOAL_QUALITY`."""
     stages = []
-    for key, (out, data, recon) in GOAL_QUALITY.items():
+    for key, (out, data, flags) in GOAL_QUALITY.items():
         upstream = "ingest-heldout" if data == "data/d.h5" else "ingest"
         name = out.removesuffix(".h5")
         stages += [
             Stage(f"generate-{key}",
                   ["generate", "--planner", "planner", "--data", data, "--out", out, "--max-samples",
                    str(cfg.generate_samples), "--seed", str(cfg.seed), "--overwrite",
-                   *(["--reconstruct"] if recon else [])],
+                   *flags],
                   [out], f"goal quality: {key}", after=("train-planner", upstream)),
             Stage(f"metrics-{key}", ["metrics", out, "--metrics", "ssim,psnr", "--out", f"metrics_{name}.json",
                                      "--force"], [f"metrics_{name}.json"], after=(f"generate-{key}",)),
@@ -258,11 +264,26 @@ TABLE_POLICIES = {
     "gevrm": ({}, "policy"),
     "oracle-goals": ({"goals": "oracle"}, "policy"),
     "no-sa": ({}, "policy_nosa"),
+    "sa": ({}, "policy_sa"),  # trained only when the recipe fuses goals early (sa_ablation)
     "mlp": ({}, "policy_mlp"),
 }
 TABLE6_STEPS = (50, 40, 30, 20, 10)
 TABLE7_CHUNKS = (1, 2, 3, 4)
 SWEEP_ARM = "noise"  # the paper's Tables 6/7 are measured under random noise blocks, not on clean images
+
+
+def sa_ablation(r: Path) -> list[tuple[str, str, list[str]]]:
+    """(eval name, run, --set args) of the state-alignment comparison: the recipe's λ = 0 twin; when
+    the recipe fuses goals early (one encoder, no ẑ to align), a two-encoder λ = 1 policy and its
+    λ = 0 twin, trained from the same recipe otherwise."""
+    import yaml
+
+    model = (yaml.safe_load((r / "policy.yaml").read_text()) or {}).get("model") or {}
+    if model.get("goal_fusion", "late") == "early":
+        late = ["--set", "model.goal_fusion=late"]
+        return [("sa", "policy_sa", [*late, "--set", "model.sa_lambda=1"]),
+                ("no-sa", "policy_nosa", [*late, "--set", "model.sa_lambda=0"])]  # fmt: skip
+    return [("no-sa", "policy_nosa", ["--set", "model.sa_lambda=0"])]
 
 
 def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
@@ -273,10 +294,8 @@ def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
     arms = "none" if cfg.quick else "all"
     both = min(2, cfg.workers)
     stages = []
-    for run_name, sets in (
-        ("policy_nosa", ["--set", "model.sa_lambda=0"]),
-        ("policy_mlp", ["--set", "model.kind=mlp"]),
-    ):
+    ablations = [*sa_ablation(r), ("mlp", "policy_mlp", ["--set", "model.kind=mlp"])]
+    for _, run_name, sets in ablations:
         stages.append(
             Stage(
                 f"train-{run_name.replace('_', '-')}",
@@ -288,7 +307,7 @@ def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
                 inputs=(str(r / "policy.yaml"),),
             )
         )  # fmt: skip
-    for name, run_name in (("no-sa", "policy_nosa"), ("mlp", "policy_mlp")):
+    for name, run_name, _ in ablations:
         after = (f"train-{run_name.replace('_', '-')}", "train-planner")
         stages.append(_eval_stage(cfg, name, f"{name}.yaml", cfg.eval_scene, after, arms, cpus=both))
     sweep_arm = "none" if cfg.quick else SWEEP_ARM

@@ -116,7 +116,8 @@ def build_report(cfg: DemoConfig, result: DemoResult) -> dict[str, Any]:
 
 _TABLE2 = (("expert", "scripted expert (upper bound)"), ("state", "privileged-state BC baseline"),
            ("gevrm", "GEVRM"), ("oracle-goals", "policy with oracle goals"),
-           ("no-sa", "GEVRM without state alignment (λ = 0)"), ("mlp", "MLP policy"),
+           ("sa", "two encoders with state alignment (λ = 1)"),
+           ("no-sa", "no state alignment (λ = 0, two encoders)"), ("mlp", "MLP policy"),
            ("oracle-goals-d", "policy with oracle goals, held-out scene D"),
            ("gevrm-d", "GEVRM, held-out scene D"))  # fmt: skip
 
@@ -139,7 +140,9 @@ def _goal_quality_lines(gq: dict[str, Any]) -> list[str]:
         "| goals | SSIM train scene | SSIM held-out D | PSNR train scene | PSNR held-out D |",
         "| --- | --- | --- | --- | --- |",
     ]
-    for src, label in (("vae", "VAE reconstruction (encode → decode)"), ("planner", "planner prediction")):
+    rows = (("vae", "VAE reconstruction (encode → decode)"), ("planner", "planner prediction"),
+            ("copy", "last condition frame repeated (no motion)"))  # fmt: skip
+    for src, label in rows:
         lines.append(
             f"| {label} | {cell(src + '-train', 'ssim')} | {cell(src + '-heldout', 'ssim')} | "
             f"{cell(src + '-train', 'psnr')} | {cell(src + '-heldout', 'psnr')} |"

@@ -86,12 +86,17 @@ class GenerateConfig:
     reconstruct: bool = False
     """Write the planner's VAE reconstruction of each reference clip instead of a sampled plan (its
     metrics are the ceiling of the planner's: what the VAE alone loses)."""
+    copy_last: bool = False
+    """Write the last condition frame repeated (a plan that predicts no motion): the bar a planner's
+    per-frame SSIM/PSNR must clear to show it predicts anything."""
 
     def __post_init__(self) -> None:
         if self.condition_frames < 1:
             raise ConfigError("--condition-frames", self.condition_frames, "must be >= 1")
         if self.batch_size < 1:
             raise ConfigError("--batch-size", self.batch_size, "must be >= 1")
+        if self.reconstruct and self.copy_last:
+            raise ConfigError("--copy-last", True, "cannot be combined with --reconstruct")
         if self.steps is not None and self.steps < 1:
             raise ConfigError("--steps", self.steps, "must be >= 1")
 
@@ -176,7 +181,11 @@ def generate_goals(cfg: GenerateConfig, progress: Progress | None = None) -> Gen
                 "seed": int(cfg.seed),
                 # Where the sampler departs from Open-Sora's on purpose (models/flow.py docstring).
                 "sampler_deviations": "; ".join(SAMPLER_DEVIATIONS),
-                "content": "vae-reconstruction" if cfg.reconstruct else "planner",
+                "content": "copy-last"
+                if cfg.copy_last
+                else "vae-reconstruction"
+                if cfg.reconstruct
+                else "planner",
             }
         )
         for b0 in range(0, n, cfg.batch_size):
@@ -184,7 +193,12 @@ def generate_goals(cfg: GenerateConfig, progress: Progress | None = None) -> Gen
             truth = np.stack([clips.read_video(int(clips.starts[i])) for i in idx])  # (B, T, H, W, 3)
             truth = resize_frames(truth, size)
             g = torch.Generator(device).manual_seed(cfg.seed + b0)
-            if cfg.reconstruct:
+            if cfg.copy_last:
+                out_frames = (
+                    truth[:, cfg.condition_frames - 1 : cfg.condition_frames].expand_as(truth).clone()
+                )
+                out_frames[:, : cfg.condition_frames] = truth[:, : cfg.condition_frames]
+            elif cfg.reconstruct:
                 out_frames = planner.reconstruct(truth)
             else:
                 out_frames = planner.generate(

@@ -47,7 +47,14 @@ def test_quick_demo_artifacts_and_reuse(tmp_path: Path, capsys: pytest.CaptureFi
     assert all(s["status"] == "done" for s in rep["stages"])
     assert {"ssim", "psnr"} <= set(rep["goal_metrics"])
     gq = rep["goal_quality"]  # VAE reconstruction vs planner prediction, training vs held-out scene
-    assert {"vae-train", "planner-train", "vae-heldout", "planner-heldout"} <= set(gq)
+    assert {
+        "vae-train",
+        "planner-train",
+        "vae-heldout",
+        "planner-heldout",
+        "copy-train",
+        "copy-heldout",
+    } <= set(gq)
     assert all(0.0 <= gq[k]["ssim"]["mean"] <= 1.0 for k in gq)
     assert {"expert", "gevrm", "state", "oracle-goals"} <= set(rep["eval"])
     for ev in rep["eval"].values():

@@ -15,3 +15,21 @@ def test_sweeps_evaluate_under_noise_and_ablations_under_every_perturbation(tmp_
         assert argv[argv.index("--perturb") + 1] == "noise", name
     for name in ("eval-no-sa", "eval-mlp"):  # the MLP row of Table 7 reads its noise arm from here
         assert stages[name][stages[name].index("--perturb") + 1] == "all"
+
+
+def test_an_early_fusion_recipe_gets_a_two_encoder_sa_pair(tmp_path: Path) -> None:
+    """Early fusion has no ẑ to align: the SA comparison trains two late-fusion twins instead."""
+    import shutil
+
+    r = tmp_path / "recipes"
+    shutil.copytree(default_recipes(), r)
+    text = (r / "policy.yaml").read_text().replace("model:\n", "model:\n  goal_fusion: early\n", 1)
+    (r / "policy.yaml").write_text(text.replace("sa_lambda: 1.0", "sa_lambda: 0.0"))
+    stages = {s.name: s.argv for s in table_stages(DemoConfig(out=tmp_path, tables=True), r)}
+    sa, nosa = stages["train-policy-sa"], stages["train-policy-nosa"]
+    assert "model.goal_fusion=late" in sa and "model.sa_lambda=1" in sa
+    assert "model.goal_fusion=late" in nosa and "model.sa_lambda=0" in nosa
+    assert "eval-sa" in stages and "eval-no-sa" in stages
+    default = {s.name for s in table_stages(DemoConfig(out=tmp_path, tables=True), default_recipes())}
+    if "goal_fusion: early" not in (default_recipes() / "policy.yaml").read_text():
+        assert "train-policy-sa" not in default and "train-policy-nosa" in default

@@ -63,9 +63,8 @@ def sa_forwards(rank: int, world: int, gather: bool = True) -> dict[str, torch.T
     from gevrm_cli.policies.gevrm.factory import build_policy_model
     from gevrm_cli.train.policy import PolicyTrainConfig
 
-    model_cfg = load_config(
-        PolicyTrainConfig, "recipes/minicalvin/policy.yaml", ["model.lowdim=[]"], data="x.h5"
-    ).model
+    sets = ["model.lowdim=[]", "model.goal_fusion=late", "model.sa_lambda=1.0"]  # the paper's SA design
+    model_cfg = load_config(PolicyTrainConfig, "recipes/minicalvin/policy.yaml", sets, data="x.h5").model
     align = dataclasses.replace(
         model_cfg.alignment, queue_length=12, freeze_prototypes_steps=0, gather=gather
     )

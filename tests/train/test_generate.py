@@ -113,3 +113,10 @@ def test_reconstruct_writes_the_vae_round_trip(tiny_h5: Path, tiny_planner, tmp_
         want = load_planner(ckpt_dir).reconstruct(ref).numpy()
         np.testing.assert_array_equal(a[S.GEN_GENERATED][...], want)
         assert not np.array_equal(a[S.GEN_GENERATED][:, 5:], p[S.GEN_GENERATED][:, 5:])
+    assert run([*base, "--copy-last", "--out", str(tmp_path / "c.h5")]) == 0  # the no-motion bar
+    with h5py.File(tmp_path / "c.h5") as c:
+        gen, ref = c[S.GEN_GENERATED][...], c[S.GEN_REFERENCE][...]
+        assert c.attrs["content"] == "copy-last"
+        np.testing.assert_array_equal(gen[:, :5], ref[:, :5])
+        assert (gen[:, 5:] == ref[:, 4:5]).all()
+    assert run([*base, "--copy-last", "--reconstruct", "--out", str(tmp_path / "x.h5")]) == 2

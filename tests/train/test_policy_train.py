@@ -26,6 +26,8 @@ from gevrm_cli.train.policy import (
 
 RECIPE = Path(__file__).resolve().parents[2] / "recipes" / "minicalvin" / "policy.yaml"
 TINY = [
+    "model.goal_fusion=late",  # the paper's two encoders with SA (the CPU recipe fuses early)
+    "model.sa_lambda=1.0",
     "model.lowdim=[]",  # the tiny dataset has no robot_obs
     "model.encoder.depths=[1]",
     "model.encoder.base_width=8",

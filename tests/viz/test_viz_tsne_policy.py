@@ -11,6 +11,7 @@ from gevrm_cli.cli.app import run
 
 RECIPE = Path(__file__).resolve().parents[2] / "recipes" / "minicalvin" / "policy.yaml"
 TINY = [
+    "model.goal_fusion=late",  # z and ẑ need two encoders (the CPU recipe fuses early)
     "model.encoder.depths=[1]",
     "model.encoder.base_width=8",
     "model.image_size=32",

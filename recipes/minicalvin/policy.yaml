@@ -8,14 +8,15 @@
 # Deviations from the paper/jaxrl_m, each needed for a ~2000-step CPU run:
 # - goal_fusion early, sa_lambda 0: observation and goal stacked into one 6-channel encoder (bridge_data_v2's
 #   CALVIN policies) instead of two encoders aligned by SA. First subtask with oracle goals: two encoders
-#   with SA 5/50, without SA 8/50, early fusion 11/50.
+#   with SA 5/50, without SA 8/50, early fusion 11/50, early fusion without robot_delta 17/50.
 # - encoder: 2 stages x 2 blocks, width 32, spatial-softmax keypoints (ResNet-34 at 64 px is out of reach
 #   on 2 cores; averaged features of a width-16 encoder had cosine 0.9998 between frames).
 # - score.noise_samples: 8 noise draws per image encoding (jaxrl_m: 1), score.clip_target: x0, dropout 0.
 # - lr 1e-3 with 100 warm-up steps and EMA 0.99 (paper: 3e-4, 2000 warm-up, EMA 0.998 -- longer than
 #   the whole run).
-# - model.lowdim [robot_obs, robot_delta]: proprioception (angles as sin/cos) and the arm's last move,
-#   zero at each subtask's first frame (paper: the image only).
+# - model.lowdim [robot_obs]: proprioception, angles as sin/cos (paper: the image only). Not robot_delta, the
+#   arm's last move: it predicts the next action so well that the policy copies motion instead of reading
+#   the goal (two encoders: 5/50 with it, 11/50 without).
 # - dataset.goal last + lang_only: the goal is the language window's last frame (the frame before the
 #   step that solves the subtask), which is what the closed loop shows with goal_select=final: the oracle
 #   stops on that same frame, the planner's last generated frame lies 48 steps ahead. With goals 1 step
@@ -34,7 +35,7 @@ model:
   action_norm: none
   gripper_index: 6
   gripper_binarize: true
-  lowdim: [robot_obs, robot_delta]
+  lowdim: [robot_obs]
 dataset:
   camera: rgb_static
   action_key: rel_actions

@@ -1,5 +1,5 @@
 # Tiny CPU recipe: a small goal-guided diffusion policy on expert chains of the embedded benchmark at
-# 64 px (`gevrm collect --mode chains`; 2000 steps: about 7 min on one torch thread).
+# 64 px (`gevrm collect --mode chains`; 2000 steps: about 5 min on one torch thread).
 #   gevrm train policy --recipe recipes/minicalvin/policy.yaml --data mini.h5 --out runs/mini/policy
 # Ablations: --set model.goal_fusion=late --set model.sa_lambda=1 (the paper's two encoders with state
 # alignment), --set model.kind=mlp (Table 7 "MLP"). The paper's design is recipes/calvin_abc_d/policy.yaml.

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from gevrm_cli.config import read_recipe
 from gevrm_cli.demo.pipeline import Stage
 from gevrm_cli.errors import GevrmError
 
@@ -276,9 +277,7 @@ def sa_ablation(r: Path) -> list[tuple[str, str, list[str]]]:
     """(eval name, run, --set args) of the state-alignment comparison: the recipe's λ = 0 twin; when
     the recipe fuses goals early (one encoder, no ẑ to align), a two-encoder λ = 1 policy and its
     λ = 0 twin, trained from the same recipe otherwise."""
-    import yaml
-
-    model = (yaml.safe_load((r / "policy.yaml").read_text()) or {}).get("model") or {}
+    model = read_recipe(r / "policy.yaml").get("model") or {}
     if model.get("goal_fusion", "late") == "early":
         late = ["--set", "model.goal_fusion=late"]
         return [("sa", "policy_sa", [*late, "--set", "model.sa_lambda=1"]),

@@ -63,7 +63,7 @@ class OracleGoals:
         robot, scene = np.array(start["robot_obs"], copy=True), np.array(start["scene_obs"], copy=True)
         frames = [static_image(start).copy()]
         steps = expert_subtask(env, ScriptedExpert(env), task, start, self.config.oracle_max_steps)
-        for _, _, _, nxt, solved in steps:
+        for _, _, nxt, solved in steps:
             if solved:
                 break
             frames.append(static_image(nxt).copy())

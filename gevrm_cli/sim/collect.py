@@ -245,7 +245,7 @@ def rollout_episode(cfg: CollectConfig, scene: str, k: int) -> dict[str, Any]:
         attempts.append(task)
         last_task = task
         start_frame, solved_at = len(frames), None
-        for o, a, _, nxt, solved in expert_subtask(env, expert, task, obs, cfg.max_steps_per_task, 90, noise):
+        for o, a, nxt, solved in expert_subtask(env, expert, task, obs, cfg.max_steps_per_task, 90, noise):
             row = record(o, a)
             row["next_pose"] = nxt["robot_obs"][:6].copy()
             frames.append(row)

@@ -359,9 +359,9 @@ def expert_subtask(
     max_steps: int,
     settle_steps: int = 90,
     noise: Callable[[np.ndarray], np.ndarray] | None = None,
-) -> Iterator[tuple[dict, np.ndarray, np.ndarray, dict, bool]]:
-    """Roll ``expert`` through ``task`` from ``obs``: yields ``(obs, action, executed, next_obs,
-    solved)`` per step, where ``solved`` is True on the one step after which the oracle first reports
+) -> Iterator[tuple[dict, np.ndarray, dict, bool]]:
+    """Roll ``expert`` through ``task`` from ``obs``: yields ``(obs, action, next_obs, solved)`` per
+    step, where ``solved`` is True on the one step after which the oracle first reports
     ``task``. That step's ``obs`` is the last frame of the language window `gevrm collect` writes
     (its end is exclusive), i.e. the goal a policy trained with ``goal: last`` sees; oracle goals in
     evaluation stop on the same step, so the two are one frame by construction.
@@ -375,12 +375,11 @@ def expert_subtask(
     solved_at: int | None = None
     for t in range(max_steps):
         action = expert.act(obs)
-        executed = action if noise is None else noise(action)
-        nxt, _, _, info = env.step(executed)
+        nxt, _, _, info = env.step(action if noise is None else noise(action))
         solved = solved_at is None and bool(oracle.get_task_info_for_set(start_info, info, {task}))
         if solved:
             solved_at = t
-        yield obs, action, executed, nxt, solved
+        yield obs, action, nxt, solved
         obs = nxt
         if expert.done or (solved_at is not None and t - solved_at > settle_steps):
             return

@@ -122,6 +122,11 @@ class GenerateResult:
         return dataclasses.asdict(self)
 
 
+def _content(cfg: GenerateConfig) -> str:
+    """What the ``generated`` array holds (the file's ``content`` attribute)."""
+    return "copy-last" if cfg.copy_last else "vae-reconstruction" if cfg.reconstruct else "planner"
+
+
 def generate_goals(cfg: GenerateConfig, progress: Progress | None = None) -> GenerateResult:
     """Sample one goal clip per selected language window; write the generated-goals file atomically."""
     out = Path(cfg.out)
@@ -181,11 +186,7 @@ def generate_goals(cfg: GenerateConfig, progress: Progress | None = None) -> Gen
                 "seed": int(cfg.seed),
                 # Where the sampler departs from Open-Sora's on purpose (models/flow.py docstring).
                 "sampler_deviations": "; ".join(SAMPLER_DEVIATIONS),
-                "content": "copy-last"
-                if cfg.copy_last
-                else "vae-reconstruction"
-                if cfg.reconstruct
-                else "planner",
+                "content": _content(cfg),
             }
         )
         for b0 in range(0, n, cfg.batch_size):

@@ -36,6 +36,7 @@ from gevrm_cli.policies.gevrm.factory import build_policy_model
 from gevrm_cli.policies.gevrm.modeling import (
     GoalConditionedPolicy,
     lowdim_vector,
+    robot_delta,
     robot_features,
     scene_features,
 )
@@ -197,11 +198,8 @@ class PolicyDataset(torch.utils.data.Dataset):
                 stds += [1.0] * 34
                 continue
             if key == "robot_delta":
-                x = low["robot_obs"]
-                d = x[:, :7].astype(np.float64) - np.roll(x, 1, axis=0)[:, :7]
-                d[:, 3:6] = (d[:, 3:6] + np.pi) % (2 * np.pi) - np.pi
-                d[self._starts(len(x))] = 0.0
-                x = d
+                x = robot_delta(low["robot_obs"], np.roll(low["robot_obs"], 1, axis=0))
+                x[self._starts(len(x))] = 0.0
             elif key == "robot_obs":
                 x = robot_features(low["robot_obs"])
             else:
@@ -344,20 +342,30 @@ def build_policy(
     return model
 
 
-def train_policy(cfg: PolicyTrainConfig, progress: Progress | None = None) -> TrainResult:
-    """Train the goal-guided policy on ``cfg.data``; checkpoints under ``cfg.train.out``."""
-    if not cfg.data:
-        raise ConfigError("--data", cfg.data, "a gevrm HDF5 dataset is required")
-    torch.manual_seed(cfg.train.seed)  # model init is part of the run's seed
-    data = PolicyDataset(
-        cfg.data,
-        cfg.dataset,
+def _dataset(
+    cfg: PolicyTrainConfig, path: str, data_cfg: PolicyDataConfig, resample_goals: bool = True
+) -> PolicyDataset:
+    """The samples of ``path`` as the recipe's model reads them (training or held-out)."""
+    return PolicyDataset(
+        path,
+        data_cfg,
         cfg.model.horizon,
         cfg.model.image_size,
         seed=cfg.train.seed,
         lowdim=cfg.model.lowdim,
         images=cfg.model.kind != "state",
+        resample_goals=resample_goals,
     )
+
+
+def train_policy(cfg: PolicyTrainConfig, progress: Progress | None = None) -> TrainResult:
+    """Train the goal-guided policy on ``cfg.data``; checkpoints under ``cfg.train.out``."""
+    if not cfg.data:
+        raise ConfigError("--data", cfg.data, "a gevrm HDF5 dataset is required")
+    if cfg.val_data and cfg.val_samples < 1:
+        raise ConfigError("val_samples", cfg.val_samples, "must be >= 1 with --val-data")
+    torch.manual_seed(cfg.train.seed)  # model init is part of the run's seed
+    data = _dataset(cfg, cfg.data, cfg.dataset)
     with GevrmFile(cfg.data) as f:
         action_space = dict(f.attrs.get("action_space") or {})
         source_format = f.attrs.get("source_format")
@@ -371,15 +379,8 @@ def train_policy(cfg: PolicyTrainConfig, progress: Progress | None = None) -> Tr
     evaluate = None
     if cfg.val_data:
         no_aug = dataclasses.replace(cfg.dataset.augment, enabled=False)
-        held = PolicyDataset(
-            cfg.val_data,
-            dataclasses.replace(cfg.dataset, augment=no_aug),
-            cfg.model.horizon,
-            cfg.model.image_size,
-            seed=cfg.train.seed,
-            lowdim=cfg.model.lowdim,
-            images=cfg.model.kind != "state",
-            resample_goals=False,
+        held = _dataset(
+            cfg, cfg.val_data, dataclasses.replace(cfg.dataset, augment=no_aug), resample_goals=False
         )
         val = heldout_batch(held, cfg.val_samples)
 

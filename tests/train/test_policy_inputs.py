@@ -233,3 +233,18 @@ def test_the_agent_builds_the_lowdim_vector_training_saw(state_h5: Path) -> None
         want = ds.lowdim_vector(row, 1, "turn_on_led")
         np.testing.assert_allclose(got[0].numpy(), want, atol=1e-5)
     assert isinstance(got, torch.Tensor)
+
+
+def test_val_samples_below_one_is_refused(state_h5: Path, tmp_path: Path) -> None:
+    from gevrm_cli.errors import ConfigError
+
+    cfg = load_config(
+        PolicyTrainConfig,
+        RECIPES / "policy_state.yaml",
+        data=str(state_h5),
+        val_data=str(state_h5),
+        overrides=["val_samples=0", f"train.out={tmp_path / 'x'}"],
+    )
+    with pytest.raises(ConfigError, match="val_samples"):
+        train_policy(cfg)
+    assert not (tmp_path / "x").exists()  # refused before anything is written

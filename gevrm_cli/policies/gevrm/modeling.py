@@ -31,25 +31,26 @@ from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig, ScoreNetCo
 
 
 def robot_delta(robot_obs: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
-    """The arm's last move: first 7 dims of robot_obs[t] - robot_obs[t-1], Euler angles wrapped to ±π.
-
-    ``prev=None`` (the first frame of an episode or a subtask, where a policy is reset) gives zeros."""
+    """The arm's last move: first 7 dims of robot_obs[t] - robot_obs[t-1] (..., 7), Euler angles
+    wrapped to ±π. ``prev=None`` (the first frame of an episode or a subtask, where a policy is
+    reset) gives zeros."""
     if prev is None:
         return np.zeros(7, np.float32)
-    d = np.asarray(robot_obs[:7], dtype=np.float64) - np.asarray(prev[:7], dtype=np.float64)
-    d[3:6] = (d[3:6] + np.pi) % (2 * np.pi) - np.pi
+    d = np.asarray(robot_obs, dtype=np.float64)[..., :7] - np.asarray(prev, dtype=np.float64)[..., :7]
+    d[..., 3:6] = (d[..., 3:6] + np.pi) % (2 * np.pi) - np.pi
     return d.astype(np.float32)
 
 
 ROBOT_EULER = (slice(3, 6),)
-"""Euler angles in robot_obs (TCP orientation; docs/calvin.md "Observations")."""
+"""Euler angles in robot_obs: the TCP orientation (CALVIN's layout: TCP position 0:3, orientation
+3:6, gripper width 6, 7 joint angles, gripper action 14)."""
 SCENE_EULER = (slice(9, 12), slice(15, 18), slice(21, 24))
 """Euler angles in scene_obs (the red, blue and pink blocks' orientation)."""
 
 
 def _sincos(x: np.ndarray, angles: tuple[slice, ...]) -> np.ndarray:
     """``x`` (..., D) with each angle slice replaced by its sine and cosine: a roll of +π and one of
-    −π are one pose, and must be one input (raw, 39 % of the demo's frames sit on the −π side)."""
+    −π are one pose, and must be one input."""
     x = np.asarray(x, dtype=np.float64)
     parts, at = [], 0
     for sl in angles:

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from gevrm_cli.evaluation.policies import RandomPolicy
+from gevrm_cli.evaluation.policy_loader import RandomPolicy
 from gevrm_cli.evaluation.remote import RemotePolicy
 from gevrm_cli.evaluation.server import PolicyServer
 

@@ -40,7 +40,7 @@ def serve(
       gevrm serve --policy gevrm --checkpoint gevrm.yaml --port 8000
       gevrm eval --policy ws://127.0.0.1:8000 --chains 10 --perturb rotation --paired
     """
-    from gevrm_cli.evaluation.policies import load_policy, policy_identity
+    from gevrm_cli.evaluation.policy_loader import load_policy, policy_identity
     from gevrm_cli.evaluation.server import PolicyServer
     from gevrm_cli.viz.sinks import serve_address
 

@@ -45,7 +45,7 @@ def fork_policy(policy: Any, cfg: Any) -> Any:
     fork = getattr(policy, "fork", None)
     if callable(fork):
         return fork()
-    from gevrm_cli.evaluation.policies import load_policy
+    from gevrm_cli.evaluation.policy_loader import load_policy
 
     return load_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.action_chunk)
 
@@ -139,7 +139,7 @@ def run_units(cfg: Any, units: Sequence[tuple[str, int]], on_result: Callable[[d
     ``on_result(record)`` is called once per finished unit (from the slot threads, one at a time).
     Returns the number of batched policy calls.
     """
-    from gevrm_cli.evaluation.policies import load_policy, policy_identity
+    from gevrm_cli.evaluation.policy_loader import load_policy, policy_identity
     from gevrm_cli.evaluation.store import config_key
     from gevrm_cli.evaluation.worker import run_unit
 

@@ -18,13 +18,16 @@ import time
 import traceback
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from gevrm_cli.errors import GevrmError
 from gevrm_cli.evaluation.envs import EvalEnv
 from gevrm_cli.evaluation.sequences import EP_LEN, VALIDATION_INSTRUCTIONS
+
+if TYPE_CHECKING:
+    from gevrm_cli.evaluation.policy_loader import Policy
 
 log = logging.getLogger(__name__)
 
@@ -144,7 +147,7 @@ class _Video:
 
 def run_chain(
     env: EvalEnv,
-    policy: Any,
+    policy: Policy,
     chain: int,
     condition: dict[str, Any],
     tasks: tuple[str, ...] | list[str],

@@ -180,7 +180,7 @@ def _wait_for_ranks(
 
 
 def _meta(cfg: EvalConfig, chains: list[int], recs: list[dict[str, Any]]) -> dict[str, Any]:
-    from gevrm_cli.evaluation.policies import checkpoint_sha256, checkpoint_weights
+    from gevrm_cli.evaluation.policy_loader import checkpoint_sha256, checkpoint_weights
 
     env_infos = [r.get("env_info", {}) for r in recs]
     infos = {json.dumps(e, sort_keys=True) for e in env_infos}

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -24,6 +24,9 @@ from gevrm_cli.evaluation.config import EvalConfig
 from gevrm_cli.evaluation.envs import EvalEnv, make_env
 from gevrm_cli.evaluation.rollout import ChainResult, run_chain
 from gevrm_cli.evaluation.sequences import eval_chains
+
+if TYPE_CHECKING:
+    from gevrm_cli.evaluation.policy_loader import Policy
 from gevrm_cli.perturb import PERTURBATIONS as PERTURBATION_KINDS
 from gevrm_cli.utils import one_torch_thread
 
@@ -39,7 +42,7 @@ def run_unit(
     arm: str,
     chain: int,
     env: EvalEnv,
-    policy: Any,
+    policy: Policy,
     policy_id: dict[str, Any],
     key: str,
     observer: Any = None,
@@ -84,7 +87,7 @@ class Worker:
     def __init__(self, cfg: EvalConfig, key: str) -> None:
         self.cfg, self.key = cfg, key
         self.env: EvalEnv | None = None
-        self.policy: Any = None
+        self.policy: Policy | None = None
         self.policy_id: dict[str, Any] | None = None
 
     def __getstate__(self) -> dict[str, Any]:
@@ -95,7 +98,7 @@ class Worker:
         self.env, self.policy, self.policy_id = None, None, None
 
     def _build(self) -> None:
-        from gevrm_cli.evaluation.policies import load_policy, policy_identity
+        from gevrm_cli.evaluation.policy_loader import load_policy, policy_identity
 
         cfg = self.cfg
         if self.policy is None:

@@ -31,9 +31,9 @@ from gevrm_cli import checkpoint as ckpt
 from gevrm_cli.config import from_dict
 from gevrm_cli.data import schema as S
 from gevrm_cli.errors import ConfigError, DatasetFormatError, GevrmError
-from gevrm_cli.models.algorithm1 import check_planner_condition
 from gevrm_cli.models.flow import SAMPLER_DEVIATIONS
 from gevrm_cli.models.vae3d import check_frame_count
+from gevrm_cli.policies.gevrm.algorithm1 import check_planner_condition
 from gevrm_cli.policies.gevrm.factory import load_planner
 from gevrm_cli.progress import Progress, ensure
 from gevrm_cli.train.clips import ClipsConfig, VideoClips, resize_crop
@@ -62,7 +62,7 @@ class GenerateConfig:
     """Generated-goals HDF5 to write."""
     condition_frames: int = 5
     """Given context PIXEL frames at the start of each clip (GEVRM test table: 5 = 2 latent frames);
-    must be a conditioning the planner's training masks cover (models/algorithm1.py)."""
+    must be a conditioning the planner's training masks cover (policies/gevrm/algorithm1.py)."""
     frames: int | None = None
     """Total PIXEL frames per clip, context included (default: the planner's training length)."""
     steps: int | None = None

@@ -2,7 +2,7 @@
 #   gevrm eval --policy gevrm --checkpoint recipes/calvin_abc_d/gevrm.yaml --scene D --chains 1000
 # (relative paths are read next to this file; point them at your runs). Counts in PIXEL frames: plans of
 # 51 frames (15 latents) from 5 condition frames (2 latents) give 46 future frames, >= replan_every 20
-# + goal_offset 0, so no step of a plan tracks a clamped goal (models/algorithm1.py checks this).
+# + goal_offset 0, so no step of a plan tracks a clamped goal (policies/gevrm/algorithm1.py checks this).
 checkpoint: ../../runs/calvin/policy/checkpoints/last
 planner: ../../runs/calvin/planner/checkpoints/last
 goals: planner

@@ -126,7 +126,7 @@ def test_paired_arms_share_chains_and_policy_seeds(tmp_path: Path) -> None:
 
 
 def test_bad_policy_names_are_one_line_errors(tmp_path: Path) -> None:
-    from gevrm_cli.evaluation.policies import load_policy
+    from gevrm_cli.evaluation.policy_loader import load_policy
 
     with pytest.raises(ConfigError, match="unknown policy"):
         load_policy("nope")

@@ -72,7 +72,7 @@ def test_records_of_other_weights_are_never_reused(tmp_path: Path) -> None:
 def test_results_state_the_plan_in_pixel_and_latent_frames() -> None:
     from types import SimpleNamespace
 
-    from gevrm_cli.evaluation.policies import policy_identity
+    from gevrm_cli.evaluation.policy_loader import policy_identity
     from gevrm_cli.models.planner import PlannerConfig
 
     cfg = SimpleNamespace(goal_frames=34, condition_frames=5, replan_every=20, goal_offset=0, goals="planner")

@@ -200,7 +200,7 @@ def _save_tiny_checkpoint(tmp_path):
 
 def test_closed_loop_on_the_embedded_benchmark_with_tiny_planner_and_oracle(tmp_path):
     from gevrm_cli.evaluation.envs.builtin import BuiltinEvalEnv
-    from gevrm_cli.evaluation.policies import load_policy
+    from gevrm_cli.evaluation.policy_loader import load_policy
     from gevrm_cli.models.planner import Planner, PlannerConfig
     from gevrm_cli.policies.gevrm.factory import load_policy_model
 

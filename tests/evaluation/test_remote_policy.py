@@ -21,7 +21,7 @@ from evaluation.evalfakes import FakeEnv
 from evaluation.tinygevrm import make as TinyGevrm
 from gevrm_cli.cli.app import run
 from gevrm_cli.evaluation import remote
-from gevrm_cli.evaluation.policies import RandomPolicy, load_policy
+from gevrm_cli.evaluation.policy_loader import RandomPolicy, load_policy
 from gevrm_cli.evaluation.runner import EvalConfig, run_eval
 from gevrm_cli.evaluation.server import PolicyServer
 

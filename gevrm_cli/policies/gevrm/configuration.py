@@ -14,9 +14,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from gevrm_cli.models.algorithm1 import parse_goal_select, validate_algorithm1
 from gevrm_cli.models.alignment import AlignmentConfig
 from gevrm_cli.models.resnet import ResNetConfig
+from gevrm_cli.policies.gevrm.algorithm1 import parse_goal_select, validate_algorithm1
 
 
 @dataclass

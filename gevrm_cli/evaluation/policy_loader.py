@@ -35,6 +35,8 @@ from gevrm_cli.errors import ConfigError
 
 @runtime_checkable
 class Policy(Protocol):
+    """What every evaluated policy implements (CALVIN's ``CalvinBaseModel``); the hooks above are optional."""
+
     def reset(self) -> None: ...
 
     def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray: ...
@@ -119,14 +121,16 @@ POLICY_FACTORIES: dict[str, PolicyFactory] = {
 }
 
 
-def _check_policy(obj: Any, name: str) -> Any:
+def _check_policy(obj: Any, name: str) -> Policy:
     missing = [m for m in ("reset", "step") if not callable(getattr(obj, m, None))]
-    if missing:
+    if missing or not isinstance(obj, Policy):
         raise ConfigError("policy", name, f"{type(obj).__name__} has no {' or '.join(missing)}() method")
     return obj
 
 
-def load_policy(name: str, checkpoint: str | None = None, device: str = "cpu", action_chunk: int = 1) -> Any:
+def load_policy(
+    name: str, checkpoint: str | None = None, device: str = "cpu", action_chunk: int = 1
+) -> Policy:
     """Build a policy from a registered name, ``module:Class`` (one importlib call, clear errors) or a
     ``ws://`` URL (``action_chunk``: actions of each answer executed open loop)."""
     from gevrm_cli.evaluation.remote import RemotePolicy, is_remote
@@ -273,7 +277,7 @@ def algorithm1_record(policy: Any) -> dict[str, Any] | None:
     """GEVRM's plan geometry with units (pixel frames, latent frames, control steps) for results.json,
     and how often the planner's training masks gave its conditioning; None for other policies."""
     from gevrm_cli.errors import GevrmError
-    from gevrm_cli.models.algorithm1 import FRAME_UNIT, check_planner_condition
+    from gevrm_cli.policies.gevrm.algorithm1 import FRAME_UNIT, check_planner_condition
 
     c = getattr(policy, "config", None)
     if c is None or not all(hasattr(c, k) for k in ("goal_frames", "condition_frames", "replan_every")):

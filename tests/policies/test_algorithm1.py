@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 
 from gevrm_cli.errors import ConfigError
-from gevrm_cli.models.algorithm1 import check_planner_condition, validate_algorithm1
 from gevrm_cli.models.masks import MaskConfig
 from gevrm_cli.models.planner import PlannerConfig
+from gevrm_cli.policies.gevrm.algorithm1 import check_planner_condition, validate_algorithm1
 
 
 def test_validate_algorithm1_bound_is_exact() -> None:

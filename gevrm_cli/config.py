@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -65,6 +66,8 @@ def _coerce(value: Any, tp: Any, field: str) -> Any:
         inner = args[0] if args else Any
         out = [_coerce(v, inner, field) for v in value]
         return tuple(out) if origin is tuple else out
+    if isinstance(value, dict) and origin is not dict and tp is not dict:
+        raise ConfigError(field, value, f"{field.rsplit('.', 1)[-1]} is not a section")
     if origin is dict:
         if not isinstance(value, dict):
             raise ConfigError(field, value, "expected a mapping")
@@ -202,12 +205,27 @@ def read_recipe(path: str | Path) -> dict[str, Any]:
 
 
 def load_config(
-    cls: type[T], recipe: str | Path | None = None, overrides: list[str] | None = None, **fixed: Any
+    cls: type[T],
+    recipe: str | Path | None = None,
+    overrides: list[str] | None = None,
+    normalize: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+    **fixed: Any,
 ) -> T:
-    """Recipe YAML, then ``--set`` overrides, then explicit keyword values (from CLI options)."""
+    """Recipe YAML, then ``--set`` overrides, then explicit keyword values (from CLI options).
+
+    ``normalize`` reshapes the merged recipe + ``--set`` mapping before the options apply (e.g. an
+    eval recipe's ``policy:`` block). An option whose value would replace a section the recipe or
+    ``--set`` wrote is refused, so a ``--set a.b=c`` is applied or refused, never dropped."""
     data: dict[str, Any] = read_recipe(recipe) if recipe else {}
     data = deep_merge(data, parse_overrides(overrides))
-    data = deep_merge(data, {k: v for k, v in fixed.items() if v is not None})
+    if normalize is not None:
+        data = normalize(data)
+    given = {k: v for k, v in fixed.items() if v is not None}
+    for k, v in given.items():
+        if isinstance(data.get(k), dict) and not isinstance(v, dict):
+            sub = next(iter(data[k]), "")
+            raise ConfigError(f"{k}.{sub}", data[k][sub] if sub else None, f"{k} is not a section")
+    data = deep_merge(data, given)
     return from_dict(cls, data)
 
 

@@ -113,7 +113,9 @@ def eval_cmd(
     ] = None,
     action_chunk: Annotated[
         Optional[int],
-        typer.Option("--action-chunk", min=1, help="ws:// policies: actions per answer run open loop."),
+        typer.Option(
+            "--action-chunk", min=1, help="Actions per policy answer run open loop (ws:// and gevrm)."
+        ),
     ] = None,
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("runs/eval"),
     seed: SeedOpt = 0,
@@ -163,6 +165,7 @@ def eval_cmd(
     from gevrm_cli.config import load_config
     from gevrm_cli.errors import ConfigError
     from gevrm_cli.evaluation.arms import CAMERAS
+    from gevrm_cli.evaluation.config import policy_block
     from gevrm_cli.evaluation.runner import EvalConfig, run_eval
 
     if chain_ids is not None and chains is not None:
@@ -179,6 +182,7 @@ def eval_cmd(
         EvalConfig,
         recipe,
         overrides,
+        normalize=policy_block,
         policy=policy,
         checkpoint=checkpoint,
         chains=chains,

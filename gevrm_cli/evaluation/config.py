@@ -10,8 +10,9 @@ importing one another.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Any
 
 from gevrm_cli.errors import ConfigError
 from gevrm_cli.evaluation import arms as arms_mod
@@ -26,6 +27,9 @@ class EvalConfig:
     """Policy name (expert, random, gevrm), module:Class, or ws://HOST:PORT (an openpi-protocol server)."""
     checkpoint: str | None = None
     """Checkpoint file/folder handed to the policy factory."""
+    policy_options: dict[str, Any] = field(default_factory=dict)
+    """gevrm's closed-loop settings (``GevrmPolicyConfig`` fields: goals, planner, replan_every, temperature, …)
+    over those of ``checkpoint``; a recipe's ``policy:`` block or ``--set policy.replan_every=10`` fills it."""
     chains: int = NUM_SEQUENCES
     """Chains of 5 instructions: the first N of CALVIN's 1000 (the protocol uses 1000)."""
     chain_ids: str | None = None
@@ -101,8 +105,9 @@ class EvalConfig:
             raise ConfigError("envs_per_worker", self.envs_per_worker, "must be >= 1")
         if self.action_chunk < 1:
             raise ConfigError("action_chunk", self.action_chunk, "must be >= 1")
+        self._check_policy_options()
         if self.action_chunk != 1 and not self.policy.startswith(("ws://", "wss://")):
-            raise ConfigError("action_chunk", self.action_chunk, "applies to ws:// policies only")
+            raise ConfigError("action_chunk", self.action_chunk, "applies to ws:// and gevrm policies only")
         if self.env not in ("builtin", "calvin") and ":" not in self.env:
             raise ConfigError("env", self.env, "must be builtin, calvin or module:factory")
         if self.renderer not in ("tiny", "egl"):
@@ -121,6 +126,32 @@ class EvalConfig:
             raise ConfigError("cameras", self.cameras, "the gripper camera is off (--gripper-size 0)")
         arms_mod.check_env(self.env, self.arms())  # validates perturb, severity and where scene arms run
         self.chain_list()  # validates chain_ids
+
+    def _check_policy_options(self) -> None:
+        opts = self.policy_options = dict(self.policy_options)
+        if self.policy != "gevrm":
+            if opts:
+                key = next(iter(opts))
+                raise ConfigError(
+                    f"policy.{key}",
+                    opts[key],
+                    f"policy {self.policy!r} takes no settings (gevrm's closed loop does)",
+                )
+            return
+        from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig
+
+        known = {f.name for f in fields(GevrmPolicyConfig)} - {"device", "checkpoint"}
+        for key in opts:
+            if key not in known:
+                raise ConfigError(
+                    f"policy.{key}", opts[key], f"unknown gevrm setting (known: {', '.join(sorted(known))})"
+                )
+        if self.action_chunk != 1:  # one action_chunk: --action-chunk is the closed loop's chunk too
+            if opts.get("action_chunk", self.action_chunk) != self.action_chunk:
+                raise ConfigError(
+                    "action_chunk", self.action_chunk, f"policy.action_chunk says {opts['action_chunk']}"
+                )
+            opts["action_chunk"], self.action_chunk = self.action_chunk, 1
 
     def chain_list(self) -> list[int]:
         """The chain indices evaluated: ``chain_ids`` ("13,40-59"), else the first ``chains``."""
@@ -147,3 +178,19 @@ class EvalConfig:
     def arms(self) -> list[str]:
         """Arms in report order: clean first when it runs, then the perturbations (see evaluation.arms)."""
         return [a.name for a in arms_mod.arms(self.perturb, self.severity, self.paired)]
+
+
+def policy_block(data: dict[str, Any]) -> dict[str, Any]:
+    """A recipe's ``policy:`` mapping (``name``, ``checkpoint`` and gevrm's closed-loop settings), and the
+    ``--set policy.…`` paths, onto :class:`EvalConfig`'s ``policy`` / ``checkpoint`` / ``policy_options``."""
+    block = data.get("policy")
+    if not isinstance(block, dict):
+        return data
+    out, block = dict(data), dict(block)
+    out.pop("policy")
+    if "name" in block:
+        out["policy"] = block.pop("name")
+    if "checkpoint" in block:
+        out["checkpoint"] = block.pop("checkpoint")
+    out["policy_options"] = {**(out.get("policy_options") or {}), **block}
+    return out

@@ -47,7 +47,7 @@ def fork_policy(policy: Any, cfg: Any) -> Any:
         return fork()
     from gevrm_cli.evaluation.policy_loader import load_policy
 
-    return load_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.action_chunk)
+    return load_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.action_chunk, cfg.policy_options)
 
 
 def step_members(
@@ -144,7 +144,7 @@ def run_units(cfg: Any, units: Sequence[tuple[str, int]], on_result: Callable[[d
     from gevrm_cli.evaluation.worker import run_unit
 
     key = config_key(cfg)
-    primary = load_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.action_chunk)
+    primary = load_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.action_chunk, cfg.policy_options)
     ident = policy_identity(primary, cfg.policy, cfg.checkpoint)
     k = max(1, min(cfg.envs_per_worker, len(units)))
     batcher = _Batcher(k)

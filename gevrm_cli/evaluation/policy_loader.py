@@ -103,14 +103,19 @@ class RandomPolicy:
 PolicyFactory = Callable[..., Any]
 
 
-def _gevrm_policy(checkpoint: str | None = None, device: str = "cpu") -> Any:
-    """GEVRM's closed loop (Algorithm 1); ``checkpoint`` is a policy checkpoint or a gevrm YAML.
-    Evaluation supplies what needs the simulator: oracle goals and the privileged task input."""
+def _gevrm_policy(
+    checkpoint: str | None = None, device: str = "cpu", options: dict[str, Any] | None = None
+) -> Any:
+    """GEVRM's closed loop (Algorithm 1); ``checkpoint`` is a policy checkpoint or a gevrm YAML, and
+    ``options`` (``GevrmPolicyConfig`` fields) override its settings. Evaluation supplies what needs
+    the simulator: oracle goals and the privileged task input."""
     from gevrm_cli.evaluation.oracle_goals import OracleGoals
     from gevrm_cli.instructions import instruction_one_hot
     from gevrm_cli.policies.gevrm.factory import load_agent
 
-    return load_agent(checkpoint, device, oracle=OracleGoals, task_vector=instruction_one_hot)
+    return load_agent(
+        checkpoint, device, oracle=OracleGoals, task_vector=instruction_one_hot, overrides=options
+    )
 
 
 # name -> factory(checkpoint=None | str, device="cpu"). Factories import their heavy modules lazily.
@@ -129,10 +134,18 @@ def _check_policy(obj: Any, name: str) -> Policy:
 
 
 def load_policy(
-    name: str, checkpoint: str | None = None, device: str = "cpu", action_chunk: int = 1
+    name: str,
+    checkpoint: str | None = None,
+    device: str = "cpu",
+    action_chunk: int = 1,
+    options: dict[str, Any] | None = None,
 ) -> Policy:
     """Build a policy from a registered name, ``module:Class`` (one importlib call, clear errors) or a
-    ``ws://`` URL (``action_chunk``: actions of each answer executed open loop)."""
+    ``ws://`` URL (``action_chunk``: actions of each answer executed open loop). ``options`` are gevrm's
+    closed-loop settings (``EvalConfig.policy_options``); other policies take none."""
+    if options and name != "gevrm":
+        key = next(iter(options))
+        raise ConfigError(f"policy.{key}", options[key], f"policy {name!r} takes no settings")
     from gevrm_cli.evaluation.remote import RemotePolicy, is_remote
 
     if is_remote(name):
@@ -143,8 +156,10 @@ def load_policy(
         raise ConfigError(
             "action_chunk",
             action_chunk,
-            "applies to ws:// policies (gevrm's own chunk: action_chunk in its YAML)",
+            "applies to ws:// policies (gevrm's: policy.action_chunk)",
         )
+    if name == "gevrm":
+        return _check_policy(_gevrm_policy(checkpoint, device, options), name)
     if name in POLICY_FACTORIES:
         return _check_policy(POLICY_FACTORIES[name](checkpoint=checkpoint, device=device), name)
     if ":" not in name:

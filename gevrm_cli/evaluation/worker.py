@@ -102,7 +102,9 @@ class Worker:
 
         cfg = self.cfg
         if self.policy is None:
-            self.policy = load_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.action_chunk)
+            self.policy = load_policy(
+                cfg.policy, cfg.checkpoint, cfg.device, cfg.action_chunk, cfg.policy_options
+            )
             # hashes the checkpoint: once per process
             self.policy_id = policy_identity(self.policy, cfg.policy, cfg.checkpoint)
         if self.env is None:

@@ -136,3 +136,33 @@ def test_bad_policy_names_are_one_line_errors(tmp_path: Path) -> None:
         load_policy("evaluation.evalfakes:Missing")
     with pytest.raises(ConfigError, match="no reset"):
         load_policy("evaluation.evalfakes:FakeEnv")
+
+
+def test_every_policy_set_path_is_applied_or_refused(tmp_path):
+    """`--set policy.x` under a policy that takes no settings, or an unknown gevrm setting, is refused."""
+    from gevrm_cli.config import load_config
+    from gevrm_cli.errors import ConfigError
+    from gevrm_cli.evaluation.config import policy_block
+
+    def cfg(*sets: str, **fixed):
+        return load_config(EvalConfig, None, list(sets), normalize=policy_block, out=tmp_path, **fixed)
+
+    with pytest.raises(ConfigError, match="policy.nonsense.*'random' takes no settings"):
+        cfg("policy.nonsense=1", policy="random")
+    with pytest.raises(ConfigError, match="policy.nonsense.*unknown gevrm setting"):
+        cfg("policy.nonsense=1", policy="gevrm")
+    with pytest.raises(ConfigError, match="seed.x.*seed is not a section"):
+        cfg("seed.x=1", policy="random", seed=0)
+    with pytest.raises(ConfigError, match="chains.*chains is not a section"):
+        cfg("chains.x=1", policy="random")
+    with pytest.raises(ConfigError, match="action_chunk.*policy.action_chunk says 4"):
+        cfg("policy.action_chunk=4", policy="gevrm", action_chunk=2)
+    recipe = tmp_path / "eval.yaml"
+    recipe.write_text("policy: {name: gevrm, checkpoint: ck, goals: oracle, replan_every: 5}\nchains: 3\n")
+    c = load_config(EvalConfig, recipe, ["policy.replan_every=10"], normalize=policy_block, out=tmp_path)
+    assert (c.policy, c.checkpoint, c.policy_options) == (
+        "gevrm",
+        "ck",
+        {"goals": "oracle", "replan_every": 10},
+    )
+    assert load_config(EvalConfig, recipe, None, normalize=policy_block, policy="gevrm").chains == 3

@@ -284,3 +284,29 @@ def test_forks_share_the_planner_but_not_the_oracle_rollout():
     oracle.goals.record([np.zeros((16, 16, 3), np.uint8)] * 3)
     twin = oracle.fork()
     assert twin.goals is not oracle.goals and twin.goals.frames is None and twin.planner is None
+
+
+def test_policy_settings_from_set_override_the_agent_yaml(tmp_path):
+    """`--set policy.replan_every=10` reaches the closed loop over the YAML's own value (it was dropped)."""
+    from gevrm_cli.config import load_config
+    from gevrm_cli.evaluation.config import EvalConfig, policy_block
+    from gevrm_cli.evaluation.policy_loader import load_policy
+
+    folder, _ = _save_tiny_checkpoint(tmp_path)
+    yaml_path = tmp_path / "gevrm.yaml"
+    yaml_path.write_text(f"checkpoint: {folder}\ngoals: oracle\nreplan_every: 3\n")
+    cfg = load_config(
+        EvalConfig,
+        None,
+        ["policy.replan_every=10", "policy.temperature=0"],
+        normalize=policy_block,
+        policy="gevrm",
+        checkpoint=str(yaml_path),
+        action_chunk=2,
+    )
+    assert cfg.policy_options == {"replan_every": 10, "temperature": 0, "action_chunk": 2}
+    pol = load_policy(cfg.policy, cfg.checkpoint, options=cfg.policy_options)
+    assert (pol.cfg.replan_every, pol.cfg.temperature, pol.cfg.action_chunk) == (10, 0.0, 2)
+    assert pol.cfg.goals == "oracle"  # what the YAML set and no --set touched stays
+    plain = load_policy("gevrm", str(folder), options={"replan_every": 7})  # a checkpoint folder too
+    assert plain.cfg.replan_every == 7 and plain.cfg.goals == "oracle"

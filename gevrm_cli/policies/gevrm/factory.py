@@ -16,12 +16,13 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 from gevrm_cli import checkpoint as ckpt
-from gevrm_cli.config import from_dict, load_config
+from gevrm_cli.config import from_dict, load_config, to_dict
 from gevrm_cli.errors import ConfigError
 from gevrm_cli.models.planner import Planner, PlannerConfig
 from gevrm_cli.models.text import TextEncoder
@@ -95,18 +96,24 @@ def planner_clips(path: str | Path) -> tuple[int | None, int]:
     return (int(size) if size is not None else None), int(clips.get("frame_interval") or 1)
 
 
-def load_agent_config(checkpoint: str | None, device: str = "cpu") -> GevrmPolicyConfig:
+def load_agent_config(
+    checkpoint: str | None, device: str = "cpu", overrides: dict[str, Any] | None = None
+) -> GevrmPolicyConfig:
     """The closed-loop settings for ``checkpoint``: a YAML of :class:`GevrmPolicyConfig` fields
     (``checkpoint:``, ``planner:``, ``goals:``, ``replan_every:``…), or a policy checkpoint folder,
-    which then runs with oracle goals. Relative paths in a YAML may be relative to the YAML file."""
+    which then runs with oracle goals; ``overrides`` (same fields, e.g. ``{"replan_every": 10}``) go
+    over either. Relative paths in a YAML may be relative to the YAML file."""
     if not checkpoint:
         raise ConfigError(
             "--checkpoint", checkpoint, "the gevrm policy needs a policy checkpoint or a gevrm YAML"
         )
     path = Path(checkpoint)
     if path.suffix not in (".yaml", ".yml"):
-        return GevrmPolicyConfig(checkpoint=str(path), goals="oracle", device=device)
+        base = to_dict(GevrmPolicyConfig(checkpoint=str(path), goals="oracle"))
+        return from_dict(GevrmPolicyConfig, {**base, **(overrides or {}), "device": device})
     cfg = load_config(GevrmPolicyConfig, path, device=device)
+    if overrides:
+        cfg = from_dict(GevrmPolicyConfig, {**to_dict(cfg), **overrides})
 
     def near_yaml(p: str | None) -> str | None:
         return str(path.parent / p) if p and not Path(p).is_absolute() and not Path(p).exists() else p
@@ -121,11 +128,12 @@ def load_agent(
     device: str = "cpu",
     oracle: Callable[[GevrmPolicyConfig], GoalSource] | None = None,
     task_vector: Callable[[str], np.ndarray] | None = None,
+    overrides: dict[str, Any] | None = None,
 ) -> GevrmPolicy:
     """The closed-loop GEVRM policy for `gevrm eval --policy gevrm --checkpoint X` (see
     :func:`load_agent_config` for X). ``oracle(config)`` makes the goal source for goals=oracle and
     ``task_vector`` the ``task`` lowdim input; evaluation passes both (they need the simulator)."""
-    cfg = load_agent_config(checkpoint, str(resolve_device(device)))
+    cfg = load_agent_config(checkpoint, str(resolve_device(device)), overrides)
     model = load_policy_model(cfg.checkpoint, device=cfg.device)
     goals: GoalSource | None = None
     if cfg.goals == "planner":

@@ -19,40 +19,37 @@ from typing import Annotated, Optional
 import typer
 
 from gevrm_cli.cli.console import c_stdout_to_stderr, err, out, progress
-from gevrm_cli.cli.options import JsonOpt, OverwriteOpt, RecipeOpt, ResumeOpt, SeedOpt, SetOpt, WorkersOpt
+from gevrm_cli.cli.fieldhelp import field_help
+from gevrm_cli.cli.options import JsonOpt, RecipeOpt, SetOpt
+from gevrm_cli.evaluation.config import EvalConfig
 from gevrm_cli.locks import output_lock
 
 
+def _doc(name: str) -> str:
+    """Option help = the EvalConfig field's docstring (written once, there)."""
+    return field_help(EvalConfig, name)
+
+
 def eval_cmd(
-    policy: Annotated[
-        str, typer.Option("--policy", "-p", help="expert, random, gevrm, module:Class, or ws://HOST:PORT.")
-    ] = "expert",
-    checkpoint: Annotated[
-        Optional[str], typer.Option("--checkpoint", help="Policy checkpoint file or folder.")
-    ] = None,
-    chains: Annotated[
-        Optional[int], typer.Option("--chains", "-n", min=1, help="Chains of 5 instructions (CALVIN: 1000).")
-    ] = None,
+    policy: Annotated[Optional[str], typer.Option("--policy", "-p", help=_doc("policy"))] = None,
+    checkpoint: Annotated[Optional[str], typer.Option("--checkpoint", help=_doc("checkpoint"))] = None,
+    chains: Annotated[Optional[int], typer.Option("--chains", "-n", min=1, help=_doc("chains"))] = None,
     chain_ids: Annotated[
         Optional[str],
-        typer.Option(
-            "--chain-ids", help="These of CALVIN's 1000 chains instead of the first N, e.g. 13,40-59."
-        ),
+        typer.Option("--chain-ids", help=_doc("chain_ids")),
     ] = None,
     perturb: Annotated[
         Optional[str],
         typer.Option(
             "--perturb",
-            help="none, shift, rotation, color, occlusion, noise, a+b (composed, in order), "
-            "module:fn (fn(img, rng, severity) -> img), camera, lighting, desk, blocks, distractors "
-            "or scene (builtin env), a comma list, or all.",
+            help=_doc("perturb"),
         ),
     ] = None,
     severity: Annotated[
         Optional[str],
         typer.Option(
             "--severity",
-            help="paper (the paper's setting, default), 1-5, a comma list, a range 2-4, or all (= 1-5).",
+            help=_doc("severity"),
         ),
     ] = None,
     perturb_cameras: Annotated[
@@ -63,71 +60,52 @@ def eval_cmd(
     ] = None,
     relative_to: Annotated[
         Optional[Path],
-        typer.Option("--relative-to", help="A reference run's results.json: corruption errors (mCE) vs it."),
+        typer.Option("--relative-to", help=_doc("relative_to")),
     ] = None,
-    paired: Annotated[
-        bool, typer.Option("--paired", help="Run a clean control arm on the same chains and seeds.")
-    ] = False,
+    paired: Annotated[Optional[bool], typer.Option("--paired/--no-paired", help=_doc("paired"))] = None,
     env: Annotated[
         Optional[str],
         typer.Option(
             "--env",
-            help="builtin (pybullet mimic), calvin (real calvin_env), or module:factory for another simulator "
-            "(factory(EvalConfig) returns an object with reset_to/step/start_subtask/solved/describe/close).",
+            help=_doc("env"),
         ),
     ] = None,
     calvin_root: Annotated[
         Optional[Path],
         typer.Option(
             "--calvin-root",
-            help="CALVIN split (validation/) or dataset folder (task_D_D), or calvin_env repo.",
+            help=_doc("calvin_root"),
         ),
     ] = None,
     calvin_env_repo: Annotated[
         Optional[Path],
-        typer.Option(
-            "--calvin-env-repo", help="calvin_env checkout whose conf/ builds a split without .hydra."
-        ),
+        typer.Option("--calvin-env-repo", help=_doc("calvin_env_repo")),
     ] = None,
     calvin_python: Annotated[
         Optional[Path],
-        typer.Option("--calvin-python", help="Python that imports calvin_env (out of process)."),
+        typer.Option("--calvin-python", help=_doc("calvin_python")),
     ] = None,
-    scene: Annotated[Optional[str], typer.Option("--scene", help="Evaluation scene A-D (CALVIN: D).")] = None,
-    renderer: Annotated[Optional[str], typer.Option("--renderer", help="tiny or egl.")] = None,
-    static_size: Annotated[
-        Optional[int], typer.Option("--static-size", help="Static camera side (0: none).")
-    ] = None,
-    gripper_size: Annotated[
-        Optional[int], typer.Option("--gripper-size", help="Gripper camera side (0: none).")
-    ] = None,
-    ep_len: Annotated[
-        Optional[int], typer.Option("--ep-len", help="Steps per subtask (CALVIN: 360).")
-    ] = None,
-    video: Annotated[Optional[Path], typer.Option("--video", help="Write perturbed|clean mp4s here.")] = None,
-    video_count: Annotated[
-        Optional[int], typer.Option("--video-count", help="Chains per arm with video.")
-    ] = None,
-    device: Annotated[
-        Optional[str], typer.Option("--device", help="torch device for learned policies.")
-    ] = None,
+    scene: Annotated[Optional[str], typer.Option("--scene", help=_doc("scene"))] = None,
+    renderer: Annotated[Optional[str], typer.Option("--renderer", help=_doc("renderer"))] = None,
+    static_size: Annotated[Optional[int], typer.Option("--static-size", help=_doc("static_size"))] = None,
+    gripper_size: Annotated[Optional[int], typer.Option("--gripper-size", help=_doc("gripper_size"))] = None,
+    ep_len: Annotated[Optional[int], typer.Option("--ep-len", help=_doc("ep_len"))] = None,
+    video: Annotated[Optional[Path], typer.Option("--video", help=_doc("video_dir"))] = None,
+    video_count: Annotated[Optional[int], typer.Option("--video-count", help=_doc("video_count"))] = None,
+    device: Annotated[Optional[str], typer.Option("--device", help=_doc("device"))] = None,
     action_chunk: Annotated[
         Optional[int],
-        typer.Option(
-            "--action-chunk", min=1, help="Actions per policy answer run open loop (ws:// and gevrm)."
-        ),
+        typer.Option("--action-chunk", min=1, help=_doc("action_chunk")),
     ] = None,
-    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("runs/eval"),
-    seed: SeedOpt = 0,
-    workers: WorkersOpt = 0,
+    out_dir: Annotated[Optional[Path], typer.Option("--out", "-o", help=_doc("out"))] = None,
+    seed: Annotated[Optional[int], typer.Option("--seed", help=_doc("seed"))] = None,
+    workers: Annotated[Optional[int], typer.Option("--workers", "-j", min=0, help=_doc("workers"))] = None,
     envs_per_worker: Annotated[
         Optional[int],
-        typer.Option(
-            "--envs-per-worker", "-k", min=1, help="Envs stepped in lockstep per process (batched policy)."
-        ),
+        typer.Option("--envs-per-worker", "-k", min=1, help=_doc("envs_per_worker")),
     ] = None,
-    resume: ResumeOpt = False,
-    overwrite: OverwriteOpt = False,
+    resume: Annotated[bool, typer.Option("--resume", help=_doc("resume"))] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help=_doc("overwrite"))] = False,
     rerun: Annotated[
         bool,
         typer.Option(
@@ -191,7 +169,7 @@ def eval_cmd(
         severity=severity,
         cameras=cameras,
         relative_to=relative_to,
-        paired=paired or None,
+        paired=paired,
         env=env,
         calvin_root=calvin_root,
         calvin_python=calvin_python,

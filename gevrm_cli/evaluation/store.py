@@ -59,6 +59,8 @@ def config_key(cfg: EvalConfig) -> str:
     d = to_dict(cfg)
     keyed = {k: d[k] for k in RESULT_FIELDS} | arms_mod.key_extras(cfg.arms())  # extras: user fn sources
     keyed["weights"] = weights_sha256(cfg)  # a retrained policy at the same path is another run
+    if cfg.policy_options:  # only then: runs without policy settings keep the keys they had
+        keyed["policy_options"] = d["policy_options"]
     source = chain_source(d)
     if source != CALVIN_CHAINS:  # only then: the keys of runs on CALVIN's 1000 stay what they were
         keyed["chain_source"] = source
@@ -82,12 +84,33 @@ def read_jsonl(path: Path) -> tuple[list[dict[str, Any]], bool]:
 
 def start_state_mismatches(recs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Chains whose arms saw different first observations (records without a hash are not compared,
-    nor arms that perturb the scene itself: their first frame differs on purpose)."""
+    nor arms that perturb the scene itself: their first frame differs on purpose). An arm that changes
+    a part of the start on purpose (``start_perturbed``: robot-init, object-swap) is compared on the
+    other parts (``start_parts``), against the arms that change nothing."""
     by_chain: dict[int, dict[str, str]] = {}
+    parts: dict[int, list[tuple[str, dict[str, str], set[str]]]] = {}
     for r in recs:
-        if r.get("start_hash") and not r.get("scene_perturb"):
+        if not r.get("start_hash") or r.get("scene_perturb"):
+            continue
+        changed = set(r.get("start_perturbed") or ())
+        if not changed:
             by_chain.setdefault(int(r["chain"]), {})[r["arm"]] = r["start_hash"]
-    return [{"chain": c, "hashes": h} for c, h in sorted(by_chain.items()) if len(set(h.values())) > 1]
+        if r.get("start_parts"):
+            parts.setdefault(int(r["chain"]), []).append((r["arm"], r["start_parts"], changed))
+    out = []
+    for c in sorted(set(by_chain) | set(parts)):
+        hashes = dict(by_chain.get(c, {}))
+        bad = len(set(hashes.values())) > 1
+        plain = [p for _, p, changed in parts.get(c, []) if not changed]
+        for arm, p, changed in parts.get(c, []):
+            if not changed or not plain:
+                continue
+            same = [k for k in p if k not in changed]
+            hashes[arm] = ",".join(f"{k}:{p[k]}" for k in same)
+            bad |= any(p[k] != plain[0].get(k) for k in same)
+        if bad:
+            out.append({"chain": c, "hashes": hashes})
+    return out
 
 
 class ChainStore:
@@ -134,6 +157,7 @@ class ChainStore:
                 f"{weights_sha256(cfg)}): retrained? use another --out",
             )  # fmt: skip
         diff = [k for k in RESULT_FIELDS if old.get(k) != new.get(k)]
+        diff += ["policy_options"] if (old.get("policy_options") or {}) != new["policy_options"] else []
         if diff:
             k = diff[0]
             raise ConfigError(

@@ -166,3 +166,18 @@ def test_every_policy_set_path_is_applied_or_refused(tmp_path):
         {"goals": "oracle", "replan_every": 10},
     )
     assert load_config(EvalConfig, recipe, None, normalize=policy_block, policy="gevrm").chains == 3
+
+
+def test_resume_with_other_policy_settings_is_refused(tmp_path):
+    """policy.* settings change the records: a --resume that changes one names it."""
+    from gevrm_cli.config import to_dict
+    from gevrm_cli.errors import ConfigError
+    from gevrm_cli.evaluation.store import ChainStore, config_key
+
+    base = dict(policy="gevrm", checkpoint="ck", out=tmp_path, chains=2)
+    a = EvalConfig(**base, policy_options={"replan_every": 10})
+    b = EvalConfig(**base, policy_options={"replan_every": 20}, resume=True)
+    assert config_key(a) != config_key(b)
+    assert config_key(EvalConfig(**base)) != config_key(a)
+    with pytest.raises(ConfigError, match="policy_options.*differs from the run"):
+        ChainStore(tmp_path, rank=0, world=1)._check_resume(b, json.loads(json.dumps(to_dict(a))))

@@ -6,7 +6,7 @@ read them, so the format lives here, below both ``train/`` and ``evaluation/``.
 Layout (the Trainer contract in the brief)::
 
     OUT/checkpoints/00000500/model.safetensors   weights (DDP/compile prefixes stripped)
-                            ema.safetensors     EMA weights, a full state dict (when EMA is on)
+                            ema.safetensors     EMA of the trainable tensors only (when EMA is on)
                             config.json         the stage config: architecture, normalizer stats, step
                             train_state.pt      optimizer, scheduler, RNG states, data position
     OUT/checkpoints/last -> 00000500            always the newest complete checkpoint
@@ -28,7 +28,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors import safe_open
+from safetensors.torch import save_file
 
 from gevrm_cli.errors import DatasetFormatError
 from gevrm_cli.utils import write_json
@@ -206,14 +207,21 @@ def read_checkpoint_config(path: str | Path) -> dict[str, Any]:
 
 
 def load_weights(path: str | Path, ema: bool = True) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """(state dict, config) of a checkpoint; the EMA weights when ``ema`` and they exist."""
+    """(state dict, config) of a checkpoint; with ``ema``, the EMA tensors laid over model.safetensors
+    (ema.safetensors holds only what the EMA tracks: the frozen VAE and buffers are stored once)."""
     ckpt = resolve_checkpoint(path)
-    file = ckpt / EMA_FILE if ema and (ckpt / EMA_FILE).is_file() else ckpt / MODEL_FILE
-    try:
-        state = load_file(str(file))
-    except Exception as e:  # safetensors raises its own error types for corrupt headers
-        raise DatasetFormatError(file, f"cannot read safetensors ({e})") from None
-    return strip_prefixes(state), read_checkpoint_config(ckpt)
+    files = ([ckpt / EMA_FILE] if ema and (ckpt / EMA_FILE).is_file() else []) + [ckpt / MODEL_FILE]
+    state: dict[str, torch.Tensor] = {}
+    for file in files:  # EMA first; then only the tensors it lacks, read lazily, so none is held twice
+        try:
+            with safe_open(str(file), framework="pt", device="cpu") as f:
+                keys = list(f.keys())  # safe_open has keys() but no __iter__
+                for name, key in strip_prefixes(dict(zip(keys, keys))).items():  # type: ignore[arg-type]
+                    if name not in state:
+                        state[name] = f.get_tensor(key)
+        except Exception as e:  # safetensors raises its own error types for corrupt headers
+            raise DatasetFormatError(file, f"cannot read safetensors ({e})") from None
+    return state, read_checkpoint_config(ckpt)
 
 
 def load_train_state(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:

@@ -3,7 +3,7 @@
 Shared by the benchmark (collection), training (the task one-hot of the privileged `task` input)
 and evaluation (CALVIN's prompts), so it lives beside `task_table`, not inside `sim/`.
 
-The validation instruction of each task is CALVIN's (calvin.md §2.6, ``new_playtable_validation.yaml``,
+The validation instruction of each task is CALVIN's (docs/calvin.md §2.6, ``new_playtable_validation.yaml``,
 element [0]) so `gevrm eval` prompts a policy exactly as the CALVIN protocol does. The training
 paraphrases are our own, written in CALVIN's style, and never contain the validation string (as in
 CALVIN, where validation instructions are not among the training ones).

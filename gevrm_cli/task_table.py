@@ -1,7 +1,7 @@
-"""CALVIN's 34 tasks, the one table every part of gevrm reads (calvin.md §2.5, ``new_playtable_tasks.yaml``).
+"""CALVIN's 34 tasks, the one table all of gevrm reads (docs/calvin.md §2.5, ``new_playtable_tasks.yaml``).
 
 ``TASK_SPECS`` is calvin_env's ``Tasks`` config, ``name: [oracle method, *args]``; its order gives the task
-ids 0-33 (the same order as the symbolic task model of ``multistep_sequences.py``, calvin.md §2.3). The
+ids 0-33 (the same order as the symbolic task model of ``multistep_sequences.py``, docs/calvin.md §2.3). The
 builtin oracle (`sim.tasks.Tasks`) binds it to our env, the ``--env calvin`` adapter sends it to the
 calvin_env server at start-up (that server runs in another Python, without gevrm), and the policy's
 task one-hot uses ``TASK_NAMES``. Plain data with no imports, so any layer may import it;

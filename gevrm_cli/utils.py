@@ -116,38 +116,85 @@ def run_metadata() -> dict[str, Any]:
     }
 
 
-def resolve_device(device: str, local_rank: int = 0) -> torch.device:
+def env_local_rank() -> int:
+    """torchrun's ``LOCAL_RANK`` (the process's index on its node); 0 outside torchrun."""
+    from gevrm_cli.errors import ConfigError
+
+    value = os.environ.get("LOCAL_RANK", "0")
+    try:
+        return int(value)
+    except ValueError:
+        raise ConfigError("LOCAL_RANK", value, "must be an integer (set by torchrun)") from None
+
+
+def resolve_device(device: str, local_rank: int | None = None, field: str = "train.device") -> torch.device:
     """``auto`` → the local GPU when CUDA is available, else CPU. ``cuda`` under torchrun → ``cuda:LOCAL_RANK``.
 
-    Training, the policy factory and evaluation share it, so it sits below all three.
+    ``local_rank`` None reads torchrun's ``LOCAL_RANK``, so every rank (and every eval worker it
+    spawns) lands on its own GPU, ``LOCAL_RANK mod`` the visible count. Training, the policy factory
+    and evaluation share it, so it sits below all three.
     """
     import torch
 
     from gevrm_cli.errors import ConfigError
 
+    rank = env_local_rank() if local_rank is None else local_rank
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     if device.startswith("cuda"):
         if not torch.cuda.is_available():
-            raise ConfigError(
-                "train.device", device, "CUDA is not available on this machine (use cpu or auto)"
-            )
+            raise ConfigError(field, device, "CUDA is not available on this machine (use cpu or auto)")
         if device == "cuda":
-            device = f"cuda:{local_rank}"
+            # modulo: one visible GPU per process (SLURM) gives cuda:0, and eval ranks may outnumber GPUs
+            device = f"cuda:{rank % max(torch.cuda.device_count(), 1)}"
     try:
         return torch.device(device)
     except RuntimeError:
-        raise ConfigError("train.device", device, "not a torch device (cpu, cuda, cuda:1, auto)") from None
+        raise ConfigError(field, device, "not a torch device (cpu, cuda, cuda:1, auto)") from None
+
+
+def inference_dtype(precision: str, device: torch.device) -> torch.dtype | None:
+    """The autocast dtype of sampling for ``precision`` (auto | fp32 | bf16): auto is bf16 on CUDA (the
+    paper's Table 6 and Open-Sora sample in bf16) and fp32 elsewhere; None means no autocast."""
+    import torch
+
+    from gevrm_cli.errors import ConfigError
+
+    if precision not in ("auto", "fp32", "bf16"):
+        raise ConfigError("precision", precision, "must be auto, fp32 or bf16")
+    if precision == "bf16" or (precision == "auto" and device.type == "cuda"):
+        return torch.bfloat16
+    return None
+
+
+def inference_autocast(device: torch.device, dtype: torch.dtype | None) -> contextlib.AbstractContextManager:
+    """Autocast to ``dtype`` on ``device`` for a sampling call; a no-op for None (fp32)."""
+    import torch
+
+    if dtype is None:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, dtype=dtype)
+
+
+def enable_tf32(device: torch.device) -> None:
+    """TF32 matmuls and convolutions on CUDA (Ampere+; fp32 keeps its range, 10 mantissa bits): what
+    Open-Sora's scripts turn on. Nothing changes for a CPU device."""
+    import torch
+
+    if device.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
 
 
 @contextlib.contextmanager
 def one_torch_thread() -> Iterator[None]:
     """Run a chain's batch-1 policy forwards on one intra-op thread, whatever runs it.
 
-    Why: two eval workers with torch's default two threads each on a 2-core machine made a width-16
-    encoder forward 5x slower (40 ms vs 8.6 ms measured), and the thread count changes the order of
-    float reductions, so results could differ between --workers 0, 1, 2. One thread everywhere is both
-    the fast setting for batch-1 inference and the one that keeps results independent of --workers.
+    Why: two eval workers with torch's default two threads each on a 2-core machine made a small
+    encoder forward several times slower (bench/README.md §2.12), and the thread count changes the
+    order of float reductions, so results could differ between --workers 0, 1, 2. One thread
+    everywhere is both the fast setting for batch-1 inference and the one that keeps results
+    independent of --workers.
     """
     torch = sys.modules.get("torch")
     if torch is None:

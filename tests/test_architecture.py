@@ -1,8 +1,9 @@
-"""House-style rules that are cheap to check mechanically (style.md §6.2, §6.3)."""
+"""House-style rules that are cheap to check mechanically (docs/conventions.md §2, §3, §9)."""
 
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -42,7 +43,7 @@ def test_models_do_no_io_or_training_imports() -> None:
 
 def test_one_command_never_imports_another() -> None:
     cli = PKG / "cli"
-    shared = {"gevrm_cli.cli.console", "gevrm_cli.cli.options", "gevrm_cli.cli"}
+    shared = {"gevrm_cli.cli.console", "gevrm_cli.cli.options", "gevrm_cli.cli.fieldhelp", "gevrm_cli.cli"}
     offenders = []
     for p in cli.glob("*.py"):
         if p.name == "app.py":
@@ -70,7 +71,7 @@ def test_no_plain_pickle_or_unsafe_torch_load() -> None:
 # a deferred import hides a cycle from the interpreter but not from the reader who follows it.
 
 #: A module longer than this needs a `# size: <why>` comment between its docstring and its imports
-#: (style.md §6.1 aims at ~500; 450 leaves room to add a little before the file has to be split or
+#: (docs/conventions.md §1 aims at ~500; 450 leaves room to add a little before the file has to be split or
 #: justified).
 MAX_LINES = 450
 SIZE_NOTE = "# size:"
@@ -255,3 +256,132 @@ def test_sample_datasets_stay_out_of_the_wheel() -> None:
     shipped = set(find_packages(str(PKG.parent), include=find["include"], exclude=find.get("exclude", ())))
     every = {_module_name(p) for p in PKG.rglob("__init__.py")}
     assert shipped == every - {"gevrm_cli.testing"}
+
+
+# --- Citations of documents (issue 25, item 4) ------------------------------------------------------
+# A citation names a repo-relative .md file, optionally followed by sections: `docs/calvin.md §2.7`,
+# `docs/metrics.md §4.2–4.3`, `docs/calvin.md §3.3, §3.9`, `docs/calvin.md §2.2/§2.4`. The file must be
+# in the repository and every cited section must be a heading of it (`## 2.7 …`, `### 2.7. …`). Bare
+# lettered ids after a file name (`bridge_policy.md B.2`) count as sections too, so they are checked.
+
+ROOT = PKG.parent
+_SEC = r"(?:[A-Z]\.)?\d+(?:\.\d+)*|[A-Z](?:\.\d+)+"  # 2, 2.7, A.4
+_ONE = rf"(?:§[ \t]*(?:{_SEC})|[A-Z]\.\d+(?:\.\d+)*)"  # §2.7, or a bare lettered A.4
+_SPAN = rf"{_ONE}(?:[ \t]*[-–][ \t]*(?:{_SEC}))?"  # §2.2–2.3
+_CITATION = re.compile(
+    r"(?<![\w./~-])(?P<path>(?:~|\.{1,2})?/?(?:[\w.-]+/)*[\w-][\w.-]*\.md)(?![\w/-])"
+    # sections may follow on the next line of a docstring or comment; lists take , / and &
+    rf"(?P<secs>(?:[ \t]*\n[ \t]*#?)?[ \t]*{_SPAN}(?:[ \t]*(?:,|/|and|&)[ \t]*{_SPAN})*)?"
+)
+_SEC_TOKEN = re.compile(_SEC)
+_HEADING = re.compile(rf"^#{{1,6}}[ \t]+(?:Part[ \t]+)?§?(?P<id>{_SEC})(?=[.:)]?(?:[ \t]|$))", re.M)
+#: Files the code writes, named in docstrings and strings: not citations. A placeholder folder such as
+#: ``RUN/report.md`` or ``OUT/results.md`` may precede them.
+OUTPUT_MD = {"report.md", "results.md"}
+
+
+def _sections(doc: Path) -> set[str]:
+    return {m["id"] for m in _HEADING.finditer(doc.read_text())}
+
+
+def _citation_problems(text: str, root: Path = ROOT) -> list[str]:
+    """One line per citation in ``text`` whose file is not in the repository under ``root`` or whose
+    section is not a heading of that file."""
+    problems = []
+    for m in _CITATION.finditer(text):
+        path, secs = m["path"], m["secs"] or ""
+        parent, _, name = path.rpartition("/")
+        if name in OUTPUT_MD and (not parent or parent.isupper()):
+            continue
+        cited = f"{path}{secs}".replace("\n", " ")
+        doc = (root / path).resolve()
+        if path.startswith(("/", "~")) or not doc.is_relative_to(root.resolve()) or not doc.is_file():
+            problems.append(f"{cited}: {path} is not a file of the repository")
+            continue
+        missing = [s for s in _SEC_TOKEN.findall(secs) if s not in _sections(doc)]
+        if missing:
+            problems.append(f"{cited}: {path} has no section {', '.join(missing)}")
+    return problems
+
+
+def test_citation_check_catches_what_it_should() -> None:
+    bad = [
+        "see calvin.md §2.7",  # a bare name: not a repo-relative file
+        "(bridge_policy.md B.2)",  # lettered section, file not at the root
+        "docs/bridge_policy.md A.4",  # a bare lettered section is checked too: docs/ numbers them
+        "../shared/reference/metrics.md §4.2",  # outside the repository
+        "/work/shared/reference/calvin.md",  # absolute
+        "docs/calvin.md §9.9",  # no such section
+        "docs/calvin.md §2.2–9.3",  # second end of a range
+        "docs/calvin.md §3.3, §9.9",  # second of a list
+        "docs/calvin.md §2.2/§9.4",
+        "# docs/calvin.md\n# §9.4",  # split across comment lines
+        "docs/nothing.md",
+    ]
+    for text in bad:
+        assert len(_citation_problems(text)) == 1, text
+    good = "docs/calvin.md §2.7; docs/calvin.md §2.2–2.3, §3.9; RUN/report.md; results.md; datasets/teleop.md"
+    assert _citation_problems(good) == []
+
+
+def test_code_cites_only_documents_and_sections_that_exist() -> None:
+    """Every ``*.md`` the package cites (comments, docstrings, strings) is a file of the repository, and
+    each ``§`` section after it is a heading there (docs/ restates the reference notes)."""
+    problems = [
+        f"{p.relative_to(PKG)}: {problem}"
+        for p in sorted(PKG.rglob("*.py"))
+        for problem in _citation_problems(p.read_text())
+    ]
+    assert not problems, "\n".join(problems)
+
+
+# --- Function size (issue 25, item 6) ----------------------------------------------------------------
+
+#: A function (or method) longer than this carries `# size: <why>` on its `def` line or on the line
+#: right above it (above its decorators, when it has some).
+MAX_FUNCTION_LINES = 120
+
+
+def _has_size_reason(line: str) -> bool:
+    _, note, reason = line.partition(SIZE_NOTE)
+    return bool(note) and bool(reason.strip())
+
+
+def _long_functions(source: str) -> list[str]:
+    """``name:line (N lines)`` for each function of ``source`` over MAX_FUNCTION_LINES without a reason."""
+    lines = source.splitlines()
+    out = []
+    for node in ast.walk(ast.parse(source)):
+        if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            continue
+        length = node.end_lineno - node.lineno + 1
+        if length <= MAX_FUNCTION_LINES:
+            continue
+        first = min([node.lineno, *(d.lineno for d in node.decorator_list)])
+        above = lines[first - 2].strip() if first > 1 else ""
+        def_line = lines[node.lineno - 1]
+        if not (above.startswith(SIZE_NOTE) and _has_size_reason(above)) and not _has_size_reason(def_line):
+            out.append(f"{node.name}:{node.lineno} ({length} lines)")
+    return out
+
+
+def test_function_size_check_catches_what_it_should() -> None:
+    body = "    x = 1\n" * MAX_FUNCTION_LINES  # with the def line: one line too many
+    assert _long_functions(f"def f():\n{body}") == [f"f:1 ({MAX_FUNCTION_LINES + 1} lines)"]
+    assert _long_functions(f"def f():\n{body[10:]}") == []  # exactly MAX_FUNCTION_LINES
+    assert _long_functions(f"# size: one table, kept whole\ndef f():\n{body}") == []
+    assert _long_functions(f"def f():  # size: one table, kept whole\n{body}") == []
+    assert _long_functions(f"# size: one table\n@decorator\n@other(1)\ndef f():\n{body}") == []
+    assert len(_long_functions(f"@decorator\n# size: between decorators\ndef f():\n{body}")) == 1
+    assert len(_long_functions(f"# size:\ndef f():\n{body}")) == 1  # a reason is required
+    assert len(_long_functions(f"# size: far away\n\ndef f():\n{body}")) == 1
+    nested = "class C:\n    async def m(self):\n" + "        x = 1\n" * MAX_FUNCTION_LINES
+    assert _long_functions(nested) == [f"m:2 ({MAX_FUNCTION_LINES + 1} lines)"]
+
+
+def test_long_functions_say_why() -> None:
+    """A function over MAX_FUNCTION_LINES lines is split, or says why not in a `# size:` comment."""
+    offenders = [
+        f"{p.relative_to(PKG)}:{f}" for p in sorted(PKG.rglob("*.py")) for f in _long_functions(p.read_text())
+    ]
+    assert not offenders, f"split these or add a '{SIZE_NOTE} <why>' line above the def: {offenders}"

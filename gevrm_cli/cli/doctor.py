@@ -21,7 +21,7 @@ import typer
 from gevrm_cli.cli.console import c_stdout_to_stderr, err, out
 from gevrm_cli.cli.options import JsonOpt
 
-# File names from metrics.md §5 (what each metric's reference implementation downloads).
+# File names from docs/metrics.md §5 (what each metric's reference implementation downloads).
 METRIC_WEIGHTS: dict[str, list[tuple[str, str]]] = {
     "fid": [
         ("pt_inception-2015-12-05-6726825d.pth", "https://github.com/mseitzer/pytorch-fid/releases/download/fid_weights/pt_inception-2015-12-05-6726825d.pth"),

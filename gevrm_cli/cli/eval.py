@@ -30,6 +30,7 @@ def _doc(name: str) -> str:
     return field_help(EvalConfig, name)
 
 
+# size: a Typer command: its 34 options, the --help examples and their mapping onto EvalConfig
 def eval_cmd(
     policy: Annotated[Optional[str], typer.Option("--policy", "-p", help=_doc("policy"))] = None,
     checkpoint: Annotated[Optional[str], typer.Option("--checkpoint", help=_doc("checkpoint"))] = None,
@@ -136,6 +137,8 @@ def eval_cmd(
       gevrm eval --policy random --chains 20 --perturb rotation,rotation+noise --severity all \\
           --relative-to runs/eval_ref/results.json     # severity table, mCE, OUT/robustness.png
       gevrm eval --policy random --chains 20 --perturb scene,camera+noise --severity 2-4  # builtin env only
+      gevrm eval --policy expert --chains 4 --perturb robot-init,instruction,object-swap --severity 1,3,5
+      gevrm eval --policy expert --chains 10 --perturb profile   # every axis at 1, 3, 5: one table, one figure
       gevrm eval --env calvin --calvin-root task_D_D --calvin-python ~/calvin/.venv/bin/python --chain-ids 13,40-59
       gevrm eval --policy ws://127.0.0.1:8000 --action-chunk 4 --chains 10  # an openpi-protocol server
       gevrm eval --policy gevrm --checkpoint gevrm.yaml --envs-per-worker 8  # one batched forward per step

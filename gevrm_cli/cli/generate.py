@@ -67,6 +67,9 @@ def generate(
     batch_size: Annotated[int, typer.Option("--batch-size", min=1, help="Clips sampled at once.")] = 4,
     seed: SeedOpt = 0,
     device: Annotated[str, typer.Option("--device", help="cpu, cuda, cuda:1, auto.")] = "auto",
+    precision: Annotated[
+        str, typer.Option("--precision", help="auto (bf16 autocast on CUDA, fp32 on CPU), fp32 or bf16.")
+    ] = "auto",
     no_ema: Annotated[bool, typer.Option("--no-ema", help="Use the raw weights instead of the EMA.")] = False,
     reconstruct: Annotated[
         bool,
@@ -113,6 +116,7 @@ def generate(
         batch_size=batch_size,
         seed=seed,
         device=device,
+        precision=precision,
         ema=not no_ema,
         overwrite=overwrite,
         reconstruct=reconstruct,

@@ -12,7 +12,7 @@ both); --out writes exactly this run.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 from rich.table import Table
@@ -22,12 +22,16 @@ from gevrm_cli.cli.options import DeviceOpt, JsonOpt, SeedOpt
 from gevrm_cli.errors import ConfigError
 from gevrm_cli.locks import output_lock
 
+if TYPE_CHECKING:
+    from gevrm_cli.metrics.run import MetricsResult
+
 
 def _note(message: str) -> None:
     # soft_wrap: one message = one stderr line, whatever the terminal width (logs are grepped).
     err.print(message, soft_wrap=True, highlight=False)
 
 
+# size: a Typer command: most of its lines declare its options and their help; metrics.run does the work
 def metrics(
     generated: Annotated[
         Path,
@@ -122,7 +126,7 @@ def metrics(
         gevrm metrics goals.h5 --weights-dir ~/weights --splits 10 --out runs/metrics.json
         gevrm metrics gen/ --reference gt/ --metrics lpips,ssim,psnr --per-timestep --json
     """
-    from gevrm_cli.metrics.report import LABELS, merge_results, table_row
+    from gevrm_cli.metrics.report import merge_results
     from gevrm_cli.metrics.run import MetricsConfig, compute_metrics
     from gevrm_cli.utils import run_metadata, to_json_text, write_json
 
@@ -174,18 +178,36 @@ def metrics(
         _note(wrote)
         return
 
+    _print_tables(result, generated.name, cfg.exclude_cond_frames, per_timestep)
+    for msg in result.lossy:
+        _note(f"[yellow]note:[/yellow] lossy input — {msg}; pixel metrics include compression error")
+    for msg in result.warnings:
+        _note(f"[yellow]warning:[/yellow] {msg}")
+    unverified = [w["file"] for ws in result.weights.values() for w in ws if w["file"] in cfg.skip_hash_files]
+    if unverified:
+        _note(
+            f"[yellow]warning:[/yellow] unverified weights ({', '.join(unverified)}): these numbers are not "
+            "comparable with published ones"
+        )
+    _note(wrote)
+
+
+def _print_tables(result: MetricsResult, name: str, exclude_cond: bool, per_timestep: bool) -> None:
+    """The summary table (mean ± std per metric) and, when asked, the per-timestep one."""
+    from gevrm_cli.metrics.report import LABELS, table_row
+
     header, row = table_row(result.summaries)
     table = Table(title="Goal generation quality (mean ± std)", title_justify="left")
     table.add_column("Input", style="bold")
     for h in header:
         table.add_column(h, justify="right")
-    table.add_row(generated.name, *row)
+    table.add_row(name, *row)
     c = result.counts
     table.caption = (
         f"N = {c['n_videos']} videos × {c['evaluated_frames']} frames scored "
         f"({c['frames_per_video']} per video, {c['condition_frames']} condition "
         f"frame{'' if c['condition_frames'] == 1 else 's'} "
-        f"{'excluded' if cfg.exclude_cond_frames else 'included'}), {c['resolution'][0]}×{c['resolution'][1]}"
+        f"{'excluded' if exclude_cond else 'included'}), {c['resolution'][0]}×{c['resolution'][1]}"
     )
     table.caption_justify = "left"
     out.print(table)
@@ -203,14 +225,3 @@ def metrics(
                 vals.append("—" if v is None else f"{v:.4f}" if abs(v) < 1 else f"{v:.2f}")
             pt.add_row(str(t + result.settings["first_scored_frame"]), *vals)
         out.print(pt)
-    for msg in result.lossy:
-        _note(f"[yellow]note:[/yellow] lossy input — {msg}; pixel metrics include compression error")
-    for msg in result.warnings:
-        _note(f"[yellow]warning:[/yellow] {msg}")
-    unverified = [w["file"] for ws in result.weights.values() for w in ws if w["file"] in cfg.skip_hash_files]
-    if unverified:
-        _note(
-            f"[yellow]warning:[/yellow] unverified weights ({', '.join(unverified)}): these numbers are not "
-            "comparable with published ones"
-        )
-    _note(wrote)

@@ -7,6 +7,7 @@ torchrun --nproc_per_node 2 -m gevrm_cli train planner --recipe ... --data ... -
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -30,12 +31,52 @@ InitOpt = Annotated[
     Optional[Path],
     typer.Option("--init", help="Start from these weights (a checkpoint folder or run folder)."),
 ]
+DryRunOpt = Annotated[
+    bool,
+    typer.Option(
+        "--dry-run",
+        help="Read no data and train nothing: print parameters, optimizer/EMA/checkpoint bytes, activation "
+        "memory with and without checkpointing and per-GPU memory under DDP and FSDP (train/dry_run.py).",
+    ),
+]
+GpusOpt = Annotated[int, typer.Option("--gpus", help="GPUs (processes) the --dry-run estimate assumes.")]
 
 
 def _main() -> bool:
     from gevrm_cli.train.distributed import is_main_process
 
     return is_main_process()
+
+
+def _dry_run(stage: str, cfg: object, gpus: int, as_json: bool) -> None:
+    """Print the --dry-run report of a loaded recipe (no data read, nothing trained)."""
+    from gevrm_cli.errors import ConfigError
+    from gevrm_cli.train import dry_run
+
+    if gpus < 1:
+        raise ConfigError("--gpus", gpus, "must be >= 1")
+    report = (dry_run.planner_dry_run if stage == "planner" else dry_run.policy_dry_run)(cfg, gpus)
+    if as_json:
+        out.print_json(to_json_text(report))
+        return
+    from rich.table import Table
+
+    table = Table(title=f"gevrm train {stage} --dry-run", show_header=False, title_justify="left")
+    table.add_column("key", style="bold")
+    table.add_column("value")
+    for title, rows in dry_run.text_sections(report):
+        table.add_row(f"[cyan]{title}[/cyan]", "")
+        for k, v in rows.items():
+            table.add_row(f"  {k}", v)
+        table.add_section()
+    out.print(table)
+
+
+def _need_data(data: Optional[Path]) -> None:
+    from gevrm_cli.errors import ConfigError
+
+    if data is None:
+        raise ConfigError("--data", None, "a dataset is required (or pass --dry-run to estimate memory)")
 
 
 def _render(title: str, summary: dict, as_json: bool) -> None:
@@ -77,13 +118,16 @@ def vae(
     cfg = _apply_train(cfg, fixed_train, out_dir, resume, overwrite)
     # Rank 0 locks the run folder before --overwrite deletes or --resume reads anything.
     with output_lock(cfg.train.out), progress("step", enabled=not as_json and _main()) as bar:
+        _say_batch(cfg.train)
         result = train_vae(cfg, progress=bar)
     _render("gevrm train vae", result.summary(), as_json)
 
 
 @app.command("planner")
 def planner(
-    data: Annotated[Path, typer.Option("--data", help="A gevrm HDF5 dataset (or `gevrm encode` latents).")],
+    data: Annotated[
+        Optional[Path], typer.Option("--data", help="A gevrm HDF5 dataset (or `gevrm encode` latents).")
+    ] = None,
     vae_ckpt: Annotated[
         Optional[Path],
         typer.Option("--vae", help="VAE checkpoint from `gevrm train vae` (not needed with latents)."),
@@ -97,6 +141,8 @@ def planner(
     device: TrainDeviceOpt = None,
     resume: ResumeOpt = False,
     overwrite: OverwriteTrainOpt = False,
+    dry_run: DryRunOpt = False,
+    gpus: GpusOpt = 1,
     as_json: JsonOpt = False,
 ) -> None:
     """Train the behavior planner (text- and frame-conditioned video DiT) with the rectified-flow loss.
@@ -105,22 +151,29 @@ def planner(
         gevrm train planner --recipe recipes/minicalvin/planner.yaml --data mini.h5 --vae runs/vae --out runs/planner
         gevrm train planner --recipe recipes/calvin_abc_d/planner.yaml --data calvin_abc.h5 --vae runs/vae \\
             --set train.sharding=fsdp
+        gevrm train planner --recipe recipes/calvin_abc_d/planner.yaml --dry-run --gpus 8
     """
     from gevrm_cli.config import load_config
     from gevrm_cli.train.planner import PlannerTrainConfig, train_planner
+
+    if not dry_run:
+        _need_data(data)
 
     fixed_train = {k: v for k, v in {"steps": steps, "seed": seed, "device": device}.items() if v is not None}
     cfg = load_config(
         PlannerTrainConfig,
         recipe,
         overrides,
-        data=str(data),
+        data=str(data) if data else None,
         vae=str(vae_ckpt) if vae_ckpt else None,
         init=str(init) if init else None,
     )
+    if dry_run:  # the recipe's architecture and shapes (a --vae/--init checkpoint is not read)
+        return _dry_run("planner", cfg, gpus, as_json)
     cfg = _apply_train(cfg, fixed_train, out_dir, resume, overwrite)
     # Rank 0 locks the run folder before --overwrite deletes or --resume reads anything.
     with output_lock(cfg.train.out), progress("step", enabled=not as_json and _main()) as bar:
+        _say_batch(cfg.train)
         result = train_planner(cfg, progress=bar)
     _render("gevrm train planner", result.summary(), as_json)
 
@@ -134,7 +187,14 @@ def _apply_train(cfg, fixed: dict, out_dir: Path, resume: bool, overwrite: bool)
     if resume and overwrite:
         raise ConfigError("--resume", True, "cannot be combined with --overwrite")
     train = dataclasses.replace(cfg.train, out=str(out_dir), resume=resume, overwrite=overwrite, **fixed)
+    train.batch_line(int(os.environ.get("WORLD_SIZE", "1")))  # refuses a global_batch_size that cannot split
     return dataclasses.replace(cfg, train=train)
+
+
+def _say_batch(train) -> None:
+    """train.batch_size is per process: say what one optimizer step sees (once the output is ours)."""
+    if _main():
+        err.print(train.batch_line(int(os.environ.get("WORLD_SIZE", "1"))), soft_wrap=True)
 
 
 # --- policy ----------------------------------------------------------------------------------
@@ -142,7 +202,7 @@ def _apply_train(cfg, fixed: dict, out_dir: Path, resume: bool, overwrite: bool)
 
 @app.command("policy")
 def policy(
-    data: TrainDataOpt,
+    data: Annotated[Optional[Path], typer.Option("--data", help="A gevrm HDF5 dataset.")] = None,
     recipe: RecipeOpt = None,
     overrides: SetOpt = None,
     out_dir: OutOpt = Path("runs/policy"),
@@ -160,6 +220,8 @@ def policy(
     device: TrainDeviceOpt = None,
     resume: ResumeOpt = False,
     overwrite: OverwriteTrainOpt = False,
+    dry_run: DryRunOpt = False,
+    gpus: GpusOpt = 1,
     as_json: JsonOpt = False,
 ) -> None:
     """Train the goal-guided policy: state alignment (J_ψ) + diffusion (or MLP) action head (J_φ).
@@ -169,22 +231,29 @@ def policy(
         gevrm train policy --recipe recipes/calvin_abc_d/policy.yaml --data calvin_abc.h5 --set model.sa_lambda=0
         gevrm train policy --recipe recipes/minicalvin/policy.yaml --data mini.h5 --val-data heldout.h5
         torchrun --nproc_per_node 2 -m gevrm_cli train policy --recipe recipes/minicalvin/policy.yaml --data mini.h5
+        gevrm train policy --recipe recipes/calvin_abc_d/policy.yaml --dry-run --gpus 8
     """
     from gevrm_cli.config import load_config
     from gevrm_cli.train.policy import PolicyTrainConfig, train_policy
+
+    if not dry_run:
+        _need_data(data)
 
     fixed_train = {k: v for k, v in {"steps": steps, "seed": seed, "device": device}.items() if v is not None}
     cfg = load_config(
         PolicyTrainConfig,
         recipe,
         overrides,
-        data=str(data),
+        data=str(data) if data else None,
         init=str(init) if init else None,
         val_data=str(val_data) if val_data else None,
     )
+    if dry_run:
+        return _dry_run("policy", cfg, gpus, as_json)
     cfg = _apply_train(cfg, fixed_train, out_dir, resume, overwrite)
     # Rank 0 locks the run folder before --overwrite deletes or --resume reads anything.
     with output_lock(cfg.train.out), progress("step", enabled=not as_json and _main()) as bar:
+        _say_batch(cfg.train)
         result = train_policy(cfg, progress=bar)
     _render("gevrm train policy", result.summary(), as_json)
 

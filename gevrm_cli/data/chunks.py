@@ -6,8 +6,7 @@ compressed here and stored with ``write_direct_chunk``) is :mod:`gevrm_cli.data.
 Why not h5py: a hyperslab read through HDF5 copies every chunk three times (file → filter buffer
 → chunk cache → the selection) under HDF5's global lock. Here a chunk is read once (from the page
 cache, through the memory map), decompressed once into a reused chunk-sized scratch buffer, and
-split from there into the output while it is still in cache. bench/README.md has the measured
-costs.
+split from there into the output while it is still in cache (figures: bench/README.md §2.1).
 
 Only layouts whose bytes are plain frames are read this way: contiguous storage, or chunks of
 whole frames ``(c, H, W, C)`` that are stored raw or through the Blosc filter (id 32001; any
@@ -206,10 +205,8 @@ class DirectCamera:
     def read_chw(self, start: int, count: int, step: int = 1) -> np.ndarray:
         """uint8 (count, C, H, W) for rows start, start+step, ...: each chunk is split into the
         output straight from the memory map (stored raw) or from the chunk-sized scratch it was
-        decompressed into, while those bytes are still in cache. Decompressing the whole window
-        into a buffer first and splitting it after read every byte from RAM twice: 0.24-0.28x a
-        memcpy uncompressed and 0.17x for LZ4, against 0.49-0.50x and 0.22-0.28x this way
-        (bench_loader.py, in-process, the same runs)."""
+        decompressed into, while those bytes are still in cache. Staging the whole window first
+        and splitting it after reads every byte from RAM twice (bench/README.md §2.1)."""
         h, w, c = self.frame
         out = np.empty((count, c, h, w), np.uint8)
         for o, frames, _ in self._pieces(start, count, step):

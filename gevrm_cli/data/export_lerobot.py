@@ -1,4 +1,4 @@
-"""A gevrm HDF5 dataset → a LeRobotDataset v3.0 folder (layout: ecosystem.md §1.3).
+"""A gevrm HDF5 dataset → a LeRobotDataset v3.0 folder (layout: docs/ecosystem.md §1).
 
     export_lerobot("calvin_d.h5", "calvin_d_lerobot", LeRobotExportOptions())
 
@@ -19,14 +19,15 @@ episode. Each frame's task is the instruction of the language window covering it
 starts last when windows overlap; ``""`` where none does).
 
 Video: LeRobot encodes AV1 (libsvtav1) through PyAV. OpenCV's bundled FFmpeg here has no AV1 or
-H.264 encoder; it offers MPEG-4 Part 2 (``mp4v``, fast, ~38 dB on rendered scenes) and VP9 (``vp09``,
-~1.5 dB better but 20-40× slower to encode). Both decode with torchcodec/PyAV/OpenCV, so LeRobot
-reads either; mp4v is the default. ``lerobot-edit-dataset --operation.type=reencode_videos``
+H.264 encoder; it offers MPEG-4 Part 2 (``mp4v``, fast) and VP9 (``vp09``, a little sharper but much
+slower to encode; figures in bench/README.md §2.11). Both decode with torchcodec/PyAV/OpenCV, so
+LeRobot reads either; mp4v is the default. ``lerobot-edit-dataset --operation.type=reencode_videos``
 re-encodes to AV1 where PyAV has it.
 
 The folder is written as ``<out>.partial`` and renamed at the end.
 """
 
+# size: the whole v3.0 exporter in one place: layout, stats, the episode writer and meta/*.json
 from __future__ import annotations
 
 import json
@@ -254,10 +255,53 @@ def _write(
     pq: Any,
     bar: Progress,
 ) -> dict[str, Any]:
+    arrays, dtypes = _low_dim_arrays(ds, names)
+    episodes = _EpisodeWriter(ds, root, names, arrays, cams, fps, opts.video_codec, pa, pq)
+    bar.start(ds.n_frames, f"export {ds.path.name} → LeRobot v3.0")
+    try:
+        for e in range(ds.n_episodes):
+            bar.advance(episodes.write(e))
+    finally:
+        episodes.close()
+
+    ep_path = root / EPISODES_PATH.format(chunk_index=0, file_index=0)
+    ep_path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.Table.from_pylist(episodes.rows), str(ep_path), compression="snappy")
+    tasks_list = sorted(episodes.task_ids, key=episodes.task_ids.__getitem__)
+    pq.write_table(_tasks_table(pa, tasks_list), str(root / "meta" / "tasks.parquet"))
+    features, stats = _features_and_stats(ds, names, arrays, dtypes, cams, fps, opts, episodes)
+    info_json = {
+        "codebase_version": CODEBASE_VERSION,
+        "fps": fps,
+        "features": features,
+        "total_episodes": ds.n_episodes,
+        "total_frames": ds.n_frames,
+        "total_tasks": len(tasks_list),
+        "chunks_size": CHUNKS_SIZE,
+        "data_files_size_in_mb": DATA_FILE_MB,
+        "video_files_size_in_mb": VIDEO_FILE_MB,
+        "data_path": DATA_PATH,
+        "video_path": VIDEO_PATH if cams else None,
+        "robot_type": robot_type,
+        "splits": {"train": f"0:{ds.n_episodes}"},
+    }
+    (root / "meta" / "info.json").write_text(json.dumps(info_json, indent=4))
+    (root / "meta" / "stats.json").write_text(json.dumps(stats, indent=4))
+    data_files = episodes.data_files
+    return {
+        "episodes": ds.n_episodes,
+        "frames": ds.n_frames,
+        "tasks": len(tasks_list),
+        "features": {lk: k for k, lk in names.items()},
+        "cameras": {c: video_key(c) for c in cams},
+        "video_codec": VIDEO_CODECS[opts.video_codec],
+        "data_files": data_files.chunk * CHUNKS_SIZE + data_files.file + 1,
+    }
+
+
+def _low_dim_arrays(ds: GevrmFile, names: dict[str, str]) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """The exported per-frame arrays (floats as float32) and the dtype each is declared with."""
     g = ds.f[S.FRAMES]
-    n_eps = ds.n_episodes
-    has_ts = S.TIMESTAMP in ds.keys
-    task_ids: dict[str, int] = {}
     arrays = {k: g[k][...] for k in names}  # low-dim arrays are small next to the cameras
     dtypes = {
         k: ("float32" if np.issubdtype(a.dtype, np.floating) else str(a.dtype)) for k, a in arrays.items()
@@ -265,94 +309,141 @@ def _write(
     for k, a in arrays.items():
         if np.issubdtype(a.dtype, np.floating):
             arrays[k] = a.astype(np.float32)
-    data_files, video_files = _Files(DATA_FILE_MB), {c: _Files(VIDEO_FILE_MB) for c in cams}
-    pq_writer: Any = None
-    vwriters: dict[str, _VideoWriter] = {}
-    episode_rows: list[dict[str, Any]] = []
-    all_ts, all_fi, all_ti = [], [], []
-    bar.start(ds.n_frames, f"export {ds.path.name} → LeRobot v3.0")
-    try:
-        for e in range(n_eps):
-            s0, n = int(ds.episode_starts[e]), int(ds.episode_lengths[e])
-            tasks = frame_tasks(ds, s0, n)
-            for t in tasks:
-                task_ids.setdefault(t, len(task_ids))
-            ti = np.asarray([task_ids[t] for t in tasks], np.int64)
-            ts = (
-                g[S.TIMESTAMP][s0 : s0 + n].astype(np.float32)
-                if has_ts
-                else (np.arange(n) / fps).astype(np.float32)
-            )
-            fi = np.arange(n, dtype=np.int64)
-            cols = {names[k]: _column(pa, arrays[k][s0 : s0 + n]) for k in names}
-            cols.update(
-                {
-                    "timestamp": pa.array(ts),
-                    "frame_index": pa.array(fi),
-                    "episode_index": pa.array(np.full(n, e, np.int64)),
-                    "index": pa.array(np.arange(s0, s0 + n, dtype=np.int64)),
-                    "task_index": pa.array(ti),
-                }
-            )
-            table = pa.table(cols)
-            if not data_files.room_for(table.nbytes):
-                pq_writer.close()
-                pq_writer = None
-                data_files.next()
-            if pq_writer is None:
-                p = root / DATA_PATH.format(chunk_index=data_files.chunk, file_index=data_files.file)
-                p.parent.mkdir(parents=True, exist_ok=True)
-                pq_writer = pq.ParquetWriter(str(p), table.schema, compression="snappy", use_dictionary=True)
-            pq_writer.write_table(table)  # one row group per episode, as LeRobot writes
-            row: dict[str, Any] = {
-                "episode_index": e,
-                "tasks": list(dict.fromkeys(tasks)),
-                "length": n,
-                "data/chunk_index": data_files.chunk,
-                "data/file_index": data_files.file,
-                "dataset_from_index": s0,
-                "dataset_to_index": s0 + n,
+    return arrays, dtypes
+
+
+class _EpisodeWriter:
+    """Appends episodes to the data parquet and camera mp4 files, rolling them over at LeRobot's size
+    limits, and keeps each episode's metadata row and the implicit columns (for the stats)."""
+
+    def __init__(
+        self,
+        ds: GevrmFile,
+        root: Path,
+        names: dict[str, str],
+        arrays: dict[str, np.ndarray],
+        cams: list[str],
+        fps: int,
+        video_codec: str,
+        pa: Any,
+        pq: Any,
+    ) -> None:
+        self.ds, self.root, self.names, self.arrays, self.cams = ds, root, names, arrays, cams
+        self.fps, self.video_codec, self.pa, self.pq = fps, video_codec, pa, pq
+        self.data_files, self.video_files = _Files(DATA_FILE_MB), {c: _Files(VIDEO_FILE_MB) for c in cams}
+        self.pq_writer: Any = None
+        self.vwriters: dict[str, _VideoWriter] = {}
+        self.task_ids: dict[str, int] = {}
+        self.rows: list[dict[str, Any]] = []
+        self.all_ts: list[np.ndarray] = []
+        self.all_fi: list[np.ndarray] = []
+        self.all_ti: list[np.ndarray] = []
+
+    def write(self, e: int) -> int:
+        """Write episode ``e``; returns its frame count."""
+        ds, names, pa = self.ds, self.names, self.pa
+        s0, n = int(ds.episode_starts[e]), int(ds.episode_lengths[e])
+        tasks = frame_tasks(ds, s0, n)
+        for t in tasks:
+            self.task_ids.setdefault(t, len(self.task_ids))
+        ti = np.asarray([self.task_ids[t] for t in tasks], np.int64)
+        ts = (
+            ds.f[S.FRAMES][S.TIMESTAMP][s0 : s0 + n].astype(np.float32)
+            if S.TIMESTAMP in ds.keys
+            else (np.arange(n) / self.fps).astype(np.float32)
+        )
+        fi = np.arange(n, dtype=np.int64)
+        cols = {names[k]: _column(pa, self.arrays[k][s0 : s0 + n]) for k in names}
+        cols.update(
+            {
+                "timestamp": pa.array(ts),
+                "frame_index": pa.array(fi),
+                "episode_index": pa.array(np.full(n, e, np.int64)),
+                "index": pa.array(np.arange(s0, s0 + n, dtype=np.int64)),
+                "task_index": pa.array(ti),
             }
-            data_files.bytes += table.nbytes
-            for c in cams:
-                frames = ds.read_frames(c, s0, s0 + n)
-                vf = video_files[c]
-                key = video_key(c)
-                if not vf.room_for(frames.nbytes // 20):  # rough mp4 size: ~20x smaller than raw
-                    vwriters.pop(c).close()
-                    vf.next()
-                if c not in vwriters:
-                    p = root / VIDEO_PATH.format(video_key=key, chunk_index=vf.chunk, file_index=vf.file)
-                    vwriters[c] = _VideoWriter(p, opts.video_codec, fps, frames.shape[1:3])
-                vwriters[c].write(frames)
-                row[f"videos/{key}/chunk_index"] = vf.chunk
-                row[f"videos/{key}/file_index"] = vf.file
-                row[f"videos/{key}/from_timestamp"] = vf.frames / fps
-                row[f"videos/{key}/to_timestamp"] = (vf.frames + n) / fps
-                vf.frames += n
-                vf.bytes += frames.nbytes // 20
-            bar.advance(n)
-            row["meta/episodes/chunk_index"] = 0
-            row["meta/episodes/file_index"] = 0
-            for k in names:
-                for stat, v in _stats(arrays[k][s0 : s0 + n].reshape(n, -1)).items():
-                    row[f"stats/{names[k]}/{stat}"] = v
-            episode_rows.append(row)
-            all_ts.append(ts)
-            all_fi.append(fi)
-            all_ti.append(ti)
-    finally:
-        if pq_writer is not None:
-            pq_writer.close()
-        for w in vwriters.values():
+        )
+        table = pa.table(cols)
+        self._append_table(table)
+        row: dict[str, Any] = {
+            "episode_index": e,
+            "tasks": list(dict.fromkeys(tasks)),
+            "length": n,
+            "data/chunk_index": self.data_files.chunk,
+            "data/file_index": self.data_files.file,
+            "dataset_from_index": s0,
+            "dataset_to_index": s0 + n,
+        }
+        self.data_files.bytes += table.nbytes
+        for c in self.cams:
+            row.update(self._append_video(c, s0, n))
+        row["meta/episodes/chunk_index"] = 0
+        row["meta/episodes/file_index"] = 0
+        for k in names:
+            for stat, v in _stats(self.arrays[k][s0 : s0 + n].reshape(n, -1)).items():
+                row[f"stats/{names[k]}/{stat}"] = v
+        self.rows.append(row)
+        self.all_ts.append(ts)
+        self.all_fi.append(fi)
+        self.all_ti.append(ti)
+        return n
+
+    def _append_table(self, table: Any) -> None:
+        """Add one episode's rows (one row group, as LeRobot writes), in a new file when it would not fit."""
+        if not self.data_files.room_for(table.nbytes):
+            self.pq_writer.close()
+            self.pq_writer = None
+            self.data_files.next()
+        if self.pq_writer is None:
+            p = self.root / DATA_PATH.format(
+                chunk_index=self.data_files.chunk, file_index=self.data_files.file
+            )
+            p.parent.mkdir(parents=True, exist_ok=True)
+            self.pq_writer = self.pq.ParquetWriter(
+                str(p), table.schema, compression="snappy", use_dictionary=True
+            )
+        self.pq_writer.write_table(table)
+
+    def _append_video(self, c: str, s0: int, n: int) -> dict[str, Any]:
+        """Add frames ``s0:s0+n`` of camera ``c`` to its mp4; returns the episode row's video fields."""
+        frames = self.ds.read_frames(c, s0, s0 + n)
+        vf = self.video_files[c]
+        key = video_key(c)
+        if not vf.room_for(frames.nbytes // 20):  # rough mp4 size: ~20x smaller than raw
+            self.vwriters.pop(c).close()
+            vf.next()
+        if c not in self.vwriters:
+            p = self.root / VIDEO_PATH.format(video_key=key, chunk_index=vf.chunk, file_index=vf.file)
+            self.vwriters[c] = _VideoWriter(p, self.video_codec, self.fps, frames.shape[1:3])
+        self.vwriters[c].write(frames)
+        fields = {
+            f"videos/{key}/chunk_index": vf.chunk,
+            f"videos/{key}/file_index": vf.file,
+            f"videos/{key}/from_timestamp": vf.frames / self.fps,
+            f"videos/{key}/to_timestamp": (vf.frames + n) / self.fps,
+        }
+        vf.frames += n
+        vf.bytes += frames.nbytes // 20
+        return fields
+
+    def close(self) -> None:
+        if self.pq_writer is not None:
+            self.pq_writer.close()
+        for w in self.vwriters.values():
             w.close()
 
-    ep_path = root / EPISODES_PATH.format(chunk_index=0, file_index=0)
-    ep_path.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.Table.from_pylist(episode_rows), str(ep_path), compression="snappy")
-    tasks_list = sorted(task_ids, key=task_ids.__getitem__)
-    pq.write_table(_tasks_table(pa, tasks_list), str(root / "meta" / "tasks.parquet"))
 
+def _features_and_stats(
+    ds: GevrmFile,
+    names: dict[str, str],
+    arrays: dict[str, np.ndarray],
+    dtypes: dict[str, str],
+    cams: list[str],
+    fps: int,
+    opts: LeRobotExportOptions,
+    episodes: _EpisodeWriter,
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """info.json's ``features`` and stats.json: low-dim arrays, cameras, then the implicit columns."""
     features: dict[str, Any] = {}
     for k, lk in names.items():
         shape = list(arrays[k].shape[1:]) or [1]
@@ -379,38 +470,13 @@ def _write(
         idx = sample_rows(ds.n_frames, IMAGE_STATS_FRAMES)
         stats[video_key(c)] = _image_stats(ds.read_frame_rows(c, idx))
     implicit = {
-        "timestamp": ("float32", np.concatenate(all_ts)),
-        "frame_index": ("int64", np.concatenate(all_fi)),
-        "episode_index": ("int64", np.repeat(np.arange(n_eps), ds.episode_lengths)),
+        "timestamp": ("float32", np.concatenate(episodes.all_ts)),
+        "frame_index": ("int64", np.concatenate(episodes.all_fi)),
+        "episode_index": ("int64", np.repeat(np.arange(ds.n_episodes), ds.episode_lengths)),
         "index": ("int64", np.concatenate([np.arange(s, s + n) for s, n in zip(ds.episode_starts, ds.episode_lengths)])),
-        "task_index": ("int64", np.concatenate(all_ti)),
+        "task_index": ("int64", np.concatenate(episodes.all_ti)),
     }  # fmt: skip
     for k, (dt, v) in implicit.items():
         features[k] = {"dtype": dt, "shape": [1], "names": None}
         stats[k] = _stats(v.reshape(-1, 1))
-    info_json = {
-        "codebase_version": CODEBASE_VERSION,
-        "fps": fps,
-        "features": features,
-        "total_episodes": n_eps,
-        "total_frames": ds.n_frames,
-        "total_tasks": len(tasks_list),
-        "chunks_size": CHUNKS_SIZE,
-        "data_files_size_in_mb": DATA_FILE_MB,
-        "video_files_size_in_mb": VIDEO_FILE_MB,
-        "data_path": DATA_PATH,
-        "video_path": VIDEO_PATH if cams else None,
-        "robot_type": robot_type,
-        "splits": {"train": f"0:{n_eps}"},
-    }
-    (root / "meta" / "info.json").write_text(json.dumps(info_json, indent=4))
-    (root / "meta" / "stats.json").write_text(json.dumps(stats, indent=4))
-    return {
-        "episodes": n_eps,
-        "frames": ds.n_frames,
-        "tasks": len(tasks_list),
-        "features": {lk: k for k, lk in names.items()},
-        "cameras": {c: video_key(c) for c in cams},
-        "video_codec": VIDEO_CODECS[opts.video_codec],
-        "data_files": data_files.chunk * CHUNKS_SIZE + data_files.file + 1,
-    }
+    return features, stats

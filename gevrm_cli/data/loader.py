@@ -2,7 +2,7 @@
 
 A sample is a window of ``window`` frames at ``stride`` inside one episode (never across an
 episode boundary), its per-frame arrays, the language window it lies in, and optionally a future
-frame as the goal (goal relabelling, bridge_policy.md A.4).
+frame as the goal (goal relabelling, docs/bridge_policy.md §1.4).
 
     ds = WindowDataset("calvin_d.h5", window=16, cameras=("rgb_static",), keys=("rel_actions",),
                        goal=GoalSpec("uniform", 1, 32), lang_only=True)
@@ -49,7 +49,7 @@ class GoalSpec:
     goal_select=final show at evaluation."""
     min_offset: int = 0
     """Smallest goal offset. The defaults are SuSIE's CALVIN relabelling, delta_goals [0, 24) (goals 0-23
-    frames ahead, bridge_policy.md A.4), which GEVRM's policy follows (paper Tab. "Goal-guided policy
+    frames ahead, docs/bridge_policy.md §1.4), which GEVRM's policy follows (paper Tab. "Goal-guided policy
     training hyperparameters" = SuSIE's gc_ddpm_bc agent; the paper names no other relabelling)."""
     max_offset: int = 23
     """Largest goal offset (inclusive)."""

@@ -2,9 +2,8 @@
 
 ``np.load`` on an npz opens each member through :mod:`zipfile`, copies it through 256 KB reads
 and parses each ``.npy`` header; for CALVIN's small per-frame files (~15 members,
-``np.savez_compressed``) that overhead was half of the read: 2.9-4.2 ms a frame against 1.7 ms
-here, where inflating the two images alone takes 1.4 ms (same files, same run). Inflating with
-ISA-L (python-isal) instead of zlib brings it to about 1.1 ms.
+``np.savez_compressed``) that overhead was half of the read (bench/README.md §2.5). Members are
+inflated with ISA-L (python-isal) where it is installed, else zlib.
 
 :func:`read_members` reads the file once, walks the central directory with :mod:`struct`,
 inflates the wanted members with :mod:`zlib`, checks their CRC-32 and views the arrays. It
@@ -26,7 +25,7 @@ import numpy as np
 
 from gevrm_cli.errors import DatasetFormatError
 
-try:  # ISA-L's inflate: 1.8x zlib on CALVIN-like frames (248 vs 136 MB/s here), same bytes out
+try:  # ISA-L's inflate: faster than zlib, same bytes out (bench/README.md §2.5)
     from isal.isal_zlib import decompress as _inflate
     from isal.isal_zlib import error as _InflateError
 except ImportError:  # pragma: no cover - isal is a dependency; a platform without its wheel
@@ -57,7 +56,7 @@ def _array(buf: bytes | memoryview, path: Path, name: str) -> np.ndarray:
     try:
         text = bytes(buf[start : start + hlen]).decode("utf8" if major == 3 else "latin1")
         m = _HEADER.match(text)
-        if m:  # the layout numpy writes: a regex reads it 20x faster than literal_eval
+        if m:  # the layout numpy writes: a regex is much faster than literal_eval
             descr, fortran, shape = m[1], m[2] == "True", tuple(int(s) for s in m[3].split(",") if s.strip())
         else:
             header = ast.literal_eval(text)

@@ -6,14 +6,12 @@ shared-memory slots instead of a fresh shared-memory file per batch.
         ...
 
 Why: torch's workers collate every batch into a new shared-memory segment that the kernel must
-allocate and zero page by page, and the main process maps it afresh. On this project's 2-core VM
-that transfer, not reading the data, bounded every loader: a plain copy of 16-frame windows from
-RAM ran at 2700 windows/s in one process and at 270-430 through 1-2 DataLoader workers
-(bench/README.md). Here each worker owns a few slots of one anonymous shared mapping made before
-the workers fork; it stacks the batch straight into a free slot and sends only offsets, shapes and
-dtypes; the main process builds the tensors as views of the slot. A slot is free again when every
-tensor (and view) built from it has been garbage-collected, so a batch stays valid for as long
-as it is referenced, as with DataLoader.
+allocate and zero page by page, and the main process maps it afresh; that transfer, not reading the
+data, bounded every loader (bench/README.md §2.8, §2.1). Here each worker owns a few slots of one
+anonymous shared mapping made before the workers fork; it stacks the batch straight into a free slot
+and sends only offsets, shapes and dtypes; the main process builds the tensors as views of the slot.
+A slot is free again when every tensor (and view) built from it has been garbage-collected, so a
+batch stays valid for as long as it is referenced, as with DataLoader.
 
 Nothing ever waits for a slot: a worker that finds all of its slots still referenced (the
 consumer keeps batches around), or a batch larger than a slot, collates the usual way for that
@@ -286,8 +284,8 @@ _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 def _keep_heap(slot_bytes: int) -> None:
     """glibc returns the top of the heap to the kernel whenever more than twice the last large
     block is free there; a worker freeing a whole batch of samples at once then page-faults every
-    sample of the next batch in again (measured: 8 copied 16-frame windows 9.2 ms with the
-    default, 4.2 ms with the heap kept). Keep up to two slots' worth of freed heap in each worker."""
+    sample of the next batch in again (bench/README.md §2.8). Keep up to two slots' worth of freed
+    heap in each worker."""
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
         libc.mallopt(_M_MMAP_THRESHOLD, 32 << 20)  # glibc's largest: below it, samples share the heap

@@ -39,8 +39,8 @@ def quantiles_linear(x: np.ndarray, qs: tuple[float, ...]) -> np.ndarray:
     """``np.quantile(x, qs, axis=0)`` (its default "linear" method) of an (N, D) float array,
     NaN for columns holding a NaN, as numpy gives.
 
-    Why not np.quantile: it calls np.unique, whose first call imports numpy.ma, 22 ms that were
-    half of an ingest's finalize (every ingest pays it once, while the workers sit idle).
+    Why not np.quantile: it calls np.unique, whose first call imports numpy.ma, a large share of an
+    ingest's finalize, paid while the workers sit idle (bench/README.md §2.6).
     """
     n = len(x)
     pos = np.asarray(qs, np.float64) * (n - 1)

@@ -95,12 +95,12 @@ class DatasetWriter:
         # Per camera: has a nonzero pixel been written (None: unknown, e.g. JPEG bytes)?
         self._nonzero: dict[str, bool | None] = {}
         # Episode and language rows wait here until the next commit: one resize per index
-        # dataset per commit instead of five per row (those resizes were ~8 % of the writer's CPU
-        # in a 2-worker RLDS ingest, where the writer is the serial stage).
+        # dataset per commit instead of five per row (the writer is the serial stage;
+        # bench/README.md §2.6).
         self._pending_eps: list[tuple[int, int, int, str]] = []
         self._pending_lang: list[tuple[int, int, int, str, str]] = []
         # Low-dim frame rows wait too (row, array) per key: a resize and a write per key per
-        # block were ~30 % of the writer's CPU in a 2-worker RLDS ingest of 30-step episodes.
+        # block cost the writer dearly with short episodes (bench/README.md §2.6).
         self._pending_frames: dict[str, list[tuple[int, np.ndarray]]] = {}
         self._pending_bytes = 0
         self._appenders: dict[str, ChunkAppender | None] = {}  # per camera, see ChunkAppender
@@ -186,8 +186,8 @@ class DatasetWriter:
         return out
 
     def _lowdim(self, key: str, value: np.ndarray) -> h5py.Dataset:
-        # Handles are kept: h5py's group lookups and attribute reads were ~15 % of the writer's
-        # CPU with short blocks (a dataset's row shape never changes, so one check suffices).
+        # Handles are kept: h5py's group lookups and attribute reads are costly with short blocks
+        # (bench/README.md §2.6); a dataset's row shape never changes, so one check suffices.
         known = self._handles.get(f"{S.FRAMES}/{key}")
         if known is not None and known[1] == value.shape[1:]:
             return known[0]
@@ -493,7 +493,7 @@ class DatasetWriter:
         step = max(1, int(np.ceil(np.sqrt(h * w / _IMG_STATS_PIXELS))))
         if ds.dtype == np.uint8:
             # Whole-chunk decodes from the file's bytes (finalize flushed them): h5py's strided
-            # single-frame reads cost 4 ms each (a quarter of a 600-frame RLDS ingest's finalize).
+            # single-frame reads are slow (bench/README.md §2.6).
             direct = direct_camera(ds, fmap)
             frames = None
             try:

@@ -197,8 +197,6 @@ def run_stages(
     running stages (they resume on the next run) and raises StageFailedError with its log tail.
     ``launcher`` is the command the stage arguments follow (default: this Python's ``-m gevrm_cli``).
     """
-    from gevrm_cli.children import spawn_child
-
     names = [s.name for s in stages]
     for s in stages:
         missing = [u for u in s.after if u not in names[: names.index(s.name)]]
@@ -207,14 +205,92 @@ def run_stages(
     for sub in ("stages", "logs"):
         (run_dir / sub).mkdir(parents=True, exist_ok=True)
     prefix = list(launcher) if launcher is not None else [sys.executable, "-m", "gevrm_cli"]
-    result = DemoResult(run_dir)
-    finished: dict[str, dict[str, Any]] = {}
-    pending = list(stages)
-    running: dict[str, _Running] = {}
-    concurrent = cpus > 1  # else strictly in plan order
+    sched = _Scheduler(run_dir, stages, on_stage, env, prefix, cpus)
     t_all = time.perf_counter()
+    with _stop_signals() as stop:
+        try:
+            sched.run(stop)
+        finally:
+            sched.kill_running()  # an unexpected error here: do not leave stages behind
+        if sched.pending:  # only when an upstream stage is missing from the plan (checked above)
+            raise GevrmError(f"demo stages never became ready: {[s.name for s in sched.pending]}")
+        stop.raise_if_stopped(run_dir, "after the last stage")
+    result = sched.result
+    order = {n: i for i, n in enumerate(names)}
+    result.stages.sort(key=lambda s: order.get(s.name, len(order)))
+    result.seconds = time.perf_counter() - t_all
+    return result
 
-    def launch(st: Stage, key: str, parts: dict[str, Any], reason: str) -> None:
+
+class _Scheduler:
+    """One ``run_stages`` call's stages, pending, running and finished, and what they reported."""
+
+    def __init__(
+        self,
+        run_dir: Path,
+        stages: list[Stage],
+        on_stage: Callable[[Stage, str, float], None] | None,
+        env: dict[str, str] | None,
+        prefix: list[str],
+        cpus: int,
+    ) -> None:
+        self.run_dir, self.on_stage, self.env, self.prefix, self.cpus = run_dir, on_stage, env, prefix, cpus
+        self.result = DemoResult(run_dir)
+        self.finished: dict[str, dict[str, Any]] = {}
+        self.pending = list(stages)
+        self.running: dict[str, _Running] = {}
+        self.concurrent = cpus > 1  # else strictly in plan order
+
+    def run(self, stop: _StopSignals) -> None:
+        """Start, reuse and reap stages until none is left, the plan is stuck, or a stage fails."""
+        while self.pending or self.running:
+            if stop.signum is not None:
+                what = (
+                    f"during stage {', '.join(repr(n) for n in self.running)} (stage stopped)"
+                    if self.running
+                    else "before stage " + repr(self.pending[0].name)
+                )
+                self.stop_all(stop.signum)
+                stop.raise_if_stopped(self.run_dir, what)
+            st = self.next_ready()
+            if st is not None:
+                self.pending.remove(st)
+                self.start_or_reuse(st)
+                continue
+            if not self.running:
+                break
+            time.sleep(0.1)
+            self.reap(stop)
+
+    def next_ready(self) -> Stage | None:
+        free = self.cpus - sum(r.stage.cpus for r in self.running.values())
+        for st in self.pending:
+            if all(u in self.finished for u in st.after) and (st.cpus <= free or not self.running):
+                return st
+            if not self.concurrent:
+                return None  # strictly in plan order
+        return None
+
+    def start_or_reuse(self, st: Stage) -> None:
+        """Reuse ``st``'s finished record when its key is unchanged, else launch it."""
+        key, parts = stage_key(self.run_dir, st, self.finished)
+        rec = _read(_marker(self.run_dir, st.name))
+        reason = why_stale(rec, key, parts, self.run_dir, st)
+        if not reason and rec is not None:
+            self.finished[st.name] = rec
+            self.result.stages.append(
+                StageResult(st.name, rec.get("command", command_line(st)), float(rec["seconds"]),
+                            "reused", str(self.run_dir / "logs" / f"{st.name}.log"))
+            )  # fmt: skip
+            if self.on_stage:
+                self.on_stage(st, "reused", float(rec["seconds"]))
+        else:
+            self.launch(st, key, parts, "" if rec is None else reason)
+
+    def launch(self, st: Stage, key: str, parts: dict[str, Any], reason: str) -> None:
+        from gevrm_cli.children import spawn_child
+
+        run_dir = self.run_dir
         started = _read(_marker(run_dir, st.name, ".started"))
         same = started is not None and started.get("key") == key
         argv = list(st.argv)
@@ -232,114 +308,72 @@ def run_stages(
         logf.flush()
         threads = str(max(1, st.cpus))
         proc = spawn_child(
-            [*prefix, *argv],
+            [*self.prefix, *argv],
             cwd=run_dir,
             stdout=logf,
             stderr=logf,  # the demo shows one line per running stage; the stage's own output is its log
-            env={**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads, **(env or {})},
+            env={**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads, **(self.env or {})},
         )
-        running[st.name] = _Running(st, proc, logf, time.perf_counter(), key, parts, reason)
-        if on_stage:
-            on_stage(st, "start", 0.0)
+        self.running[st.name] = _Running(st, proc, logf, time.perf_counter(), key, parts, reason)
+        if self.on_stage:
+            self.on_stage(st, "start", 0.0)
 
-    def next_ready() -> Stage | None:
-        free = cpus - sum(r.stage.cpus for r in running.values())
-        for st in pending:
-            if all(u in finished for u in st.after) and (st.cpus <= free or not running):
-                return st
-            if not concurrent:
-                return None  # strictly in plan order
-        return None
+    def reap(self, stop: _StopSignals) -> None:
+        """Record the stages that exited; a failure stops the others and raises StageFailedError."""
+        for name, r in list(self.running.items()):
+            code = r.proc.poll()
+            if code is None:
+                continue
+            del self.running[name]
+            r.logf.close()
+            dt = time.perf_counter() - r.t0
+            log_path = Path(r.logf.name)
+            if code != 0 and stop.signum is not None:
+                self.running[name] = r  # reported by stop_all with the others
+                continue
+            if code != 0:
+                tail = " | ".join(log_path.read_text().strip().splitlines()[-3:])
+                self.result.stages.append(
+                    StageResult(name, command_line(r.stage), dt, "failed", str(log_path), code)
+                )
+                self.stop_all(signal.SIGTERM)
+                raise StageFailedError(name, log_path, code, tail)
+            self.record_done(r, dt, log_path)
 
-    def stop_all(signum: int) -> None:
+    def record_done(self, r: _Running, dt: float, log_path: Path) -> None:
+        name = r.stage.name
+        rec = {
+            "command": command_line(r.stage),
+            "seconds": dt,
+            "outputs": r.stage.outputs,
+            "key": r.key,
+            "parts": r.parts,
+            "outputs_digest": outputs_digest(self.run_dir, r.stage.outputs),
+        }
+        write_json(_marker(self.run_dir, name), rec)
+        self.finished[name] = rec
+        self.result.stages.append(StageResult(name, rec["command"], dt, "done", str(log_path), 0, r.reason))
+        if self.on_stage:
+            self.on_stage(r.stage, "done", dt)
+
+    def stop_all(self, signum: int) -> None:
         from gevrm_cli.children import stop_group
 
         sig = signal.SIGINT if signum == signal.SIGINT else signal.SIGTERM
-        for r in running.values():
+        for r in self.running.values():
             stop_group(r.proc, sig, grace_s=_StopSignals.STAGE_GRACE_S)
             r.logf.close()
-            result.stages.append(
+            self.result.stages.append(
                 StageResult(r.stage.name, command_line(r.stage), time.perf_counter() - r.t0, "interrupted",
                             r.logf.name, r.proc.returncode or -1)
             )  # fmt: skip
-        running.clear()
+        self.running.clear()
 
-    with _stop_signals() as stop:
-        try:
-            while pending or running:
-                if stop.signum is not None:
-                    what = (
-                        f"during stage {', '.join(repr(n) for n in running)} (stage stopped)"
-                        if running
-                        else "before stage " + repr(pending[0].name)
-                    )
-                    stop_all(stop.signum)
-                    stop.raise_if_stopped(run_dir, what)
-                st = next_ready()
-                if st is not None:
-                    pending.remove(st)
-                    key, parts = stage_key(run_dir, st, finished)
-                    rec = _read(_marker(run_dir, st.name))
-                    reason = why_stale(rec, key, parts, run_dir, st)
-                    if not reason and rec is not None:
-                        finished[st.name] = rec
-                        result.stages.append(
-                            StageResult(st.name, rec.get("command", command_line(st)), float(rec["seconds"]),
-                                        "reused", str(run_dir / "logs" / f"{st.name}.log"))
-                        )  # fmt: skip
-                        if on_stage:
-                            on_stage(st, "reused", float(rec["seconds"]))
-                    else:
-                        launch(st, key, parts, "" if rec is None else reason)
-                    continue
-                if not running:
-                    break
-                time.sleep(0.1)
-                for name, r in list(running.items()):
-                    code = r.proc.poll()
-                    if code is None:
-                        continue
-                    del running[name]
-                    r.logf.close()
-                    dt = time.perf_counter() - r.t0
-                    log_path = Path(r.logf.name)
-                    if code != 0 and stop.signum is not None:
-                        running[name] = r  # reported by stop_all with the others
-                        continue
-                    if code != 0:
-                        tail = " | ".join(log_path.read_text().strip().splitlines()[-3:])
-                        result.stages.append(
-                            StageResult(name, command_line(r.stage), dt, "failed", str(log_path), code)
-                        )
-                        stop_all(signal.SIGTERM)
-                        raise StageFailedError(name, log_path, code, tail)
-                    rec = {
-                        "command": command_line(r.stage),
-                        "seconds": dt,
-                        "outputs": r.stage.outputs,
-                        "key": r.key,
-                        "parts": r.parts,
-                        "outputs_digest": outputs_digest(run_dir, r.stage.outputs),
-                    }
-                    write_json(_marker(run_dir, name), rec)
-                    finished[name] = rec
-                    result.stages.append(
-                        StageResult(name, rec["command"], dt, "done", str(log_path), 0, r.reason)
-                    )
-                    if on_stage:
-                        on_stage(r.stage, "done", dt)
-        finally:
-            for r in running.values():  # an unexpected error here: do not leave stages behind
-                from gevrm_cli.children import stop_group
+    def kill_running(self) -> None:
+        from gevrm_cli.children import stop_group
 
-                stop_group(r.proc, signal.SIGTERM, grace_s=2.0)
-        if pending:  # only when an upstream stage is missing from the plan (checked above)
-            raise GevrmError(f"demo stages never became ready: {[s.name for s in pending]}")
-        stop.raise_if_stopped(run_dir, "after the last stage")
-    order = {n: i for i, n in enumerate(names)}
-    result.stages.sort(key=lambda s: order.get(s.name, len(order)))
-    result.seconds = time.perf_counter() - t_all
-    return result
+        for r in self.running.values():
+            stop_group(r.proc, signal.SIGTERM, grace_s=2.0)
 
 
 class _StopSignals:

@@ -48,14 +48,14 @@ class DemoConfig:
     envs_per_worker: int = 4
     """Envs each evaluation worker steps in lockstep (one batched policy forward for all of them)."""
     eval_scene: str = "A"
-    """Scene of the main evaluation (a training scene: the targets of issue 11)."""
+    """Scene of the main evaluation (a training scene; generalisation is what heldout_scene measures)."""
     heldout_scene: str | None = None
     """Also evaluate the oracle-goal and GEVRM policies here (long budget: D, never seen in training)."""
     ep_len: int = 360
     """Steps per subtask in evaluation (CALVIN: 360; --quick uses fewer, labelled in the report)."""
     generate_samples: int = 8
     tables: bool = False
-    """Also run the ablations and sweeps of the paper's tables (recipes/minicalvin/README.md):
+    """Also run the ablations and sweeps of the paper's tables (recipes/README.md):
     no state alignment (λ = 0), the MLP policy, each under the five perturbations, planner sampling
     steps 50/40/30/20/10 (Table 6) and open-loop action steps 1–4 (Table 7) on the noise arm."""
     seed: int = 0
@@ -240,7 +240,7 @@ def write_gevrm_yaml(run_dir: Path, name: str = "gevrm", policy: str = "policy",
     return p
 
 
-# Closed-loop settings of every demo policy (measured choices: README "Results on the embedded benchmark").
+# Closed-loop settings of every demo policy (the comparisons behind them: bench/README.md §2.10).
 # The policy is trained on the language window's last frame as goal (recipes/minicalvin/policy.yaml), so
 # the goal is the plan's last frame: with oracle goals the subtask's final frame, with the planner its
 # last generated frame (17 frames 4 steps apart, 5 of them the condition: 12 x 4 = 48 steps ahead).
@@ -250,14 +250,13 @@ DEMO_AGENT: dict[str, Any] = {
     "goal_frames": 17,
     "goal_select": "final",
     "action_chunk": 1,
-    # Deterministic DDPM sampling (SuSIE's CALVIN eval; Eq. 6 uses 1). Measured with oracle goals on scene
-    # A, 20 chains each: 60 chains/1500 steps 1/20 at 1 vs 5/20 at 0; 120 chains/2000 steps 4/20 vs 3/20.
+    # Deterministic DDPM sampling (SuSIE's CALVIN eval; Eq. 6 uses 1); the recorded 20-chain comparisons
+    # do not separate 0 from 1 (bench/README.md §2.10).
     "temperature": 0.0,
 }
 
-# The state baseline executes its chunks with temporal ensembling (ACT, m = 0.1): measured on scene A,
-# 20 chains, it lifted the first subtask from 7/20 to 12/20; on the visual policy it changed 1/20 to
-# 1/20 and 4/20 to 3/20, so the visual arms execute each chunk's first action (README, Results).
+# The state baseline executes its chunks with temporal ensembling (ACT, m = 0.1), which helped it and
+# not the visual policy, whose arms execute each chunk's first action (bench/README.md §2.10).
 STATE_AGENT: dict[str, Any] = {"goals": "oracle", "ensemble": 0.1}  # no images: no goals are used
 
 # Policies of the paper's Table 2/3 on the embedded benchmark: (eval name, yaml settings, policy run).

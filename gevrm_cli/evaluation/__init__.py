@@ -10,4 +10,7 @@
 * `store`: the records (chains*.jsonl), what --resume reuses, and the config key they are matched by.
 * `runner`: `run_eval(EvalConfig) -> EvalResult`: orchestration over arms, workers and torchrun ranks.
 * `report`: CALVIN's aggregation with Wilson intervals, paired deltas and the paper's tables.
+* `arms`, `robustness`: which perturbations an arm applies at which severity; the severity table, mCE, figure.
+* `start_perturb`, `language`, `chain_axes`, `probes`: the robot-init, object-swap and instruction axes,
+  their per-chain setup, and what they show beyond success (did the policy listen, did it remember).
 """

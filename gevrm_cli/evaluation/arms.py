@@ -20,6 +20,12 @@ severity-0 point of every curve and the control of the paired deltas).
 Seeds: every perturbation of an arm draws from ``SeedSequence(seed, spawn_key=(chain, id))`` with an
 id fixed per perturbation name, never per level or arm, so ``rotation@1`` ... ``rotation@5`` and
 ``rotation+noise`` share the rotation's random stream on a chain (common random numbers).
+
+Three axes are not pictures: ``robot-init`` and ``object-swap`` change the state a chain starts from
+(`evaluation.start_perturb`; ``object-swap`` has no levels and runs once whatever ``--severity``
+lists), ``instruction`` changes what each subtask is told (`evaluation.language`). ``profile`` is every
+axis the env supports at levels 1, 3 and 5 (or ``--severity``'s, when it is not ``paper``) next to the
+clean arm, in LIBERO-Plus's order of dimensions (`PROFILE_GROUPS`).
 """
 
 from __future__ import annotations
@@ -36,10 +42,29 @@ from typing import Any
 import numpy as np
 
 from gevrm_cli.errors import ConfigError
+from gevrm_cli.evaluation.language import INSTRUCTION
+from gevrm_cli.evaluation.start_perturb import OBJECT_SWAP, ROBOT_INIT
 from gevrm_cli.perturb import PAPER, PERTURBATIONS, SEVERITIES, Perturber, check_severity
 
 CAMERAS = {"static": ("rgb_static",), "gripper": ("rgb_gripper",), "both": ("rgb_static", "rgb_gripper")}
 USER_RESAMPLE = "subtask"
+START_KINDS = (ROBOT_INIT, OBJECT_SWAP)  # edit the state a chain resets to
+LANGUAGE_KINDS = (INSTRUCTION,)
+UNGRADED = (OBJECT_SWAP,)  # one setting, no severity levels
+AXIS_IDS = {ROBOT_INIT: 201, INSTRUCTION: 202, OBJECT_SWAP: 203}
+PROFILE = "profile"
+PROFILE_LEVELS: list[int | str] = [1, 3, 5]
+# LIBERO-Plus's dimensions in its order (objects, camera, robot start, language, light, background,
+# noise), each with the axes of gevrm that vary it; scene axes run on the builtin env only
+PROFILE_GROUPS = (
+    ("objects", (OBJECT_SWAP, "distractors", "blocks")),
+    ("camera", ("camera", "shift", "rotation")),
+    ("robot", (ROBOT_INIT,)),
+    ("language", (INSTRUCTION,)),
+    ("light", ("lighting", "color")),
+    ("background", ("desk",)),
+    ("noise", ("noise", "occlusion")),
+)
 
 
 def scene_kinds() -> tuple[str, ...]:
@@ -66,11 +91,20 @@ class Arm:
 
     @property
     def image(self) -> tuple[str, ...]:
-        return tuple(c for c in self.components if c not in scene_kinds())
+        other = (*scene_kinds(), *START_KINDS, *LANGUAGE_KINDS)
+        return tuple(c for c in self.components if c not in other)
 
     @property
     def scene(self) -> tuple[str, ...]:
         return tuple(c for c in self.components if c in scene_kinds())
+
+    @property
+    def start(self) -> tuple[str, ...]:
+        return tuple(c for c in self.components if c in START_KINDS)
+
+    @property
+    def language(self) -> tuple[str, ...]:
+        return tuple(c for c in self.components if c in LANGUAGE_KINDS)
 
 
 def arm_name(components: tuple[str, ...] | list[str], severity: int | str) -> str:
@@ -116,26 +150,35 @@ def parse_severities(value: Any) -> list[int | str]:
 
 def _component(raw: str, spec: str) -> str:
     c = raw.strip()
-    if c.lower() in PERTURBATIONS or c.lower() in scene_kinds():
+    if c.lower() in (*PERTURBATIONS, *scene_kinds(), *START_KINDS, *LANGUAGE_KINDS):
         return c.lower()
     if ":" in c:
         load_user_fn(c)  # fails early with one line when the module or function is missing
         return c
-    kinds = ", ".join((*PERTURBATIONS, *scene_kinds()))
+    kinds = ", ".join((*PERTURBATIONS, *scene_kinds(), *START_KINDS, *LANGUAGE_KINDS))
     raise ConfigError(
-        "perturb", spec, f"{c!r} is not a perturbation: expected none, all, {kinds}, module:fn, "
+        "perturb", spec, f"{c!r} is not a perturbation: expected none, all, profile, {kinds}, module:fn, "
         "a comma list or a+b compositions",
     )  # fmt: skip
 
 
-def arms(perturb: str, severity: Any = PAPER, paired: bool = False) -> list[Arm]:
+def profile_axes(env: str = "builtin") -> list[str]:
+    """The axes of ``--perturb profile`` on ``env``, in `PROFILE_GROUPS` order."""
+    skip = () if env == "builtin" else scene_kinds()  # the scene axes change the builtin env's world
+    return [a for _, axes in PROFILE_GROUPS for a in axes if a not in skip]
+
+
+def arms(perturb: str, severity: Any = PAPER, paired: bool = False, env: str = "builtin") -> list[Arm]:
     """The arms of an evaluation in report order: clean first when it runs, then each arm per level."""
     p = str(perturb).strip()
     levels = parse_severities(severity)
     sweep = levels != [PAPER]
     if p.lower() == "none":
         return [Arm("clean")]
-    if p.lower() == "all":
+    if p.lower() == PROFILE:
+        levels = PROFILE_LEVELS if levels == [PAPER] else levels
+        specs, clean = [(k,) for k in profile_axes(env)], True
+    elif p.lower() == "all":
         specs, clean = [(k,) for k in PERTURBATIONS], True
     else:
         specs, clean = [], paired or sweep
@@ -154,7 +197,8 @@ def arms(perturb: str, severity: Any = PAPER, paired: bool = False) -> list[Arm]
         singles = [(k,) for k in PERTURBATIONS if (k,) in specs]
         specs = singles + [s for s in specs if s not in singles]
     out = [Arm("clean")] if clean else []
-    out += [Arm(arm_name(s, lv), s, lv) for s in specs for lv in levels]
+    for s in specs:  # an arm of ungraded axes only (object-swap) runs once, at no level
+        out += [Arm(arm_name(s, lv), s, lv) for lv in ([PAPER] if set(s) <= set(UNGRADED) else levels)]
     return out
 
 
@@ -167,6 +211,8 @@ def component_id(component: str) -> int:
         return 1 + PERTURBATIONS.index(component)
     if component in scene_kinds():
         return 101 + scene_kinds().index(component)
+    if component in AXIS_IDS:
+        return AXIS_IDS[component]
     return 1000 + int(hashlib.sha256(component.encode()).hexdigest()[:8], 16)
 
 
@@ -275,7 +321,7 @@ def make_perturber(cfg: Any, name: str, chain: int) -> tuple[Any, int | None, di
         else:
             perturbers.append(UserPerturber(c, seeds[c], arm.severity, resample))
         names.append(c)
-    for c in arm.scene:
+    for c in (*arm.scene, *arm.start, *arm.language):
         seeds[c] = component_seed(cfg.seed, chain, c)
     first = seeds[arm.components[0]] if arm.components else None
     perturber = None

@@ -21,7 +21,7 @@ from gevrm_cli.evaluation.sequences import EP_LEN, NUM_SEQUENCES
 
 @dataclass
 class EvalConfig:
-    """Closed-loop evaluation on the CALVIN protocol (calvin.md §2)."""
+    """Closed-loop evaluation on the CALVIN protocol (docs/calvin.md §2)."""
 
     policy: str = "expert"
     """Policy name (expert, random, gevrm), module:Class, or ws://HOST:PORT (an openpi-protocol server)."""
@@ -39,7 +39,12 @@ class EvalConfig:
     workers: int = 0
     """Worker processes (0 = run in this process). Results do not depend on it."""
     perturb: str = "none"
-    """none, one of shift/rotation/color/occlusion/noise, a comma list, a+b compositions, module:fn, or all (= clean + each)."""
+    """none, shift, rotation, color, occlusion, noise, a+b (composed, in order), module:fn (fn(img, rng, severity)
+    -> img), camera, lighting, desk, blocks, distractors or scene (builtin env), robot-init (the arm starts elsewhere:
+    severity 1-5 = TCP moved 1/2/4/6/8 cm plus joint noise ±0.005/0.01/0.02/0.035/0.05 rad), instruction (1 CALVIN's
+    phrasing, 2 synonyms, 3 rephrased, 4 + an irrelevant clause, 5 another feasible task's), object-swap (blocks
+    change places; no levels), a comma list, all (= clean + the five image ones), or profile (every axis at 1, 3, 5
+    beside clean)."""
     severity: str = "paper"
     """paper (the paper's setting), a level 1-5, a comma list, a range 2-4, or all (see gevrm_cli.perturb)."""
     relative_to: Path | None = None
@@ -63,9 +68,9 @@ class EvalConfig:
     """Gripper camera image side (CALVIN: 84); 0 renders none."""
     button_bug: bool | None = None
     """Builtin env (None: false): true resets the button's logical state to OFF whatever the LED shows, as the pinned
-    calvin_env does, so turn_off_led from a lit LED takes two presses (calvin.md §3.9). Default false
-    (HEAD's fixed logic): every figure in README and bench/README was measured with it, and the
-    scripted expert's per-task success was established with it; set true for parity with calvin_env."""
+    calvin_env does, so turn_off_led from a lit LED takes two presses (docs/calvin.md §3.9). Default false
+    (HEAD's fixed logic, which the recorded figures used: README, "Evaluating on the CALVIN protocol"); set
+    true for parity with calvin_env."""
     ep_len: int = EP_LEN
     """Step budget per subtask (CALVIN: 360)."""
     out: Path = Path("runs/eval")
@@ -85,8 +90,9 @@ class EvalConfig:
     the one calvin_env is imported from)."""
     calvin_python: Path | None = None
     """--env calvin: a Python that can import calvin_env, to run it out of process."""
-    device: str = "cpu"
-    """torch device for learned policies."""
+    device: str = "auto"
+    """torch device for learned policies: auto (cuda when CUDA is available, else cpu), cpu, cuda, cuda:N.
+    Under torchrun, cuda is each rank's cuda:LOCAL_RANK (``utils.resolve_device``)."""
     action_chunk: int = 1
     """ws:// policies: actions of each answered chunk executed open loop before the next query."""
     envs_per_worker: int = 1
@@ -106,6 +112,8 @@ class EvalConfig:
         if self.action_chunk < 1:
             raise ConfigError("action_chunk", self.action_chunk, "must be >= 1")
         self._check_policy_options()
+        if self.device == "auto":  # resolved here, unindexed, so every rank and worker has one config key
+            self.device = _auto_device(self.policy)
         if self.action_chunk != 1 and not self.policy.startswith(("ws://", "wss://")):
             raise ConfigError("action_chunk", self.action_chunk, "applies to ws:// and gevrm policies only")
         if self.env not in ("builtin", "calvin") and ":" not in self.env:
@@ -177,7 +185,17 @@ class EvalConfig:
 
     def arms(self) -> list[str]:
         """Arms in report order: clean first when it runs, then the perturbations (see evaluation.arms)."""
-        return [a.name for a in arms_mod.arms(self.perturb, self.severity, self.paired)]
+        return [a.name for a in arms_mod.arms(self.perturb, self.severity, self.paired, self.env)]
+
+
+def _auto_device(policy: str) -> str:
+    """cuda when a learned policy can have it, else cpu (the scripted, random and ws:// policies run no
+    torch here, and their runs keep the key they had when the default was cpu)."""
+    if policy in ("expert", "random") or policy.startswith(("ws://", "wss://")):
+        return "cpu"
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 def policy_block(data: dict[str, Any]) -> dict[str, Any]:

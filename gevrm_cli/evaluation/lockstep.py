@@ -4,8 +4,8 @@ Each of K slots owns an environment and a *member* policy (``policy.fork()``: it
 the weights shared) and runs the same ``worker.run_unit`` as the unbatched evaluation, in its own
 thread. Whenever a slot's rollout asks its policy for an action, the request waits until every busy
 slot has asked too; then the last to ask makes one call ``type(member).step_batch(members, obs,
-instructions) -> (B, 7)`` (one batched forward for GEVRM's policy) and hands each slot its row. A
-policy without ``step_batch`` is stepped row by row. The envs never run concurrently (the slots only
+instructions) -> (B, 7)`` (for GEVRM: one planner call for the slots due to re-plan, then one batched
+policy forward) and hands each slot its row. A policy without ``step_batch`` is stepped row by row. The envs never run concurrently (the slots only
 take turns around the batched call), so this is lockstep, not parallelism.
 
 Results equal the unbatched run's: a chain's initial state, policy seed and perturbation seed come
@@ -13,7 +13,8 @@ from its index (``worker.seed_for``), each member keeps its own sampler seeded p
 slot runs which chain does not enter any result. The exceptions, documented: a policy that samples
 with torch's *global* generator instead of the one ``seed()`` gives it (batched chains share it); a
 learned policy's batched forward, equal to its one-row forwards up to float rounding (~1e-7) rather
-than bit for bit; and a policy error inside a batched call, which fails every chain of that batch.
+than bit for bit (a batched plan's uint8 goal pixel can round to the neighbouring level, moving an
+action by ~1e-4); and a policy error inside a batched call, which fails every chain of that batch.
 
 With ``--workers N`` each worker process runs its own K slots over groups of units.
 """

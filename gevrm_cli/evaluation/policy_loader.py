@@ -1,6 +1,6 @@
 """Policies the evaluator can run, by name (``expert``, ``random``, ``gevrm``) or as ``module:Class``.
 
-The interface is CALVIN's ``CalvinBaseModel`` (calvin.md §2.1): ``reset()`` before every subtask and
+The interface is CALVIN's ``CalvinBaseModel`` (docs/calvin.md §2.1): ``reset()`` before every subtask and
 ``step(obs, instruction) -> (7,)`` relative action, where ``obs`` is the env's observation dict and
 ``instruction`` the raw string. Optional hooks the rollout calls when present:
 

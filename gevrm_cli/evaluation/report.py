@@ -1,10 +1,10 @@
 """Aggregate chain results the way CALVIN does, plus intervals, paired deltas and the paper's tables.
 
-CALVIN (``utils.py::count_success``, calvin.md §2.7): ``chain_sr[i] = #(completed >= i) / n``,
+CALVIN (``utils.py::count_success``, docs/calvin.md §2.7): ``chain_sr[i] = #(completed >= i) / n``,
 ``avg_len = mean(completed)``, per task success/attempts where a task is attempted if it lies in
 ``seq[:completed]`` (solved) or is ``seq[completed]`` (the first failure). Added here: Wilson 95 %
 intervals on every rate, a normal interval on avg. length, and for each perturbed arm the paired
-difference to the clean arm over the same chains (user_needs.md §6 #5).
+difference to the clean arm over the same chains (docs/evaluation.md §2.2).
 """
 
 from __future__ import annotations
@@ -139,7 +139,7 @@ def build_report(records: list[dict[str, Any]], arms: list[str], meta: dict[str,
         "arms": summary,
         "delta_vs_clean": deltas,
         "perturbed_average": average,
-        # CALVIN's results.json layout (calvin.md §2.7), one entry per arm instead of per epoch
+        # CALVIN's results.json layout (docs/calvin.md §2.7), one entry per arm instead of per epoch
         "calvin_results": {
             a: {
                 "avg_seq_len": s["avg_len"],

@@ -13,7 +13,13 @@ clean arm, and the relative drop ``(clean - arm) / clean`` of the avg. length. S
   CE < 1 means more robust than the reference.
 
 ``robustness.png`` next to results.md draws success@1 (with Wilson intervals) and avg. length against
-severity, one line per perturbation; severity 0 is the clean arm, the paper's setting a separate point.
+severity, one line per perturbation; severity 0 is the clean arm, the paper's setting a separate point
+(where an ungraded axis, object-swap, sits too), and the legend names every colour.
+
+The instruction rows of a policy that takes no language (`evaluation.language.language_use`) are
+reported as "not language-conditioned" and left out of the mean relative drop and the CEs: a flat
+curve there says nothing about robustness. ``--perturb profile`` adds ``profile``: one row per axis in
+LIBERO-Plus's order of dimensions (`arms.PROFILE_GROUPS`), avg. length per level next to clean.
 """
 
 from __future__ import annotations
@@ -26,7 +32,8 @@ from typing import Any
 import numpy as np
 
 from gevrm_cli.errors import DatasetFormatError
-from gevrm_cli.evaluation.arms import parse_arm
+from gevrm_cli.evaluation import probes
+from gevrm_cli.evaluation.arms import PROFILE, PROFILE_GROUPS, UNGRADED, parse_arm
 from gevrm_cli.perturb import PAPER
 
 CURVE_NAME = "robustness.png"
@@ -54,6 +61,14 @@ def load_reference(path: str | Path) -> dict[str, Any]:
     return data
 
 
+def excluded(report: dict[str, Any], base: str) -> str | None:
+    """Why the rows of ``base`` stay out of the summary scores (None: they count)."""
+    lang = report.get("language") or {}
+    if "instruction" in base.split("+") and lang.get("language_conditioned") is False:
+        return "not language-conditioned"
+    return None
+
+
 def table(report: dict[str, Any]) -> dict[str, dict[str, dict[str, Any]]]:
     """``{perturbation: {severity: row}}`` for every perturbed arm of a report, in report order."""
     arms = report["arms"]
@@ -76,6 +91,8 @@ def table(report: dict[str, Any]) -> dict[str, dict[str, dict[str, Any]]]:
             "delta_vs_clean": (report.get("delta_vs_clean") or {}).get(name),
             "relative_drop": drop,
             "error": error_of(s["avg_len"]),
+            "graded": not set(arm.components) <= set(UNGRADED),
+            "excluded": excluded(report, arm.base),
         }
     return out
 
@@ -101,7 +118,10 @@ def summarize(report: dict[str, Any], reference: dict[str, Any] | None = None) -
     arms = report["arms"]
     clean = arms.get("clean")
     drops = [
-        r["relative_drop"] for per in rows.values() for r in per.values() if r["relative_drop"] is not None
+        r["relative_drop"]
+        for per in rows.values()
+        for r in per.values()
+        if r["relative_drop"] is not None and not r["excluded"]
     ]
     out: dict[str, Any] = {
         "clean_avg_len": clean["avg_len"] if clean else None,
@@ -110,6 +130,8 @@ def summarize(report: dict[str, Any], reference: dict[str, Any] | None = None) -
         "error_definition": ERROR_DEFINITION,
         "curve": CURVE_NAME,
     }
+    if (report.get("meta") or {}).get("config", {}).get("perturb") == PROFILE:
+        out["profile"] = profile(report, rows)
     if reference is None:
         return out
     ref_rows = table(reference)
@@ -118,7 +140,7 @@ def summarize(report: dict[str, Any], reference: dict[str, Any] | None = None) -
     rc_err = error_of(ref_clean["avg_len"]) if ref_clean else None
     ce, rel, matched = {}, {}, {}
     for base, per in rows.items():
-        if base not in ref_rows:
+        if base not in ref_rows or excluded(report, base):
             continue
         ce[base], rel[base], matched[base] = _ce(per, ref_rows[base], c_err, rc_err)
     ces = [v for v in ce.values() if v is not None]
@@ -136,6 +158,33 @@ def summarize(report: dict[str, Any], reference: dict[str, Any] | None = None) -
     if not ce:
         out["reference"]["warning"] = "no perturbation of this run is in the reference run"
     return out
+
+
+def profile(report: dict[str, Any], rows: dict[str, dict[str, dict[str, Any]]]) -> dict[str, Any]:
+    """``--perturb profile``'s table: per axis (LIBERO-Plus order) avg. length and success@1 per level."""
+    clean = report["arms"].get("clean")
+    levels = sorted({int(s) for per in rows.values() for s in per if s != PAPER})
+    out = []
+    for group, axes in PROFILE_GROUPS:
+        for axis in axes:
+            per = rows.get(axis)
+            if per is None:
+                continue
+            drops = [r["relative_drop"] for r in per.values() if r["relative_drop"] is not None]
+            out.append({
+                "dimension": group, "axis": axis, "graded": next(iter(per.values()))["graded"],
+                "avg_len": {s: r["avg_len"] for s, r in per.items()},
+                "success_1": {s: r["success"][1] for s, r in per.items()},
+                "mean_relative_drop": float(np.mean(drops)) if drops else None,
+                "excluded": next(iter(per.values()))["excluded"],
+            })  # fmt: skip
+    return {
+        "levels": levels,
+        "clean_avg_len": clean["avg_len"] if clean else None,
+        "clean_success_1": clean["chain_sr"][1] if clean else None,
+        "order": "LIBERO-Plus's dimensions: " + ", ".join(g for g, _ in PROFILE_GROUPS),
+        "rows": out,
+    }
 
 
 def attach(
@@ -181,10 +230,15 @@ def markdown(report: dict[str, Any]) -> list[str]:
             lo, hi = r["avg_len_ci95"]
             sr = [f"{r['success'][i]:.2f}" for i in range(1, 6)]
             d = r["delta_vs_clean"]
-            cells = [base, sev, str(r["n"]), f"{r['avg_len']:.2f} [{lo:.2f}, {hi:.2f}]", *sr,
-                     f"{d['avg_len_delta']:+.2f}" if d else "–", _fmt(r["relative_drop"], ".1%")]  # fmt: skip
+            drop = r.get("excluded") or _fmt(r["relative_drop"], ".1%")
+            cells = [base, sev if r.get("graded", True) else "one level", str(r["n"]),
+                     f"{r['avg_len']:.2f} [{lo:.2f}, {hi:.2f}]", *sr,
+                     f"{d['avg_len_delta']:+.2f}" if d else "–", drop]  # fmt: skip
             lines.append("| " + " | ".join(cells) + " |")
     lines += ["", f"Mean relative drop of avg. length vs clean: {_fmt(rob['mean_relative_drop'], '.1%')}."]
+    if "profile" in rob:
+        lines += profile_markdown(rob["profile"], rob.get("corruption_error"))
+    lines += probes.markdown(report)
     if "corruption_error" in rob:
         ref = rob["reference"]
         lines += [
@@ -205,10 +259,40 @@ def markdown(report: dict[str, Any]) -> list[str]:
     return lines
 
 
+def profile_markdown(prof: dict[str, Any], ce: dict[str, Any] | None) -> list[str]:
+    levels = [str(x) for x in prof["levels"]]
+    head = ["Dimension", "Axis", "clean", *[f"severity {x}" for x in levels], "mean rel. drop"]
+    head += ["CE"] if ce is not None else []
+    lines = ["", f"Robustness profile: avg. length (success@1) per severity; {prof['order']}.", ""]
+    lines += ["| " + " | ".join(head) + " |", "|---|---|" + "---:|" * (len(head) - 2)]
+    clean = f"{_fmt(prof['clean_avg_len'])} ({_fmt(prof['clean_success_1'])})"
+    for r in prof["rows"]:
+        if r["graded"]:
+            cells = [
+                f"{r['avg_len'][x]:.2f} ({r['success_1'][x]:.2f})" if x in r["avg_len"] else "–"
+                for x in levels
+            ]
+        else:  # one setting: under every level
+            v = next(iter(r["avg_len"]))
+            cells = [f"{r['avg_len'][v]:.2f} ({r['success_1'][v]:.2f}), one level"] + [""] * (len(levels) - 1)
+        row = [
+            r["dimension"],
+            r["axis"],
+            clean,
+            *cells,
+            r["excluded"] or _fmt(r["mean_relative_drop"], ".1%"),
+        ]
+        row += [_fmt(ce.get(r["axis"]), ".3f")] if ce is not None else []
+        lines.append("| " + " | ".join(row) + " |")
+    return lines
+
+
 # ----------------------------------------------------------------------------------------- figure
 
+# tab10, then darker/lighter shades, so a profile's 13 axes all get their own colour
 _PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-            (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]  # fmt: skip
+            (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
+            (0, 0, 128), (128, 0, 0), (0, 100, 0), (255, 215, 0), (0, 0, 0), (255, 105, 180)]  # fmt: skip
 
 
 def curve_points(report: dict[str, Any]) -> dict[str, list[tuple[Any, float, float, float, float]]]:
@@ -235,6 +319,9 @@ def render_curve(report: dict[str, Any], width: int = 960, height: int = 420) ->
     img = np.full((height, width, 3), 255, np.uint8)
     pts = curve_points(report)
     has_paper = any(p[0] == PAPER for ps in pts.values() for p in ps)
+    graded = {b: not set(b.split("+")) <= set(UNGRADED) for b in pts}
+    graded_paper = any(graded[b] and any(p[0] == PAPER for p in ps) for b, ps in pts.items())
+    paper_label = "paper" if graded_paper else "1 level"
     xs = [0, 1, 2, 3, 4, 5] + ([6] if has_paper else [])
     font, black, grey = cv2.FONT_HERSHEY_SIMPLEX, (0, 0, 0), (200, 200, 200)
     legend_w = 190
@@ -257,7 +344,7 @@ def render_curve(report: dict[str, Any], width: int = 960, height: int = 420) ->
             cv2.putText(img, f"{yv:.1f}", (x0 - 40, p[1] + 4), font, 0.4, black, 1, cv2.LINE_AA)
         for x in xs:
             p = px(x, 0)
-            label = "clean" if x == 0 else ("paper" if x == 6 else str(x))
+            label = "clean" if x == 0 else (paper_label if x == 6 else str(x))
             cv2.putText(img, label, (p[0] - 4 * len(label), y1 + 18), font, 0.4, black, 1, cv2.LINE_AA)
         cv2.putText(img, "severity", ((x0 + x1) // 2 - 30, y1 + 38), font, 0.45, black, 1, cv2.LINE_AA)
         cv2.rectangle(img, (x0, y0), (x1, y1), black, 1)
@@ -276,9 +363,12 @@ def render_curve(report: dict[str, Any], width: int = 960, height: int = 420) ->
         colour = _PALETTE[i % len(_PALETTE)]
         y = 50 + 20 * i
         cv2.line(img, (width - legend_w + 5, y - 4), (width - legend_w + 30, y - 4), colour, 2)
+        name = (
+            base + ("" if graded[base] else " (1 level)") + (" (no lang.)" if excluded(report, base) else "")
+        )
         cv2.putText(
             img,
-            base if len(base) <= 24 else "..." + base[-21:],
+            name if len(name) <= 24 else name[:21] + "...",
             (width - legend_w + 36, y),
             font,
             0.42,

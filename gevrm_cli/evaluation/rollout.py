@@ -1,9 +1,10 @@
 """One CALVIN chain, closed loop: reset once, five subtasks of up to 360 steps, stop at the first failure.
 
-This is the inner loop of ``calvin_agent/evaluation/evaluate_policy.py`` (calvin.md §2.1) with three
+This is the inner loop of ``calvin_agent/evaluation/evaluate_policy.py`` (docs/calvin.md §2.1) with three
 additions: perturbations of the pixels the policy sees (never the instruction, the state vectors or what
-the oracle judges, user_needs.md §6 #2), an optional side-by-side video, and exceptions recorded as a
-failed chain instead of ending the evaluation.
+the oracle judges, docs/evaluation.md §2.1), an optional side-by-side video, and exceptions recorded as a
+failed chain instead of ending the evaluation. The start-state and instruction axes (``edit`` and
+``plan``) change where a chain starts and what it is told, never what the oracle judges.
 
     env = make_env(cfg)                                  # evaluation.envs
     result = run_chain(env, policy, chain=0, condition=cond, tasks=seq, arm="rotation",
@@ -48,9 +49,14 @@ class ChainResult:
     perturb_params: list[Any] = field(default_factory=list)  # drawn at the first step of each subtask
     elapsed_s: float = 0.0
     start_hash: str | None = None  # `start_state_hash` of the first observation: equal across paired arms
+    start_parts: dict[str, str] | None = None  # the same per part, for arms that change one part on purpose
+    subtasks: list[dict[str, Any]] = field(default_factory=list)  # instruction/object-swap arms: per subtask
 
     def to_json(self) -> dict[str, Any]:
-        return asdict(self)
+        out = asdict(self)
+        if not out["subtasks"]:  # records of the other arms keep their fields
+            del out["subtasks"]
+        return out
 
 
 def _plain(v: Any) -> Any:
@@ -82,13 +88,23 @@ def start_state_hash(obs: dict[str, Any]) -> str:
     return h.hexdigest()[:16]
 
 
+def start_state_parts(obs: dict[str, Any]) -> dict[str, str]:
+    """`start_state_hash` of each part alone: ``images``, ``robot_obs`` and ``scene_obs``."""
+    images = {"rgb_obs": obs.get("rgb_obs", {})}
+    parts = {"images": start_state_hash(images)}
+    for key in ("robot_obs", "scene_obs"):
+        if key in obs:
+            parts[key] = start_state_hash({"rgb_obs": {}, key: obs[key]})
+    return parts
+
+
 def instruction_for(task: str) -> str:
-    """CALVIN's rule: element [0] of the validation annotations (calvin.md §2.6); the task name if absent."""
+    """CALVIN's rule: element [0] of the validation annotations (docs/calvin.md §2.6); else the task name."""
     return VALIDATION_INSTRUCTIONS.get(task, task)
 
 
 def check_action(action: Any) -> np.ndarray:
-    """A fresh float64 (7,) array with the gripper binarised to ±1 (calvin.md §3.3, §3.9 in-place scaling)."""
+    """A fresh float64 (7,) array with the gripper at ±1 (docs/calvin.md §3.3, §3.9: in-place scaling)."""
     a = np.array(action, dtype=np.float64).reshape(-1)
     if a.shape != (7,):
         raise ValueError(f"policy returned an action of shape {np.shape(action)}, expected (7,)")
@@ -159,12 +175,16 @@ def run_chain(
     cameras: tuple[str, ...] = ("rgb_static",),
     video_path: Path | None = None,
     observer: Any = None,
+    edit: Any = None,
+    plan: list[dict[str, Any]] | None = None,
 ) -> ChainResult:
     """Run one chain; never raises for a policy or env failure (recorded in ``ChainResult.error``).
 
     ``observer`` (e.g. ``viz.rollout.RolloutLogger``) sees every step: ``start_chain(chain, tasks,
     arm=)``, ``log_step(step, seen_rgb, clean_rgb, goal_frame, action)``, ``log_subtask(task, ok)``,
-    ``end_chain()``; it never changes what the policy sees.
+    ``end_chain()``; it never changes what the policy sees. ``edit(robot_obs, scene_obs)`` changes the
+    start state (``env.reset_to(condition, edit=edit)``); ``plan`` (`chain_axes.subtask_plan`) gives each
+    subtask's instruction and other tasks whose oracle is watched too (recorded in ``subtasks``).
     """
     t0 = time.perf_counter()
     res = ChainResult(
@@ -181,14 +201,23 @@ def run_chain(
         seed_fn = getattr(policy, "seed", None)
         if callable(seed_fn):
             seed_fn(policy_seed)
-        obs = env.reset_to(condition)  # once per chain: subtasks continue from the previous end state
+        # once per chain: subtasks continue from the previous end state
+        obs = env.reset_to(condition) if edit is None else env.reset_to(condition, edit=edit)
         res.start_hash = start_state_hash(obs)
+        res.start_parts = start_state_parts(obs)
+        plans = plan or [{} for _ in tasks]  # an arm that changes no instruction: CALVIN's prompts
+        prompts = [p.get("instruction", instruction_for(t)) for p, t in zip(plans, tasks)]
         if observer is not None:
-            observer.start_chain(chain, [instruction_for(t) for t in tasks], arm=arm)
+            observer.start_chain(chain, prompts, arm=arm)
         if perturber is not None:
             perturber.reset("episode")
         for k, task in enumerate(tasks):
-            lang = instruction_for(task)
+            lang = prompts[k]
+            check = plan[k].get("check", {}) if plan else {}
+            entry = {key: v for key, v in plan[k].items() if key != "check"} if plan else None
+            if entry is not None:
+                res.subtasks.append(entry)
+                entry.update({f"{label}_step": None for label in check})
             policy.reset()
             env.start_subtask()
             bind = getattr(policy, "bind", None)
@@ -212,10 +241,16 @@ def run_chain(
                         step, seen["rgb_obs"], obs["rgb_obs"], getattr(policy, "goal_frame", None), action
                     )
                 obs = env.step(action)
+                for label, other in check.items():  # the other oracles: first step each one holds
+                    if entry is not None and entry[f"{label}_step"] is None and env.solved(other):
+                        entry[f"{label}_step"] = step + 1
                 if env.solved(task):
                     ok = True
                     res.steps.append(step + 1)
                     break
+            if entry is not None:
+                entry["solved"] = ok
+                entry.update({f"{label}_solved": entry[f"{label}_step"] is not None for label in check})
             if observer is not None:
                 observer.log_subtask(task, ok)
             if not ok:

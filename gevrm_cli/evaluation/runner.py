@@ -27,8 +27,8 @@ import numpy as np
 from gevrm_cli.config import to_dict
 from gevrm_cli.errors import ConfigError, GevrmError
 from gevrm_cli.evaluation import arms as arms_mod
+from gevrm_cli.evaluation import probes, robustness
 from gevrm_cli.evaluation import report as rep
-from gevrm_cli.evaluation import robustness
 from gevrm_cli.evaluation.config import EvalConfig
 from gevrm_cli.evaluation.sequences import NUM_SEQUENCES, eval_chains, sequences_sha256
 from gevrm_cli.evaluation.store import ChainStore, config_key, start_state_mismatches
@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 __all__ = ["EvalConfig", "EvalResult", "run_eval"]
 
 
-@dataclass
+@dataclass(kw_only=True)  # ten fields: built by name only
 class EvalResult:
     """What ``run_eval`` returns: the report (plain numbers) and where it was written."""
 
@@ -111,12 +111,24 @@ def run_eval(cfg: EvalConfig, progress: Progress | None = None, observer: Any = 
         partial = rep.build_report(
             recs, arms, {"policy": {"name": cfg.policy}, "ep_len": cfg.ep_len, "chains": len(mine)}
         )
-        return EvalResult(partial, out, None, None, False, rank, world, len(todo), reused, errors)
+        return EvalResult(
+            report=partial,
+            out=out,
+            results_json=None,
+            results_md=None,
+            complete=False,
+            rank=rank,
+            world_size=world,
+            ran=len(todo),
+            reused=reused,
+            errors=errors,
+        )
 
     expected = {(a, c) for c in all_chains for a in arms}
     records = _wait_for_ranks(store, key, expected, cfg.shard_wait_s) if world > 1 else mine_done
     recs = [records[u] for u in sorted(expected, key=lambda u: (u[1], arms.index(u[0])))]
     report = rep.build_report(recs, arms, _meta(cfg, all_chains, recs))
+    report.update(probes.section(recs, arms, report["meta"]["policy"], rep.wilson))  # listen? remember?
     robustness.attach(report, reference, cfg.relative_to, out)  # severity table, scores, curve PNG
     mismatched = start_state_mismatches(recs)
     if mismatched:
@@ -132,7 +144,18 @@ def run_eval(cfg: EvalConfig, progress: Progress | None = None, observer: Any = 
     with atomic_path(results_md) as tmp:
         tmp.write_text(rep.markdown(report))
     errors = sorted({r["error"] for r in recs if r.get("error")})
-    return EvalResult(report, out, results_json, results_md, True, rank, world, len(todo), reused, errors)
+    return EvalResult(
+        report=report,
+        out=out,
+        results_json=results_json,
+        results_md=results_md,
+        complete=True,
+        rank=rank,
+        world_size=world,
+        ran=len(todo),
+        reused=reused,
+        errors=errors,
+    )
 
 
 def _run_units(
@@ -212,9 +235,11 @@ def _meta(cfg: EvalConfig, chains: list[int], recs: list[dict[str, Any]]) -> dic
         "start_state_check": "sha256 of each chain's first observation (images, robot_obs, scene_obs), "
         "equal across arms",
         "ep_len": cfg.ep_len,
-        "instruction_rule": "CALVIN validation annotation [0] per task",
+        "instruction_rule": "CALVIN validation annotation [0] per task (instruction arms: evaluation.language, "
+        "the given instruction per subtask in chains.jsonl)",
         "perturbed_cameras": list(cfg.cameras),
         "perturbations": _perturbation_ranges(),
+        "axes": _axis_levels(),
         "severity": cfg.severity,
         "arm_specs": arms_mod.describe(cfg.arms()),
         "resample": cfg.resample,
@@ -239,6 +264,25 @@ def _perturbation_ranges() -> dict[str, Any]:
         "PAPER_LEVEL",
     )
     return {n.lower(): getattr(perturb, n) for n in names if hasattr(perturb, n)}
+
+
+def _axis_levels() -> dict[str, Any]:
+    """The levels of the start-state and instruction axes, so a result names exactly what was applied."""
+    from gevrm_cli.evaluation import language, start_perturb
+
+    return {
+        "robot-init": {
+            "levels_tcp_offset_m_joint_noise_rad": start_perturb.ROBOT_INIT_LEVELS,
+            "elevation_deg": start_perturb.ELEVATION_DEG,
+            "paper_level": start_perturb.PAPER_EQUIVALENT,
+        },
+        "instruction": {"levels": list(language.KINDS), "paper_level": language.PAPER_EQUIVALENT},
+        "object-swap": {
+            "levels": None,
+            "rule": "a permutation of the blocks' places keeping the chain feasible",
+        },
+        "profile_levels": arms_mod.PROFILE_LEVELS,
+    }
 
 
 def _shard_env() -> tuple[int, int]:

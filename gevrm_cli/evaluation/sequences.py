@@ -1,9 +1,9 @@
 """CALVIN's evaluation chains and initial conditions, reproduced exactly (no pyhash, no pool).
 
 The 1000 chains of 5 subtasks come from ``calvin_agent/evaluation/multistep_sequences.py::get_sequences``
-(calvin.md §2.2–2.3): 192 symbolic initial states, per-state legacy-numpy sampling seeded with the state
-index, a symbolic check that each task has exactly one applicable branch, then a seed-0 shuffle.
-``calvin_scene_state`` is ``utils.py::get_env_state_for_initial_condition`` (calvin.md §2.4) with a
+(docs/calvin.md §2.2–2.3): 192 symbolic initial states, per-state legacy-numpy sampling seeded with the
+state index, a symbolic check that each task has exactly one applicable branch, then a seed-0 shuffle.
+``calvin_scene_state`` is ``utils.py::get_env_state_for_initial_condition`` (docs/calvin.md §2.4) with a
 pyhash-compatible FNV-1, so a real ``calvin_env`` can be reset exactly as CALVIN does.
 
     chains = get_sequences(1000)          # [(initial_state_dict, (task, task, task, task, task)), ...]
@@ -25,7 +25,7 @@ from gevrm_cli.sim.scene import calvin_initial_states
 NUM_SEQUENCES = 1000  # calvin evaluate_policy.py
 SEQUENCE_LENGTH = 5
 EP_LEN = 360  # steps per subtask (12 s at 30 Hz)
-# calvin.md §2.2: sha256 of json.dumps([[state, list(seq)], ...], separators=(",", ":"))
+# docs/calvin.md §2.2: sha256 of json.dumps([[state, list(seq)], ...], separators=(",", ":"))
 SEQUENCES_SHA256 = "604957a8a2d3102941b278df07df4950bc41f340ed959077b20467d5f692318a"
 
 BLOCKS = ("red_block", "blue_block", "pink_block")
@@ -104,7 +104,7 @@ def _build_tasks() -> tuple[dict[str, list[dict[str, dict[str, Any]]]], dict[str
 SYMBOLIC_TASKS, TASK_CATEGORIES = _build_tasks()
 TASK_NAMES: tuple[str, ...] = tuple(SYMBOLIC_TASKS)
 
-# conf/annotations/new_playtable_validation.yaml, element [0] of each list (calvin.md §2.6).
+# conf/annotations/new_playtable_validation.yaml, element [0] of each list (docs/calvin.md §2.6).
 VALIDATION_INSTRUCTIONS = VAL_INSTRUCTIONS
 
 
@@ -234,7 +234,7 @@ def eval_chains(n: int) -> list[tuple[dict[str, Any], tuple[str, ...]]]:
 
 
 def sequences_sha256(chains: list[tuple[dict[str, Any], tuple[str, ...]]]) -> str:
-    """The calvin.md §2.2 fingerprint of a chain list."""
+    """The docs/calvin.md §2.2 fingerprint of a chain list."""
     text = json.dumps([[s, list(seq)] for s, seq in chains], separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
 
@@ -242,7 +242,7 @@ def sequences_sha256(chains: list[tuple[dict[str, Any], tuple[str, ...]]]) -> st
 def fnv1_32(data: str | bytes) -> int:
     """pyhash's ``fnv1_32()``: FNV-1 from basis 0 (not the offset basis); ``str`` hashed as UTF-16-LE.
 
-    Checked against pyhash's own vectors: b"test" → 3698262380, "test" → 3910690890 (calvin.md §2.4).
+    Checked against pyhash's own vectors (docs/calvin.md §2.4): b"test" → 3698262380, "test" → 3910690890.
     """
     raw = data.encode("utf-16-le") if isinstance(data, str) else bytes(data)
     h = 0

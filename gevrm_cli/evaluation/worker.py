@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from gevrm_cli.evaluation import arms as arms_mod
+from gevrm_cli.evaluation import chain_axes
 from gevrm_cli.evaluation.config import EvalConfig
 from gevrm_cli.evaluation.envs import EvalEnv, make_env
 from gevrm_cli.evaluation.rollout import ChainResult, run_chain
@@ -53,6 +54,10 @@ def run_unit(
     if arm != "clean":
         perturber, perturb_seed, perturb_info = arms_mod.make_perturber(cfg, arm, chain)
     scene_info = arms_mod.prepare_scene(env, cfg, arm, chain, condition)  # builtin env only
+    edit, start_info = chain_axes.prepare_start(cfg, arm, chain, condition, tasks)
+    if start_info is not None:  # also when this chain's swap is empty: the arm needs it on every chain
+        check_edit_support(env, cfg, arm)
+    plan = chain_axes.subtask_plan(cfg, arm, chain, condition, tasks, start_info)
     video = None
     if cfg.video_dir is not None and cfg.chain_list().index(chain) < cfg.video_count:
         video = Path(cfg.video_dir) / f"{arm}_chain{chain:04d}.mp4"
@@ -60,7 +65,7 @@ def run_unit(
         res: ChainResult = run_chain(
             env, policy, chain, condition, tasks, arm=arm, perturber=perturber, perturb_seed=perturb_seed,
             policy_seed=seed_for(cfg.seed, chain), ep_len=cfg.ep_len, cameras=cfg.cameras,
-            video_path=video, observer=observer,
+            video_path=video, observer=observer, edit=edit, plan=plan,
         )  # fmt: skip
     record = res.to_json()
     record["policy"] = policy_id
@@ -74,8 +79,28 @@ def run_unit(
         record["perturb"] = perturb_info
     if scene_info is not None:
         record["scene_perturb"] = scene_info
+    if start_info is not None:  # filled in by the reset: the joints and the permutation that ran
+        record["start_perturb"] = start_info
+        record["start_perturbed"] = chain_axes.start_perturbed(arm)
     record["config_key"] = key
     return record
+
+
+def check_edit_support(env: EvalEnv, cfg: EvalConfig, arm: str) -> None:
+    """Refuse, in one line, a start-state arm on an env whose ``reset_to`` takes no ``edit=``."""
+    import inspect
+
+    try:
+        params = inspect.signature(env.reset_to).parameters
+    except (TypeError, ValueError):
+        params = {}
+    if "edit" not in params and not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        from gevrm_cli.errors import ConfigError
+
+        raise ConfigError(
+            "perturb", arm, f"--env {cfg.env}: its reset_to(condition) takes no edit= (robot-init and "
+            "object-swap need reset_to(condition, edit=fn); --env builtin and calvin have it)",
+        )  # fmt: skip
 
 
 class Worker:

@@ -1,5 +1,5 @@
 """Goal-generation quality metrics (GEVRM paper, Table 1): FID, FVD, LPIPS, SSIM, PSNR.
 
-Clean-room torch implementations, batched and streaming; see metrics.md in the reference notes
+Clean-room torch implementations, batched and streaming; see docs/metrics.md
 for the protocols followed. ``run.compute_metrics`` is the stage behind `gevrm metrics`.
 """

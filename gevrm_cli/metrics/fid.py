@@ -3,7 +3,7 @@
 Layout and parameter names follow torchvision's ``inception_v3(num_classes=1008, aux_logits=False)``
 so the published ``pt_inception-2015-12-05-6726825d.pth`` loads with strict=True (472 tensors,
 plus BatchNorm ``num_batches_tracked`` counters when present). The blocks that differ from
-torchvision are the ones pytorch-fid patches to match the TF graph (metrics.md §1.1):
+torchvision are the ones pytorch-fid patches to match the TF graph (docs/metrics.md §1.1):
 
 * Mixed_5b/5c/5d (A), 6b–6e (C) and 7b (E_1): the branch-pool 3×3 average pool leaves padded zeros
   out of the mean (``count_include_pad=False``), as TF's average pool does.

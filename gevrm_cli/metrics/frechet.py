@@ -87,7 +87,7 @@ def trace_sqrt_product(sigma1: torch.Tensor, sigma2: torch.Tensor) -> torch.Tens
 
     Σ1Σ2 is similar to the PSD matrix Σ1^½ Σ2 Σ1^½, so both have the same (real, ≥ 0) eigenvalues;
     the symmetric form uses eigh, which is fast and never fails to converge on rank-deficient
-    covariances (metrics.md §1.8, method (b); TF-GAN's trace_sqrt_product idea).
+    covariances (docs/metrics.md §1.8, method (b); TF-GAN's trace_sqrt_product idea).
     """
     s1 = 0.5 * (sigma1 + sigma1.T)
     s2 = 0.5 * (sigma2 + sigma2.T)

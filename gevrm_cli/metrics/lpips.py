@@ -1,4 +1,4 @@
-"""LPIPS v0.1 with the AlexNet backbone (``lpips.LPIPS(net='alex')``, metrics.md §3).
+"""LPIPS v0.1 with the AlexNet backbone (``lpips.LPIPS(net='alex')``, docs/metrics.md §3).
 
 Parameter names: the backbone is torchvision AlexNet's ``features.{0,3,6,8,10}.{weight,bias}``
 (loaded from ``alexnet-owt-7be5be79.pth``, whose ``classifier.*`` tensors are ignored); the five

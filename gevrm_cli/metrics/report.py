@@ -1,6 +1,6 @@
 """Plain-data summaries of metric values, in the layout of the GEVRM paper's Table 1.
 
-Conventions (stated in every result, metrics.md §4.6 asks for it):
+Conventions (stated in every result, docs/metrics.md §4.6 asks for it):
 
 * LPIPS / SSIM / PSNR: one value per (video, evaluated frame) against the reference frame at the
   same index. A video's value is the mean over its frames; the summary is mean ± std over videos

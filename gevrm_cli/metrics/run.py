@@ -11,8 +11,8 @@ the first ``condition_frames`` of each video are the given context, identical on
 are left out by default (``exclude_cond_frames``), as CLOVER scores only predicted frames.
 """
 
-# size: one streaming pass that feeds all five metrics from the same decoded batch; split the
-# per-metric accumulators out of `_compute` before this grows further.
+# size: config checks, weight loading and the streaming pass of one run; the per-metric
+# accumulators are in accumulate.py.
 from __future__ import annotations
 
 import logging
@@ -24,8 +24,8 @@ import torch
 
 from gevrm_cli.errors import ConfigError, GevrmError, MissingWeightsError
 from gevrm_cli.metrics import report
+from gevrm_cli.metrics.accumulate import Accumulator, Batch, FIDStats, FVDStats, PerFrameScores, pixel_score
 from gevrm_cli.metrics.fid import FID_DIMS, FIDInceptionV3
-from gevrm_cli.metrics.frechet import FeatureStats, frechet_from_stats
 from gevrm_cli.metrics.fvd import (
     FVD_DIM,
     FVD_FRAMES,
@@ -38,11 +38,10 @@ from gevrm_cli.metrics.fvd import (
     OwnI3DDetector,
     TorchScriptI3D,
     protocol_for_file,
-    select_clip,
 )
-from gevrm_cli.metrics.inputs import Inputs, open_inputs
-from gevrm_cli.metrics.lpips import LPIPS, LPIPS_MIN_SIZE, load_lpips_with_weights, uint8_to_lpips_input
-from gevrm_cli.metrics.ssim_psnr import PSNR_CAP_DB, psnr_uint8, ssim_uint8
+from gevrm_cli.metrics.inputs import Inputs, VideoSource, open_inputs
+from gevrm_cli.metrics.lpips import LPIPS, LPIPS_MIN_SIZE, load_lpips_with_weights
+from gevrm_cli.metrics.ssim_psnr import PSNR_CAP_DB
 from gevrm_cli.metrics.weights import (
     FID_INCEPTION,
     I3D_TORCHSCRIPT,
@@ -62,7 +61,7 @@ log = logging.getLogger(__name__)
 METRICS = ("fid", "fvd", "fvd_pair", "lpips", "ssim", "psnr")
 DEFAULT_METRICS = ("fid", "fvd", "lpips", "ssim", "psnr")
 # Sample floors. Below MIN a distributional score is refused (unless force); below STABLE it is
-# computed with a warning: the covariance is rank-deficient and FD is biased upward (metrics.md §1.4).
+# computed with a warning: the covariance is rank-deficient and FD is biased upward (docs/metrics.md §1.4).
 FID_MIN_SAMPLES, FID_STABLE_SAMPLES = 50, 2048
 FVD_MIN_CLIPS, FVD_STABLE_CLIPS = 16, FVD_DIM
 FORCED_MIN_SAMPLES = 2  # a covariance needs two samples, --force or not
@@ -297,12 +296,6 @@ def _check_floor(
         log.info(msg)  # also in result.warnings, which the CLI prints
 
 
-def _batched(fn, *tensors: torch.Tensor, size: int) -> torch.Tensor:
-    """Apply ``fn`` over the first axis in chunks of ``size``; concatenates the (B, ...) outputs."""
-    n = tensors[0].shape[0]
-    return torch.cat([fn(*(t[i : i + size] for t in tensors)) for i in range(0, n, size)])
-
-
 def compute_metrics(
     cfg: MetricsConfig, progress: Progress | None = None, networks: Networks | None = None
 ) -> MetricsResult:
@@ -315,10 +308,24 @@ def compute_metrics(
         inputs.close()
 
 
-def _compute(
-    cfg: MetricsConfig, inputs: Inputs, progress: Progress, networks: Networks | None
-) -> MetricsResult:
-    gen, ref = inputs.generated, inputs.reference
+@dataclass(frozen=True)
+class _Frames:
+    """The videos' geometry and which of their frames are scored."""
+
+    n: int
+    t_all: int
+    h: int
+    w: int
+    cond: int
+    """Condition frames per video."""
+    t0: int
+    """First scored frame."""
+    te: int
+    """Scored frames per video."""
+
+
+def _scored_frames(cfg: MetricsConfig, gen: VideoSource) -> _Frames:
+    """Which frames are scored: all but the condition frames unless ``--include-cond-frames``."""
     n, (t_all, h, w) = gen.n, gen.shape
     cond = cfg.condition_frames if cfg.condition_frames is not None else (gen.condition_frames or 0)
     if cond > t_all:
@@ -329,19 +336,22 @@ def _compute(
         raise GevrmError(
             f"{gen.path}: all {t_all} frames are condition frames; nothing to score (use --include-cond-frames)"
         )
-    metrics = cfg.metrics
-    want_fvd = "fvd" in metrics or "fvd_pair" in metrics
-    warnings: list[str] = []
+    return _Frames(n=n, t_all=t_all, h=h, w=w, cond=cond, t0=t0, te=te)
+
+
+def _check_frame_sizes(cfg: MetricsConfig, gen: VideoSource, fr: _Frames, warnings: list[str]) -> None:
+    """Refuse frames too small for SSIM/LPIPS and clips too short for FVD (or note the padding)."""
+    metrics, h, w, te, t0 = cfg.metrics, fr.h, fr.w, fr.te, fr.t0
     if "ssim" in metrics and (h < 11 or w < 11):
         raise GevrmError(f"{gen.path}: frames are {h}×{w}; SSIM's 11×11 window needs at least 11×11")
     if "lpips" in metrics and (h < LPIPS_MIN_SIZE or w < LPIPS_MIN_SIZE):
         raise GevrmError(
             f"{gen.path}: frames are {h}×{w}; LPIPS' AlexNet needs at least {LPIPS_MIN_SIZE}×{LPIPS_MIN_SIZE}"
         )
-    if want_fvd and te < FVD_FRAMES:
+    if ("fvd" in metrics or "fvd_pair" in metrics) and te < FVD_FRAMES:
         if cfg.short_clips == "error":
             # Including the condition frames only helps when that reaches 16 frames.
-            hint = "--include-cond-frames or " if t0 > 0 and t_all >= FVD_FRAMES else ""
+            hint = "--include-cond-frames or " if t0 > 0 and fr.t_all >= FVD_FRAMES else ""
             raise GevrmError(
                 f"{gen.path}: FVD needs {FVD_FRAMES}-frame clips but the videos have {te} evaluated frames; use "
                 f"{hint}--short-clips pad (repeats the last frame, recorded in the output)"
@@ -349,133 +359,81 @@ def _compute(
         msg = f"fvd: clips padded from {te} to {FVD_FRAMES} frames by repeating the last frame (--short-clips pad)"
         warnings.append(msg)
         log.info(msg)  # also in result.warnings
-    # Weights first: a missing file needs fetching whatever the sample count, and --force cannot fix it.
-    net = networks if networks is not None else load_networks(cfg)
-    proto = net.fvd_protocol or FVD_PROTOCOLS[cfg.fvd_protocol or "stylegan-v"]
-    if "fid" in metrics:
-        _check_floor(
-            "fid", n * te // cfg.splits, FID_STABLE_SAMPLES, FID_MIN_SAMPLES, cfg.force, "frames", warnings
-        )
-    if "fvd" in metrics:
-        _check_floor("fvd", n // cfg.splits, FVD_STABLE_CLIPS, FVD_MIN_CLIPS, cfg.force, "clips", warnings)
-    lossy = [f"{role}: {src.lossy}" for role, src in (("generated", gen), ("reference", ref)) if src.lossy]
-    for msg in lossy:
-        log.info("lossy input — %s; pixel metrics include compression error", msg)
 
-    # Split assignment for the ± of FID/FVD: video v goes to split split_of[v].
-    split_of = np.empty(n, dtype=np.int64)
-    split_of[np.random.default_rng(cfg.seed).permutation(n)] = np.arange(n) % cfg.splits
-    want_fid = "fid" in metrics
-    # One (generated, reference) pair of running sums per split; per timestep only when asked
-    # (each holds two D×D float64 matrices: 64 MB at D = 2048).
-    fid_stats = (
-        [(FeatureStats(cfg.fid_dims), FeatureStats(cfg.fid_dims)) for _ in range(cfg.splits)]
-        if want_fid
-        else []
-    )
-    fid_t = (
-        [(FeatureStats(cfg.fid_dims), FeatureStats(cfg.fid_dims)) for _ in range(te)]
-        if want_fid and cfg.per_timestep
-        else []
-    )
-    fvd_stats = (
-        [(FeatureStats(FVD_DIM), FeatureStats(FVD_DIM)) for _ in range(cfg.splits)] if want_fvd else []
-    )
-    per_frame = {m: np.zeros((n, te)) for m in report.PER_FRAME if m in metrics}
-    pair = np.zeros(n)
+
+def _accumulators(cfg: MetricsConfig, net: Networks, proto: FVDProtocol, fr: _Frames) -> list[Accumulator]:
+    """One accumulator per chosen metric (fvd and fvd_pair share one), in the order results are reported."""
     dev = torch.device(cfg.device)
+    # Split assignment for the ± of FID/FVD: video v goes to split split_of[v].
+    split_of = np.empty(fr.n, dtype=np.int64)
+    split_of[np.random.default_rng(cfg.seed).permutation(fr.n)] = np.arange(fr.n) % cfg.splits
+    notes = {**IMPLEMENTATIONS, **net.notes}
+    accs: list[Accumulator] = [
+        PerFrameScores(m, pixel_score(m, net.lpips, dev), fr.n, fr.te, cfg.batch_frames, notes[m])
+        for m in report.PER_FRAME
+        if m in cfg.metrics
+    ]
+    if "fid" in cfg.metrics:
 
-    def lp(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        return net.lpips(uint8_to_lpips_input(x.to(dev)), uint8_to_lpips_input(y.to(dev))).double().cpu()
+        def inception(x: torch.Tensor) -> torch.Tensor:  # uint8 (B, H, W, 3) → (B, D) Inception features
+            return net.fid(x.to(dev).permute(0, 3, 1, 2).float() / 255.0).cpu()
 
-    def inc(x: torch.Tensor) -> torch.Tensor:  # uint8 (B, H, W, 3) → (B, D) Inception features
-        return net.fid(x.to(dev).permute(0, 3, 1, 2).float() / 255.0).cpu()
+        fid = FIDStats(
+            embed=inception,
+            dims=cfg.fid_dims,
+            split_of=split_of,
+            splits=cfg.splits,
+            te=fr.te,
+            per_timestep=cfg.per_timestep,
+            batch_frames=cfg.batch_frames,
+            implementation=notes["fid"] + f"; dims {cfg.fid_dims}",
+        )
+        accs.append(fid)
+    if "fvd" in cfg.metrics or "fvd_pair" in cfg.metrics:
+        detector = net.notes.get("fvd", net.fvd.implementation)
+        covariance = "unbiased" if proto.unbiased else "biased"
+        impls = {
+            "fvd": f"protocol {proto.name}: {detector}; {FVD_FRAMES}-frame clips (first evaluated frames), "
+            f"{covariance} covariance",
+            "fvd_pair": notes["fvd_pair"] + f"; protocol {proto.name}, detector: {net.fvd.implementation}",
+        }
+        fvd = FVDStats(
+            detector=net.fvd,
+            proto=proto,
+            metrics=cfg.metrics,
+            split_of=split_of,
+            splits=cfg.splits,
+            te=fr.te,
+            short_clips=cfg.short_clips,
+            batch_frames=cfg.batch_frames,
+            implementations=impls,
+        )
+        accs.append(fvd)
+    return accs
 
+
+def _stream(
+    inputs: Inputs, fr: _Frames, batch_videos: int, accs: list[Accumulator], progress: Progress
+) -> None:
+    """The one pass over the videos: each batch is read once and fed to every accumulator."""
+    gen, ref, n = inputs.generated, inputs.reference, fr.n
     progress.start(n, "scoring videos")
     with torch.inference_mode():
-        for i in range(0, n, cfg.batch_videos):
-            j = min(i + cfg.batch_videos, n)
-            g = torch.from_numpy(gen.read(i, j))[:, t0:]  # (b, Te, H, W, 3) uint8
-            r = torch.from_numpy(ref.read(i, j))[:, t0:]
-            b = j - i
-            fg, fr = g.reshape(b * te, h, w, 3), r.reshape(b * te, h, w, 3)  # (b·Te, H, W, 3)
-            if "ssim" in per_frame:
-                per_frame["ssim"][i:j] = (
-                    _batched(ssim_uint8, fg.to(dev), fr.to(dev), size=cfg.batch_frames)
-                    .cpu()
-                    .reshape(b, te)
-                    .numpy()
-                )
-            if "psnr" in per_frame:
-                per_frame["psnr"][i:j] = (
-                    _batched(psnr_uint8, fg.to(dev), fr.to(dev), size=cfg.batch_frames)
-                    .cpu()
-                    .reshape(b, te)
-                    .numpy()
-                )
-            if "lpips" in per_frame:
-                per_frame["lpips"][i:j] = _batched(lp, fg, fr, size=cfg.batch_frames).reshape(b, te).numpy()
-            if "fid" in metrics:
-                feats = [
-                    _batched(inc, x, size=cfg.batch_frames).reshape(b, te, -1) for x in (fg, fr)
-                ]  # (b, Te, D)
-                for s in range(cfg.splits):
-                    rows = torch.from_numpy(np.nonzero(split_of[i:j] == s)[0])
-                    for side in (0, 1):
-                        fid_stats[s][side].update(feats[side][rows].reshape(-1, cfg.fid_dims))
-                for t in range(len(fid_t)):
-                    for side in (0, 1):
-                        fid_t[t][side].update(feats[side][:, t])
-            if want_fvd:
-                clips = [select_clip(x, FVD_FRAMES, cfg.short_clips) for x in (g, r)]  # (b, 16, H, W, 3)
-                feats = [_batched(net.fvd, c, size=max(1, cfg.batch_frames // 4)) for c in clips]  # (b, 400)
-                pair[i:j] = (feats[0].double() - feats[1].double()).pow(2).sum(1).numpy()
-                for s in range(cfg.splits):
-                    rows = torch.from_numpy(np.nonzero(split_of[i:j] == s)[0])
-                    for side in (0, 1):
-                        fvd_stats[s][side].update(feats[side][rows])
-            progress.advance(b)
+        for i in range(0, n, batch_videos):
+            j = min(i + batch_videos, n)
+            g = torch.from_numpy(gen.read(i, j))[:, fr.t0 :]  # (b, Te, H, W, 3) uint8
+            r = torch.from_numpy(ref.read(i, j))[:, fr.t0 :]
+            flat = (j - i) * fr.te, fr.h, fr.w, 3
+            batch = Batch(i=i, j=j, g=g, r=r, fg=g.reshape(flat), fr=r.reshape(flat))
+            for acc in accs:
+                acc.update(batch)
+            progress.advance(j - i)
 
+
+def _summaries(cfg: MetricsConfig, accs: list[Accumulator]) -> dict[str, report.MetricSummary]:
     summaries: dict[str, report.MetricSummary] = {}
-    for m, vals in per_frame.items():
-        summaries[m] = report.summarize_per_frame(m, vals, net.notes.get(m, IMPLEMENTATIONS[m]))
-    if "fid" in metrics:
-        total = _merge_all([s for s, _ in fid_stats]), _merge_all([s for _, s in fid_stats])
-        split_vals = [frechet_from_stats(a, c, unbiased=True) for a, c in fid_stats] if cfg.splits > 1 else []
-        impl = net.notes.get("fid", IMPLEMENTATIONS["fid"]) + f"; dims {cfg.fid_dims}"
-        summaries["fid"] = report.summarize_splits(
-            "fid", frechet_from_stats(*total, unbiased=True), split_vals, total[0].n, impl
-        )
-        if fid_t:
-            curve = [frechet_from_stats(a, c, unbiased=True) if a.n >= 2 else None for a, c in fid_t]
-            summaries["fid"].per_timestep = {"value": curve}
-    if "fvd" in metrics:
-        total = _merge_all([s for s, _ in fvd_stats]), _merge_all([s for _, s in fvd_stats])
-        # The protocol's covariance: StyleGAN-V biased (1/N), VideoGPT unbiased (N − 1).
-        ub = proto.unbiased
-        split_vals = [frechet_from_stats(a, c, unbiased=ub) for a, c in fvd_stats] if cfg.splits > 1 else []
-        impl = (
-            f"protocol {proto.name}: "
-            + net.notes.get("fvd", net.fvd.implementation)
-            + f"; {FVD_FRAMES}-frame clips (first evaluated frames), {'unbiased' if ub else 'biased'} covariance"
-        )
-        summaries["fvd"] = report.summarize_splits(
-            "fvd", frechet_from_stats(*total, unbiased=ub), split_vals, n, impl
-        )
-        if te < FVD_FRAMES:
-            summaries["fvd"].notes.append(
-                f"clips padded from {te} to {FVD_FRAMES} frames (last frame repeated)"
-            )
-    if "fvd_pair" in metrics:
-        summaries["fvd_pair"] = report.MetricSummary(
-            name="fvd_pair",
-            mean=float(pair.mean()),
-            std=float(pair.std()),
-            n=n,
-            std_over=report.STD_OVER["fvd_pair"],
-            implementation=net.notes.get("fvd_pair", IMPLEMENTATIONS["fvd_pair"])
-            + f"; protocol {proto.name}, detector: {net.fvd.implementation}",
-        )
+    for acc in accs:
+        summaries.update(acc.result())
     if not cfg.per_timestep:
         for s in summaries.values():
             s.per_timestep = None
@@ -484,68 +442,84 @@ def _compute(
             summaries[m].notes.append(
                 "one split: no std (use --splits K for mean ± std over K disjoint subsets)"
             )
+    return summaries
 
+
+def _per_video(gen: VideoSource, accs: list[Accumulator]) -> list[dict[str, object]]:
     per_video = []
-    for v in range(n):
+    for v in range(gen.n):
         rec: dict[str, object] = {"index": v, "name": gen.names[v]}
         for k, vals in gen.info.items():
             rec[k] = vals[v]
-        for m, vals in per_frame.items():
-            rec[m] = float(vals[v].mean())
-            rec[f"{m}_per_frame"] = vals[v].tolist()
-        if "fvd_pair" in metrics:
-            rec["fvd_pair"] = float(pair[v])
+        for acc in accs:
+            rec.update(acc.video_record(v))
         per_video.append(rec)
+    return per_video
 
+
+def _settings(cfg: MetricsConfig, fr: _Frames, net: Networks, proto: FVDProtocol) -> dict[str, object]:
+    settings: dict[str, object] = {
+        "metrics": list(cfg.metrics),
+        "exclude_cond_frames": cfg.exclude_cond_frames,
+        "first_scored_frame": fr.t0,
+        "short_clips": cfg.short_clips,
+        "fvd_frames": FVD_FRAMES,
+        "fid_dims": cfg.fid_dims,
+        "splits": cfg.splits,
+        "seed": cfg.seed,
+        "force": cfg.force,
+        "device": cfg.device,
+        "skip_hash_files": list(cfg.skip_hash_files),
+        "psnr_cap_db": PSNR_CAP_DB,
+    }
+    if "fvd" in cfg.metrics or "fvd_pair" in cfg.metrics:
+        settings["fvd_protocol"] = proto.name
+        settings["fvd_protocol_detail"] = {
+            "network": net.notes.get("fvd", net.fvd.implementation),
+            # our I3D's eps; the TorchScript port carries its own (the tf.hub graph's 1e-3)
+            "bn_eps": proto.bn_eps,
+            "frames": proto.frames,
+            "covariance": "unbiased" if proto.unbiased else "biased",
+            "reference": proto.reference,
+            "detector_file": str(net.weights["fvd"][0].path) if net.weights.get("fvd") else None,
+        }
+    return settings
+
+
+def _compute(
+    cfg: MetricsConfig, inputs: Inputs, progress: Progress, networks: Networks | None
+) -> MetricsResult:
+    gen, ref = inputs.generated, inputs.reference
+    fr = _scored_frames(cfg, gen)
+    warnings: list[str] = []
+    _check_frame_sizes(cfg, gen, fr, warnings)
+    # Weights first: a missing file needs fetching whatever the sample count, and --force cannot fix it.
+    net = networks if networks is not None else load_networks(cfg)
+    proto = net.fvd_protocol or FVD_PROTOCOLS[cfg.fvd_protocol or "stylegan-v"]
+    if "fid" in cfg.metrics:
+        per_split = fr.n * fr.te // cfg.splits
+        _check_floor("fid", per_split, FID_STABLE_SAMPLES, FID_MIN_SAMPLES, cfg.force, "frames", warnings)
+    if "fvd" in cfg.metrics:
+        _check_floor("fvd", fr.n // cfg.splits, FVD_STABLE_CLIPS, FVD_MIN_CLIPS, cfg.force, "clips", warnings)
+    lossy = [f"{role}: {src.lossy}" for role, src in (("generated", gen), ("reference", ref)) if src.lossy]
+    for msg in lossy:
+        log.info("lossy input — %s; pixel metrics include compression error", msg)
+
+    accs = _accumulators(cfg, net, proto, fr)
+    _stream(inputs, fr, cfg.batch_videos, accs, progress)
     return MetricsResult(
-        summaries=summaries,
-        per_video=per_video,
+        summaries=_summaries(cfg, accs),
+        per_video=_per_video(gen, accs),
         inputs={"generated": gen.describe(), "reference": ref.describe(), "generated_attrs": gen.attrs},
         counts={
-            "n_videos": n,
-            "frames_per_video": t_all,
-            "evaluated_frames": te,
-            "condition_frames": cond,
-            "resolution": [h, w],
+            "n_videos": fr.n,
+            "frames_per_video": fr.t_all,
+            "evaluated_frames": fr.te,
+            "condition_frames": fr.cond,
+            "resolution": [fr.h, fr.w],
         },
-        settings={
-            "metrics": list(metrics),
-            "exclude_cond_frames": cfg.exclude_cond_frames,
-            "first_scored_frame": t0,
-            "short_clips": cfg.short_clips,
-            "fvd_frames": FVD_FRAMES,
-            "fid_dims": cfg.fid_dims,
-            "splits": cfg.splits,
-            "seed": cfg.seed,
-            "force": cfg.force,
-            "device": cfg.device,
-            "skip_hash_files": list(cfg.skip_hash_files),
-            "psnr_cap_db": PSNR_CAP_DB,
-            **(
-                {
-                    "fvd_protocol": proto.name,
-                    "fvd_protocol_detail": {
-                        "network": net.notes.get("fvd", net.fvd.implementation),
-                        # our I3D's eps; the TorchScript port carries its own (the tf.hub graph's 1e-3)
-                        "bn_eps": proto.bn_eps,
-                        "frames": proto.frames,
-                        "covariance": "unbiased" if proto.unbiased else "biased",
-                        "reference": proto.reference,
-                        "detector_file": str(net.weights["fvd"][0].path) if net.weights.get("fvd") else None,
-                    },
-                }
-                if want_fvd
-                else {}
-            ),
-        },
+        settings=_settings(cfg, fr, net, proto),
         weights={k: [rw.to_dict() for rw in v] for k, v in net.weights.items()},
         warnings=warnings,
         lossy=lossy,
     )
-
-
-def _merge_all(parts: list[FeatureStats]) -> FeatureStats:
-    out = parts[0]
-    for p in parts[1:]:
-        out = out.merge(p)
-    return out

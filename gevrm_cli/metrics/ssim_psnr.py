@@ -2,7 +2,7 @@
 
 SSIM follows Wang et al. 2004 with the settings CLOVER / common_metrics use, which equal
 ``skimage.metrics.structural_similarity(a, b, gaussian_weights=True, sigma=1.5,
-use_sample_covariance=False, data_range=1, channel_axis=-1)`` (metrics.md §4.2–4.3):
+use_sample_covariance=False, data_range=1, channel_axis=-1)`` (docs/metrics.md §4.2–4.3):
 an 11-tap Gaussian window (σ 1.5, scipy's truncate 3.5 → radius 5), population covariances,
 K1 = 0.01, K2 = 0.03, the map averaged over the "valid" region only (skimage filters with reflect
 padding and then crops 5 pixels, which leaves exactly the valid convolution), computed per RGB
@@ -10,7 +10,7 @@ channel and averaged over channels — no conversion to grey.
 
 PSNR is per frame, 10·log10(1 / MSE) on [0, 1] data, capped at ``PSNR_CAP_DB`` = 100 dB so
 identical frames give a finite number (CLOVER returns 100 for MSE < 1e-10; torchmetrics gives
-+inf). Per-frame values are averaged afterwards — never the batch-pooled MSE (metrics.md §4.4).
++inf). Per-frame values are averaged afterwards — never the batch-pooled MSE (docs/metrics.md §4.4).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Where the metric networks' pretrained weights come from, and how they are checked.
 
-Lookup order (metrics.md §5): ``--weights-dir``, then the torch hub cache
+Lookup order (docs/metrics.md §5): ``--weights-dir``, then the torch hub cache
 (``$TORCH_HOME/hub/checkpoints``, default ``~/.cache/torch/hub/checkpoints``), then any
 weight-specific places (the dnnlib cache for StyleGAN-V's I3D, the ``lpips``/``torchmetrics``
 package folders for the LPIPS linear layers). Nothing is downloaded unless asked (``download=True``,

@@ -6,7 +6,7 @@ L2-normalised prototypes ``E``; Sinkhorn-Knopp turns each batch of scores into e
 soft cluster assignments ``q``; and each side predicts the other's assignment (swapped
 prediction). A (current, goal) pair from the same trajectory is the positive pair.
 
-Details follow SwAV's ``main_swav.py`` (bridge_policy.md C.1, C.4): prototypes re-normalised with
+Details follow SwAV's ``main_swav.py`` (docs/bridge_policy.md §3.1, §3.4): prototypes re-normalised with
 no grad at every training forward, temperature 0.1, ε 0.05, 3 Sinkhorn iterations, prototypes
 frozen for the first iterations, and an optional FIFO queue of past embeddings that enlarges the
 Sinkhorn batch (only the current rows are kept as targets).

@@ -1,6 +1,6 @@
 """Load the released Open-Sora v1.2 weights (``STDiT3``, ``OpenSoraVAE_V1_2``) into our modules.
 
-Our modules keep the published state-dict names (opensora.md §1.9, §2.3), so mapping is small:
+Our modules keep the published state-dict names (docs/opensora.md §1.9, §2.3), so mapping is small:
 strip wrapper prefixes (``module.``, ``_orig_mod.``), drop the non-persistent ``pos_embed``, rename
 PixArt's ``blocks.`` to ``spatial_blocks.``, and translate pre-0.14 diffusers attention names
 (``query``/``key``/``value``/``proj_attn``) in the spatial VAE. Loading is checked the way nanoGPT's

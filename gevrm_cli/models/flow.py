@@ -1,11 +1,11 @@
 """Rectified flow (Open-Sora v1.2 RFLOW): training loss and the Euler sampler with text-only CFG.
 
 GEVRM paper §4.1 "we fine-tune robot behavior planner with Rectified Flow" (Liu et al. 2022; SD3's
-logit-normal timesteps and resolution shift). Convention (opensora.md §3.1): t ∈ [0, 1000] is the
+logit-normal timesteps and resolution shift). Convention (docs/opensora.md §3.1): t ∈ [0, 1000] is the
 noise level, ``x_t = (1 - t/1000)·x0 + (t/1000)·ε`` and the model predicts the velocity
 ``v = x0 - ε``; sampling integrates from t = 1000 down to 0 with ``z += v̂·Δ``.
 
-Deliberate deviation (opensora.md §3.2 pitfall): upstream's timestep transform uses
+Deliberate deviation (docs/opensora.md §3.2 pitfall): upstream's timestep transform uses
 ``num_frames // 17 * 5`` "latent frames", which is 0 for 2..16 pixel frames, so r = 0 and every
 timestep collapses to 0 (training sees clean inputs, sampling returns the initial noise). We use the
 TRUE latent length ``x.shape[2]``, which equals upstream's value for multiples of 17 (17 -> 5, 51 -> 15)
@@ -26,7 +26,7 @@ deviations are listed in ``SAMPLER_DEVIATIONS``, which `gevrm generate` records 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -34,6 +34,24 @@ import torch
 from torch import nn
 
 PLANNER_NUM_TIMESTEPS = 1000
+
+
+def randn_rows(
+    shape: Sequence[int],
+    generator: torch.Generator | Sequence[torch.Generator] | None,
+    device: torch.device,
+    dtype: torch.dtype = torch.float32,
+) -> torch.Tensor:
+    """``torch.randn(shape)`` from one generator, or row by row from one generator per row (row i is
+    then what a one-row draw from generator i gives, whatever the other rows are)."""
+    if generator is None or isinstance(generator, torch.Generator):
+        return torch.randn(tuple(shape), generator=generator, device=device, dtype=dtype)
+    if len(generator) != shape[0]:
+        raise ValueError(f"{len(generator)} generators for a batch of {shape[0]}")
+    rows = [torch.randn((1, *shape[1:]), generator=g, device=device, dtype=dtype) for g in generator]
+    return torch.cat(rows)
+
+
 SAMPLER_DEVIATIONS = (
     "timestep transform uses the true latent length x.shape[2] (upstream: num_frames // 17 * 5, 0 for 2-16 frames)",
     "transformed t clamped to [0, 1000] (upstream fp32 can give 1000.0001, skip the first update and re-noise frames)",
@@ -204,7 +222,7 @@ class RectifiedFlow:
         cond_latents: torch.Tensor | None = None,
         cond_mask: torch.Tensor | None = None,
         y_null: torch.Tensor | None = None,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
         pixel_size: tuple[int, int] | None = None,
         on_step: Callable[[int, int], None] | None = None,
     ) -> torch.Tensor:
@@ -218,6 +236,7 @@ class RectifiedFlow:
                 ``v = v_null + cfg·(v_cond - v_null)``; ``cfg_scale == 1`` skips the null pass.
             on_step: called as ``on_step(done, steps)`` after each Euler step (the caller's
                 progress display; the model itself reports nothing).
+            generator: one, or one per row (``randn_rows``) for the noise of partially edited frames.
         """
         steps = steps or self.cfg.num_sampling_steps
         cfg_scale = self.cfg.cfg_scale if cfg_scale is None else cfg_scale
@@ -245,7 +264,7 @@ class RectifiedFlow:
                 active = cond_mask * n >= tb[:, None]  # (B, T)
                 just_on = active & ~noise_added
                 if just_on.any():  # a partially-edited frame joins: noise it to level t
-                    fresh = torch.randn(z.shape, generator=generator, device=z.device, dtype=z.dtype)
+                    fresh = randn_rows(z.shape, generator, z.device, z.dtype)
                     z = torch.where(just_on[:, None, :, None, None], self.add_noise(x0, fresh, tb), x0)
                 noise_added = active
                 x_mask = active

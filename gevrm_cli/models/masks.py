@@ -3,11 +3,11 @@
 GEVRM paper §4.1 "Random mask mechanism": training randomly unmasks the first frame, the first h
 frames, the last frame(s), head+tail, or arbitrary frames; "the unmasking of the first h frames is
 assigned the greatest weight, specifically 75%" (appendix table: quarter_head 0.75, …). Semantics
-as opensora.md §4: masks are over LATENT frames, ``True = generated`` (noised, in the loss),
+as docs/opensora.md §4: masks are over LATENT frames, ``True = generated`` (noised, in the loss),
 ``False = clean conditioning frame``; one type per sample, walked in a fixed order, identity last
 with the leftover probability.
 
-Fixes over upstream (house style §10): ``Tq = max(1, T // 4)`` so the quarter types work for T = 2, 3
+Fixes over upstream (docs/conventions.md §10): ``Tq = max(1, T // 4)`` so the quarter types work for T = 2, 3
 (upstream crashes on ``randint(1, 0)``); every mask of T >= 2 keeps at least one generated frame
 (head_tail types on T = 2 fall back to the head frame); randomness comes from an explicit
 ``torch.Generator``; the caller's ratio dict is copied, never mutated.
@@ -87,7 +87,8 @@ class MaskConfig:
     recipe moves 0.25 of quarter_head here, so "first h frames" keeps its 75 %."""
     condition_latents: list[int] = field(default_factory=lambda: [2])
     """Condition lengths in LATENT frames that condition_prefix draws (2 = Algorithm 1's 5 pixel
-    frames with the Open-Sora VAE: 1 + 4k pixel frames -> 1 + k latents)."""
+    frames with the Open-Sora VAE: 1 + 4k pixel frames -> 1 + k latents). Open-Sora's
+    ``condition_frame_length`` is in latents; reading the paper's 5 as pixel frames is our choice."""
 
     def __post_init__(self) -> None:
         validate_ratios(self.as_dict())

@@ -1,6 +1,6 @@
 """GEVRM's robot behavior planner: video VAE + STDiT3 + text encoder, sampled with rectified flow.
 
-How the pieces fit (GEVRM paper §4.1, Open-Sora v1.2 = opensora.md §9):
+How the pieces fit (GEVRM paper §4.1, Open-Sora v1.2 = docs/opensora.md §9):
 
 * ``vae3d.VideoAutoencoder`` (``vae2d.SpatialVAE`` per frame, 8×8, then the causal
   ``vae3d.TemporalVAE``, 4× in time, in 17-frame chunks) maps pixels (B, 3, T, H, W) in [-1, 1] to
@@ -29,27 +29,32 @@ not bit-equal to the observation), matching the generated-goals file contract.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 import torch
 from torch import nn
 
 from gevrm_cli.errors import ConfigError
-from gevrm_cli.models.flow import FlowConfig, RectifiedFlow
+from gevrm_cli.models.flow import FlowConfig, RectifiedFlow, randn_rows
 from gevrm_cli.models.masks import MaskConfig, MaskGenerator
 from gevrm_cli.models.stdit import STDiT3, STDiTConfig
 from gevrm_cli.models.text import (
     CachedTextEncoder,
     HashTextConfig,
     HashTextEncoder,
+    LazyTextEncoder,
     T5TextEncoder,
     TextEmbeddingCache,
     TextEncoder,
+    t5_checkpoint_width,
 )
 from gevrm_cli.models.vae3d import VideoAutoencoder, VideoVAEConfig, check_frame_count
+from gevrm_cli.utils import inference_autocast, resolve_device
 
 
 @dataclass
@@ -59,19 +64,29 @@ class TextConfig:
     kind: Literal["hash", "t5"] = "hash"
     """"hash": built-in, no download; "t5": T5-v1.1-XXL from ``t5_path``."""
     t5_path: str | None = None
-    """Local folder of a T5 checkpoint (config.json, weights, tokenizer); required for kind="t5"."""
+    """Local folder of a T5 checkpoint (config.json, weights, tokenizer); required for kind="t5"
+    unless every instruction is in the cache (it is loaded on the first instruction that is not)."""
+    t5_dim: int = 4096
+    """Width of the T5 features (its ``d_model``; T5-v1.1-XXL: 4096), checked against the checkpoint."""
     cache_path: str | None = None
-    """Optional TextEmbeddingCache (safetensors) served first; misses fall back to the encoder."""
+    """TextEmbeddingCache (safetensors) served first; misses go to the encoder and stay cached in
+    memory. `gevrm train planner` writes one into its run folder (``text_cache.safetensors``)."""
+    device: str = "auto"
+    """Where T5 runs: auto (this process's GPU, cuda:LOCAL_RANK, else cpu), cpu, cuda, cuda:N."""
+    dtype: Literal["auto", "fp32", "bf16", "fp16"] = "auto"
+    """T5's weight dtype: auto is bf16 on CUDA (as Open-Sora runs it) and fp32 on CPU."""
     hash: HashTextConfig = field(default_factory=HashTextConfig)
     """Settings of the built-in encoder."""
 
     def __post_init__(self) -> None:
         if self.kind not in ("hash", "t5"):
             raise ValueError(f"kind={self.kind!r} must be 'hash' or 't5'")
+        if self.t5_dim < 1:
+            raise ValueError(f"t5_dim={self.t5_dim} must be >= 1")
 
     @property
     def dim(self) -> int:
-        return 4096 if self.kind == "t5" else self.hash.dim
+        return self.t5_dim if self.kind == "t5" else self.hash.dim
 
     @property
     def max_length(self) -> int:
@@ -134,17 +149,54 @@ class PlannerConfig:
         )
 
 
-def build_text_encoder(cfg: TextConfig, device: str | torch.device = "cpu") -> TextEncoder:
-    """Instantiate the encoder named by ``cfg`` (T5 only from a local path; raises if missing)."""
+_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+def build_text_encoder(cfg: TextConfig, device: str | torch.device | None = None) -> CachedTextEncoder:
+    """The encoder named by ``cfg`` behind an instruction cache (``cfg.cache_path`` first, then every
+    instruction encoded once per process). T5 comes only from a local folder whose width is checked
+    here, and is loaded on the first instruction no cache holds, on ``device`` (default ``cfg.device``)."""
+    cache = TextEmbeddingCache.load(cfg.cache_path) if cfg.cache_path else TextEmbeddingCache()
+    if len(cache):
+        emb, _ = next(iter(cache.entries.values()))
+        if tuple(emb.shape) != (cfg.max_length, cfg.dim):
+            raise ConfigError(
+                "text.cache_path", cfg.cache_path,
+                f"holds {tuple(emb.shape)} embeddings, the planner's text is ({cfg.max_length}, {cfg.dim})",
+            )  # fmt: skip
     if cfg.kind == "t5":
-        if not cfg.t5_path:
-            raise ConfigError("text.t5_path", cfg.t5_path, "kind='t5' needs a local T5 checkpoint folder")
-        enc: TextEncoder = T5TextEncoder(cfg.t5_path, max_length=cfg.max_length, device=device)
+        enc: TextEncoder = _lazy_t5(cfg, device, cached=len(cache) > 0)
     else:
         enc = HashTextEncoder(cfg.hash)
-    if cfg.cache_path:
-        enc = CachedTextEncoder(TextEmbeddingCache.load(cfg.cache_path), fallback=enc)
-    return enc
+    return CachedTextEncoder(cache, fallback=enc)
+
+
+def _lazy_t5(cfg: TextConfig, device: str | torch.device | None, cached: bool) -> LazyTextEncoder:
+    """T5 from ``cfg.t5_path``, checked now when the folder is here (or nothing is cached), loaded later."""
+    path = cfg.t5_path
+    if path is None and not cached:
+        raise ConfigError("text.t5_path", path, "kind='t5' needs a local T5 checkpoint folder")
+    if path is not None and (Path(path).exists() or not cached):
+        _check_t5_width(path, cfg.t5_dim)
+
+    def build() -> TextEncoder:
+        if path is None:
+            raise ConfigError("text.t5_path", None, "an instruction is not cached and no T5 folder is set")
+        _check_t5_width(path, cfg.t5_dim)
+        dev = resolve_device(cfg.device, field="text.device") if device is None else torch.device(device)
+        dtype = _DTYPES.get(cfg.dtype, torch.bfloat16 if dev.type == "cuda" else torch.float32)
+        return T5TextEncoder(path, max_length=cfg.max_length, device=dev, dtype=dtype)
+
+    return LazyTextEncoder(build, cfg.dim, cfg.max_length)
+
+
+def _check_t5_width(path: str, t5_dim: int) -> None:
+    width = t5_checkpoint_width(path)
+    if width != t5_dim:
+        raise ConfigError(
+            "text.t5_dim", t5_dim,
+            f"{path} is a T5 of width {width} (config.json d_model): set text.t5_dim and stdit.caption_channels to {width}",
+        )  # fmt: skip
 
 
 def frames_to_pixels(frames: torch.Tensor | np.ndarray) -> torch.Tensor:
@@ -160,6 +212,17 @@ def pixels_to_frames(x: torch.Tensor) -> torch.Tensor:
     """(B, 3, T, H, W) in [-1, 1] -> (B, T, H, W, 3) uint8 (rounded, clamped)."""
     x = ((x.float().clamp(-1, 1) + 1.0) * 127.5).round().to(torch.uint8)
     return x.permute(0, 2, 3, 4, 1).contiguous()
+
+
+def under_inference_autocast(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Run a sampling method under ``self.inference_dtype`` autocast (None: fp32, the default)."""
+
+    @functools.wraps(fn)
+    def wrapper(self: nn.Module, *args: Any, **kwargs: Any) -> Any:
+        with inference_autocast(self.device, getattr(self, "inference_dtype", None)):
+            return fn(self, *args, **kwargs)
+
+    return wrapper
 
 
 class Planner(nn.Module):
@@ -184,6 +247,8 @@ class Planner(nn.Module):
                 f"{type(encoder).__name__}: a text encoder must be a plain object, not an nn.Module"
             )
         self.text_encoder = encoder
+        self.inference_dtype: torch.dtype | None = None
+        """Autocast dtype of ``generate`` (``utils.inference_dtype``; ``factory.load_planner`` sets it)."""
 
     @property
     def device(self) -> torch.device:
@@ -222,7 +287,7 @@ class Planner(nn.Module):
         text: tuple[torch.Tensor, torch.Tensor] | None = None,
         fps: float | None = None,
     ) -> tuple[torch.Tensor, dict[str, float]]:
-        """Masked rectified-flow loss of one batch (paper §4.1; opensora.md §9 steps 1-6).
+        """Masked rectified-flow loss of one batch (paper §4.1; docs/opensora.md §9 steps 1-6).
 
         Pass ``frames`` (B, T, H, W, 3) or precomputed ``latents``; ``instructions`` or precomputed
         ``text=(y, y_mask)``. Returns (scalar loss, {"loss", "cond_frac"}).
@@ -240,6 +305,7 @@ class Planner(nn.Module):
         return loss, {"loss": float(loss.detach()), "cond_frac": float((~x_mask).float().mean())}
 
     @torch.no_grad()
+    @under_inference_autocast
     def generate(
         self,
         cond_frames: torch.Tensor | np.ndarray,
@@ -247,7 +313,7 @@ class Planner(nn.Module):
         num_frames: int,
         steps: int | None = None,
         cfg_scale: float | None = None,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
         fps: float | None = None,
         on_step: Callable[[int, int], None] | None = None,
     ) -> torch.Tensor:
@@ -259,7 +325,9 @@ class Planner(nn.Module):
             instructions: B strings.
             num_frames: total pixel frames, legal (e.g. 17 or 51).
             steps, cfg_scale: Euler steps / text CFG (defaults: ``cfg.flow``).
-            generator: on the planner's device; seeds VAE sampling and the initial noise.
+            generator: on the planner's device; seeds VAE sampling and the initial noise. One per
+                clip (a list) makes clip i what a one-clip call with generator i gives, up to float
+                rounding of the batched networks (closed-loop planning for several envs at once).
             on_step: ``on_step(done, steps)`` after each sampler step (for a caller's progress bar).
 
         Returns:
@@ -273,9 +341,15 @@ class Planner(nn.Module):
         t_lat = check_frame_count(num_frames, "num_frames", self.cfg.vae.micro_frame_size)
         if tc >= num_frames:
             raise ConfigError("num_frames", num_frames, f"must exceed the {tc} condition frames")
-        ref = self.vae.encode(x, generator=generator)  # (B, 4, k, h, w)
         c, _, h, w = self.vae.latent_shape(num_frames, H, W)
-        z = torch.randn((b, c, t_lat, h, w), generator=generator, device=self.device)
+        if generator is None or isinstance(generator, torch.Generator):
+            ref = self.vae.encode(x, generator=generator)  # (B, 4, k, h, w)
+        else:
+            if len(generator) != b:
+                raise ValueError(f"got {len(generator)} generators for {b} clips")
+            # clip by clip: each clip's VAE noise comes from its generator in a one-clip call's order
+            ref = torch.cat([self.vae.encode(x[i : i + 1], generator=g) for i, g in enumerate(generator)])
+        z = randn_rows((b, c, t_lat, h, w), generator, self.device)
         cond = torch.zeros_like(z)
         cond[:, :, :k] = ref
         cond_mask = torch.ones(b, t_lat, device=self.device)
@@ -285,4 +359,7 @@ class Planner(nn.Module):
             self.stdit, z, y, y_mask, fps=self._fps(b, fps), steps=steps, cfg_scale=cfg_scale,
             cond_latents=cond, cond_mask=cond_mask, generator=generator, pixel_size=(H, W), on_step=on_step,
         )  # fmt: skip
+        # on CPU one clip at a time: 8 clips at once decoded 1.6x slower per clip (bench/README.md)
+        if self.device.type == "cpu" and b > 1:
+            return torch.cat([pixels_to_frames(self.vae.decode(z[i : i + 1], num_frames)) for i in range(b)])
         return pixels_to_frames(self.vae.decode(z, num_frames)).cpu()

@@ -1,6 +1,6 @@
 """ResNet-34 image encoder, the "resnetv1-34-bridge" variant used by GEVRM's goal-guided policy.
 
-What differs from torchvision's ``resnet34`` (bridge_policy.md B.1):
+What differs from torchvision's ``resnet34`` (docs/bridge_policy.md §2.1):
 - GroupNorm (4 groups, eps 1e-5) instead of BatchNorm, so the encoder behaves the same at batch 1
   (closed-loop control) as in training;
 - swish activations; optional row/column coordinate channels appended to the input;

@@ -1,7 +1,7 @@
 """STDiT3: Open-Sora v1.2's spatial-temporal diffusion transformer (GEVRM's planner backbone).
 
 GEVRM paper §4.1 "Model backbone": the DiT is Open-Sora's STDiT3-XL/2 with a frozen T5 encoder,
-fine-tuned with rectified flow. Architecture as opensora.md §1: pairs of (spatial, temporal)
+fine-tuned with rectified flow. Architecture as docs/opensora.md §1: pairs of (spatial, temporal)
 blocks; each block is adaLN-single-modulated self-attention (RMS qk-norm; RoPE on the temporal
 axis only), un-gated cross-attention to the caption, and an MLP. One shared ``t_block`` turns
 timestep + fps embeddings into the 6·D modulation; every block adds its own ``scale_shift_table``.
@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-# Presets are plain data (house style §4). Sizes other than "tiny"/"small" are Open-Sora's variants.
+# Presets are plain data (docs/conventions.md §4). Sizes other than "tiny"/"small" are Open-Sora's variants.
 STDIT_PRESETS: dict[str, dict] = {
     "tiny": dict(depth=2, hidden_size=64, num_heads=4, caption_channels=32, model_max_length=16),
     "small": dict(depth=4, hidden_size=192, num_heads=6, caption_channels=64, model_max_length=32),
@@ -408,7 +408,7 @@ class STDiT3(nn.Module):
                 p.requires_grad_(name.startswith("temporal_blocks."))
 
     def initialize_weights(self) -> None:
-        """Open-Sora init (opensora.md §1.8): xavier Linear, zero fps out, identity temporal blocks."""
+        """Open-Sora init (docs/opensora.md §1.8): xavier Linear, zero fps out, identity temporal blocks."""
         for m in self.modules():
             if isinstance(m, nn.Linear):
                 nn.init.xavier_uniform_(m.weight)

@@ -1,7 +1,7 @@
 """Text encoders for the planner behind one interface, plus an instruction-embedding cache.
 
 GEVRM paper §4.1: the DiT "integrates a frozen T5 encoder to process language instructions".
-Open-Sora v1.2 uses T5-v1.1-XXL (d_model 4096, 300 tokens, opensora.md §6). Interface:
+Open-Sora v1.2 uses T5-v1.1-XXL (d_model 4096, 300 tokens, docs/opensora.md §6). Interface:
 
     emb, mask = encoder.encode(["open the drawer"])   # (B, L, D) float, (B, L) bool (True = token)
     emb, mask = encoder.null(n)                       # the encoder's empty prompt, (n, L, D)
@@ -24,7 +24,7 @@ import hashlib
 import json
 import math
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -34,6 +34,8 @@ import torch
 from gevrm_cli.errors import DatasetFormatError, MissingWeightsError, require_package
 
 T5_XXL_URL = "https://huggingface.co/DeepFloyd/t5-v1_1-xxl"
+TEXT_CACHE_FILE = "text_cache.safetensors"
+"""The instruction-embedding cache `gevrm train planner` writes into its run folder (and evaluation reads)."""
 
 
 @runtime_checkable
@@ -167,11 +169,71 @@ class T5TextEncoder:
         return self.encode([""] * n)
 
 
+def t5_checkpoint_width(path: str | Path) -> int:
+    """The feature width (``d_model``) of a local T5 folder, from its config.json and, where the weights
+    are safetensors, the shape of ``shared.weight`` (vocab, d_model) in their header (nothing is loaded)."""
+    path = Path(path)
+    config = path / "config.json"
+    if not config.is_file():
+        raise MissingWeightsError("t5-v1_1-xxl", searched=[str(path)], url=T5_XXL_URL)
+    try:
+        width = int(json.loads(config.read_text())["d_model"])
+    except (ValueError, KeyError, TypeError) as e:
+        raise DatasetFormatError(config, f"not a T5 config (no integer d_model: {e})") from None
+    weights = _t5_weights_holding(path, "shared.weight")
+    if weights is not None:
+        from safetensors import safe_open
+
+        with safe_open(str(weights), framework="pt") as f:
+            shape = list(f.get_slice("shared.weight").get_shape())
+        if len(shape) != 2 or shape[1] != width:
+            raise DatasetFormatError(weights, f"shared.weight is {shape}, config.json says d_model={width}")
+    return width
+
+
+def _t5_weights_holding(path: Path, key: str) -> Path | None:
+    """The safetensors file of a T5 folder that holds ``key`` (single file or sharded index), if any."""
+    single = path / "model.safetensors"
+    if single.is_file():
+        return single
+    index = path / "model.safetensors.index.json"
+    if index.is_file():
+        shard = json.loads(index.read_text()).get("weight_map", {}).get(key)
+        return path / shard if shard and (path / shard).is_file() else None
+    return None
+
+
+class LazyTextEncoder:
+    """An encoder built on its first ``encode``: behind a cache it is never built when every instruction
+    is cached (T5-XXL is ~19 GB in fp32, 9.5 GB in bf16, and takes minutes to load)."""
+
+    def __init__(self, build: Callable[[], TextEncoder], output_dim: int, model_max_length: int) -> None:
+        self._build, self._encoder = build, None
+        self.output_dim, self.model_max_length = output_dim, model_max_length
+
+    @property
+    def built(self) -> bool:
+        return self._encoder is not None
+
+    def encode(self, texts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        if self._encoder is None:
+            self._encoder = self._build()
+        return self._encoder.encode(texts)
+
+    def null(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.encode([""] * n)
+
+
 # ---------------------------------------------------------------------------------------- cache
 
 
 class TextEmbeddingCache:
-    """``text -> (emb (L, D), mask (L,))``; saved as safetensors ``emb/i``, ``mask/i`` + texts in metadata."""
+    """``text -> (emb (L, D), mask (L,))``; saved as safetensors ``emb/i``, ``mask/i`` + texts in metadata.
+
+    The file keeps only the rows of real tokens (``layout: tokens``; padded rows load as zeros): the
+    planner's cross-attention masks padded keys out, and a 300 × 4096 fp32 T5 row block is 4.9 MB per
+    instruction where CALVIN's ~15 tokens take 0.25 MB. Files that stored every row still load.
+    """
 
     FORMAT = "gevrm-text-cache"
 
@@ -209,10 +271,12 @@ class TextEmbeddingCache:
         texts = list(self.entries)
         tensors = {}
         for i, t in enumerate(texts):
-            tensors[f"emb/{i}"] = self.entries[t][0]
-            tensors[f"mask/{i}"] = self.entries[t][1].to(torch.uint8)
+            emb, mask = self.entries[t]
+            tensors[f"emb/{i}"] = emb[mask].contiguous()  # real tokens only (class docstring)
+            tensors[f"mask/{i}"] = mask.to(torch.uint8)
+        meta = {"format": self.FORMAT, "texts": json.dumps(texts), "layout": "tokens"}
         with atomic_path(path, suffix=".safetensors") as tmp:
-            save_file(tensors, str(tmp), metadata={"format": self.FORMAT, "texts": json.dumps(texts)})
+            save_file(tensors, str(tmp), metadata=meta)
 
     @classmethod
     def load(cls, path: str | Path) -> TextEmbeddingCache:
@@ -227,10 +291,14 @@ class TextEmbeddingCache:
                 if meta.get("format") != cls.FORMAT:
                     raise DatasetFormatError(path, f"not a {cls.FORMAT} file (format={meta.get('format')!r})")
                 texts = json.loads(meta["texts"])
-                entries = {
-                    t: (f.get_tensor(f"emb/{i}"), f.get_tensor(f"mask/{i}").bool())
-                    for i, t in enumerate(texts)
-                }
+                entries = {}
+                for i, t in enumerate(texts):
+                    emb, mask = f.get_tensor(f"emb/{i}"), f.get_tensor(f"mask/{i}").bool()
+                    if meta.get("layout") == "tokens":  # scatter the real tokens back into (L, D)
+                        full = emb.new_zeros(mask.shape[0], emb.shape[1])
+                        full[mask] = emb
+                        emb = full
+                    entries[t] = (emb, mask)
         except DatasetFormatError:
             raise
         except Exception as e:  # SafetensorError (not an OSError), JSON/KeyError on foreign metadata

@@ -2,7 +2,7 @@
 
 GEVRM paper §4.1 "Video spatio-temporal compression": a 2D VAE first reduces each frame by 8×8,
 then the causal 3D VAE (``vae3d.py``) compresses time by 4×. Open-Sora v1.2 uses the SDXL VAE
-architecture (opensora.md §2.1): ``block_out_channels (128, 256, 512, 512)``, two resnets per level,
+architecture (docs/opensora.md §2.1): ``block_out_channels (128, 256, 512, 512)``, two resnets per level,
 GroupNorm(32, eps 1e-6), SiLU, one single-head attention in each mid block, 4 latent channels, and the
 hard-coded ``× 0.18215`` latent scaling (not SDXL's 0.13025).
 

@@ -2,7 +2,7 @@
 
 GEVRM paper §4.1: "compress the original pixel space with 2D VAE, and then further compress it with
 3D VAE … Causal 3D convolutional layers … each frame's output is contingent solely on its antecedent
-frames". Architecture as opensora.md §2.1 (``VAE_Temporal_SD``: filters 128, 4 res blocks per level,
+frames". Architecture as docs/opensora.md §2.1 (``VAE_Temporal_SD``: filters 128, 4 res blocks per level,
 multipliers (1, 2, 2, 4), temporal downsampling after levels 1 and 2), chunking and normalisation as
 §2.2 (17-frame micro chunks, per-channel ``shift``/``scale``). Module names match the released
 ``OpenSoraVAE_V1_2`` state dict (``temporal_vae.encoder.block_res_blocks.1.0.conv3.conv.weight`` …).
@@ -16,7 +16,7 @@ frame, which makes the VAE exactly causal: a legal prefix of a clip encodes to t
 the full clip. The CPU-sized ``VideoVAEConfig.tiny()`` and the mini-CALVIN recipes, trained from
 scratch, use it (their condition frames then encode alone exactly as inside the clip).
 
-Frame arithmetic (opensora.md §2.2): ``latent_frames(T) = 5·(T // 17) + ceil((T % 17) / 4)``:
+Frame arithmetic (docs/opensora.md §2.2): ``latent_frames(T) = 5·(T // 17) + ceil((T % 17) / 4)``:
 51 -> 15, 17 -> 5, 1 -> 1. A pixel count is *legal* when every 17-frame chunk holds 1 + 4k frames
 (``T % 17`` is 0 or ≡ 1 mod 4): then frame 0 of each chunk gets its own latent, like an image.
 """
@@ -36,7 +36,7 @@ from gevrm_cli.models.vae2d import DiagonalGaussian, SpatialVAE, VAE2DConfig
 MICRO_FRAME_SIZE = 17  # pixel frames per temporal chunk (Open-Sora v1.2, GEVRM test table)
 TIME_DOWNSAMPLE = 4  # 2 ** sum(temporal_downsample)
 
-# Per-channel latent normalisation of Open-Sora v1.2 (opensora.md §2.2): z_model = (z - shift) / scale.
+# Per-channel latent normalisation of Open-Sora v1.2 (docs/opensora.md §2.2): z_model = (z - shift) / scale.
 OPENSORA_SHIFT = (-0.10, 0.34, 0.27, 0.98)
 OPENSORA_SCALE = (3.85, 2.32, 2.33, 3.06)
 

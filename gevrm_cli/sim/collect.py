@@ -1,8 +1,9 @@
 """Roll out the scripted experts as long-horizon play and write a CALVIN split folder.
 
-Each episode starts from a random CALVIN initial condition (calvin.md §2.2/§2.4) or a random block
+Each episode starts from a random CALVIN initial condition (docs/calvin.md §2.2/§2.4) or a random block
 layout (`TabletopEnv.random_scene_obs`) in one scene and chains ``tasks_per_episode`` feasible tasks
-(`sim.play`), recording every 30 Hz step. The output is CALVIN's on-disk format (calvin.md §1.1-1.7), so `gevrm ingest calvin` and CALVIN's own loaders read it:
+(`sim.play`), recording every 30 Hz step. The output is CALVIN's on-disk format (docs/calvin.md §1.1-1.7),
+so `gevrm ingest calvin` and CALVIN's own loaders read it:
 
     OUT/training/episode_0000000.npz ...   one file per frame: rgb_static, rgb_gripper, actions,
                                             rel_actions, robot_obs, scene_obs (float64 like real files)
@@ -135,7 +136,7 @@ class CollectResult:
 
 
 def to_relative_action(actions: np.ndarray, robot_obs: np.ndarray) -> np.ndarray:
-    """calvin_env ``utils.to_relative_action`` (calvin.md §1.2): absolute target → normalised delta."""
+    """calvin_env's ``to_relative_action`` (docs/calvin.md §1.2): absolute target → normalised delta."""
     rel_pos = np.clip(actions[:3] - robot_obs[:3], -MAX_REL_POS, MAX_REL_POS) / MAX_REL_POS
     d_orn = (actions[3:6] - robot_obs[3:6] + np.pi) % (2 * np.pi) - np.pi
     rel_orn = np.clip(d_orn, -MAX_REL_ORN, MAX_REL_ORN) / MAX_REL_ORN
@@ -381,7 +382,7 @@ def _finalize(cfg: CollectConfig, episodes: list[dict], resumed: int) -> Collect
 
 
 def _statistics(low: dict[str, list[np.ndarray]]) -> dict[str, Any]:
-    """statistics.yaml in CALVIN's layout (calvin.md §1.6)."""
+    """statistics.yaml in CALVIN's layout (docs/calvin.md §1.6)."""
     target = "calvin_models.calvin_agent.utils.transforms.NormalizeVector"
     out: dict[str, Any] = {}
     for key in ("robot_obs", "scene_obs"):

@@ -4,8 +4,8 @@ switch/light bulb and three blocks (red, blue, pink), in scenes A-D.
 Scene layout (world frame, metres; see `sim.scene` for every number):
 
 * desk top at z = 0.44 spanning x in [-0.55, 0.55], y in [-0.20, 0.22]; robot base at (-0.34, -0.46, 0.24)
-  in front of the desk (CALVIN's, calvin.md §3.6), so the fixed evaluation ``robot_obs`` of calvin.md §2.4
-  puts the TCP at the same pose as in CALVIN.
+  in front of the desk (CALVIN's, docs/calvin.md §3.6), so the fixed evaluation ``robot_obs`` of
+  docs/calvin.md §2.4 puts the TCP at the same pose as in CALVIN.
 * a cabinet on the back of the desk with two compartments (left/right of ``cabinet_x``) on a shelf
   (``plank_link``, z = 0.46) and a sliding door (joint ``base__slide``, 0 = door covers the right
   compartment, 0.28 = covers the left one, like CALVIN's "right"/"left").
@@ -14,16 +14,16 @@ Scene layout (world frame, metres; see `sim.scene` for every number):
   top of the cabinet) and a yellow sliding switch (``base__switch``; the light bulb is on while the
   switch is past its midpoint).
 
-Mapping to CALVIN: ``robot_obs`` (15) and ``scene_obs`` (24) use CALVIN's index layout (calvin.md §1.3,
+Mapping to CALVIN: ``robot_obs`` (15) and ``scene_obs`` (24) use CALVIN's index layout (docs/calvin.md §1.3,
 §1.4); ``get_info()`` returns CALVIN's info dict (same keys, uids, link maps and pybullet contact tuples,
-calvin.md §3.4), so the ported oracle (`sim.tasks`) judges episodes exactly as CALVIN's would. Actions
+docs/calvin.md §3.4), so the ported oracle (`sim.tasks`) judges episodes exactly as CALVIN's would. Actions
 are CALVIN's: a 7-d relative action is scaled by 0.02 m / 0.05 rad and accumulated on an internal
 target pose, the gripper is ±1; absolute actions are ``((x, y, z), (ex, ey, ez), (g,))`` or a dict
 ``{"type": "abs"|"rel", "action": array}``. Control runs at 30 Hz over 240 Hz physics (8 substeps).
 Deviations: our own primitive geometry (not CALVIN's meshes), standard Panda fingers with added
 fingertips (TCP 0.14 m below the flange as in ``panda_longer_finger``), no tactile or depth cameras,
 the switch slides sideways on the desk instead of up a post, and the button bug of the pinned
-calvin_env (calvin.md §3.9) is off by default here (``button_bug=True`` turns it on; the evaluation env
+calvin_env (docs/calvin.md §3.9) is off by default here (``button_bug=True`` turns it on; the evaluation env
 turns it on by default to match calvin_env).
 """
 
@@ -48,9 +48,9 @@ from gevrm_cli.sim import scene as sc
 
 log = logging.getLogger(__name__)
 
-MAX_REL_POS = 0.02  # m per unit relative action (calvin.md §1.2)
+MAX_REL_POS = 0.02  # m per unit relative action (docs/calvin.md §1.2)
 MAX_REL_ORN = 0.05  # rad per unit relative action
-ACTION_REPEAT = 8  # 240 Hz physics / 30 Hz control (calvin.md §3.8)
+ACTION_REPEAT = 8  # 240 Hz physics / 30 Hz control (docs/calvin.md §3.8)
 ARM_JOINTS = list(range(7))
 FINGER_JOINTS = (9, 11)
 TCP_LINK = 15
@@ -58,7 +58,7 @@ CAM_LINK = 14
 PANDA_LL = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
 PANDA_UL = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
 REST_POSE = [*sc.DEFAULT_ROBOT_OBS[7:14], 0.04, 0.04]
-# calvin.md §3.5: static camera pose and lens (ours looks at the same desk centre).
+# docs/calvin.md §3.5: static camera pose and lens (ours looks at the same desk centre).
 STATIC_EYE = (2.871459009488717, -2.166602199425597, 2.555159848480571)
 STATIC_TARGET = (-0.026242351159453392, -0.0302329882979393, 0.3920000493526459)
 STATIC_UP = (0.4041403970338857, 0.22629790978217404, 0.8862616969685161)
@@ -76,7 +76,7 @@ class TabletopEnv:
         gripper_size: side of the wrist-camera image (CALVIN: 84); 0 disables it.
         renderer: "tiny" (CPU TinyRenderer, default) or "egl" (pybullet's EGL plugin, falls back to tiny).
         seed: seeds the random block placement used by ``reset()`` without ``scene_obs``.
-        button_bug: replicate the pinned calvin_env's button logic (calvin.md §3.9).
+        button_bug: replicate the pinned calvin_env's button logic (docs/calvin.md §3.9).
         detailed_robot: draw the Panda with its detailed visual meshes (about 3x slower to render).
     """
 
@@ -202,7 +202,8 @@ class TabletopEnv:
         """Reset scene then robot (CALVIN order) and return ``get_obs()``.
 
         ``scene_obs`` None: doors closed, lights off, blocks placed at random (non-touching) on the desk
-        and shelves with ``self.rng``. ``robot_obs`` None: CALVIN's fixed evaluation pose (calvin.md §2.4).
+        and shelves with ``self.rng``. ``robot_obs`` None: CALVIN's fixed evaluation pose
+        (docs/calvin.md §2.4).
         The result depends on the arguments only, never on what ran before (see ``_clear_history``).
         """
         self._clear_history()
@@ -210,7 +211,7 @@ class TabletopEnv:
         self._reset_robot(sc.DEFAULT_ROBOT_OBS if robot_obs is None else np.asarray(robot_obs, dtype=float))
         self.p.stepSimulation()
         # refresh contacts at the settled poses: a block resting exactly on a surface can report none
-        # after a single step, and the oracle needs the start contacts (calvin.md §2.5)
+        # after a single step, and the oracle needs the start contacts (docs/calvin.md §2.5)
         self.p.performCollisionDetection()
         self._update_scene()
         return self.get_obs()
@@ -239,7 +240,7 @@ class TabletopEnv:
             if scene_obs[k] not in (0.0, 1.0):
                 raise ValueError(f"scene_obs[{k}] ({name}) must be 0 or 1, got {scene_obs[k]}")
             self._set_light(name, int(scene_obs[k]))
-        # pinned calvin_env resets the button's logical state to OFF (calvin.md §3.9)
+        # pinned calvin_env resets the button's logical state to OFF (docs/calvin.md §3.9)
         self.button_state = 0 if self.button_bug else self.lights["led"]
         self._button_pressed = scene_obs[2] > sc.BUTTON_RANGE / 2
         for i, name in enumerate(sc.BLOCKS):
@@ -302,7 +303,7 @@ class TabletopEnv:
         for _ in range(ACTION_REPEAT):
             self.p.stepSimulation()
         # refresh contacts at the settled poses: a block resting exactly on a surface can report none
-        # after a single step, and the oracle needs the start contacts (calvin.md §2.5)
+        # after a single step, and the oracle needs the start contacts (docs/calvin.md §2.5)
         self.p.performCollisionDetection()
         self._update_scene()
         return self.get_obs(), 0, False, self.get_info()
@@ -322,7 +323,7 @@ class TabletopEnv:
             if orn.shape == (4,):
                 orn = np.array(self.p.getEulerFromQuaternion(orn))
             return pos.copy(), orn.copy(), _binarize(g[0])
-        a = np.array(action, dtype=float).reshape(-1)  # copy: never scale the caller's array (calvin.md §3.9)
+        a = np.array(action, dtype=float).reshape(-1)  # a copy: docs/calvin.md §3.9 (in-place scaling)
         if kind == "abs":
             if a.shape == (8,):
                 return a[:3], np.array(self.p.getEulerFromQuaternion(a[3:7])), _binarize(a[7])
@@ -354,7 +355,7 @@ class TabletopEnv:
             )
 
     def _update_scene(self) -> None:
-        """Button edge trigger toggles the LED; switch level sets the bulb (calvin.md §3.7)."""
+        """Button edge trigger toggles the LED; switch level sets the bulb (docs/calvin.md §3.7)."""
         b = self.joint_value("base__button")
         pressed = b > sc.BUTTON_RANGE / 2
         if pressed and not self._button_pressed:
@@ -409,7 +410,7 @@ class TabletopEnv:
         st = self.p.getLinkState(self.robot, CAM_LINK, computeForwardKinematics=True)
         pos = np.array(st[4])
         rot = np.array(self.p.getMatrixFromQuaternion(st[5])).reshape(3, 3)
-        # calvin.md §3.5: eye at the link, target pos + R[:,1], up -R[:,2]
+        # docs/calvin.md §3.5: eye at the link, target pos + R[:,1], up -R[:,2]
         view = self.p.computeViewMatrix(pos, pos + rot[:, 1], -rot[:, 2])
         img = self.p.getCameraImage(
             s, s, view, self._grip_proj, renderer=self._renderer, flags=pb.ER_NO_SEGMENTATION_MASK, shadow=0,
@@ -430,7 +431,7 @@ class TabletopEnv:
         return self.render_static()
 
     def get_info(self) -> dict[str, Any]:
-        """CALVIN's info dict (calvin.md §3.4): robot_info and scene_info with pybullet contact tuples."""
+        """CALVIN's info dict (docs/calvin.md §3.4): robot_info and scene_info, pybullet contact tuples."""
         p = self.p
         pos, orn = self._tcp()
         robot = self.get_robot_obs()
@@ -522,5 +523,5 @@ def _connect_direct() -> bullet_client.BulletClient:
 
 
 def _binarize(g: float) -> float:
-    """Every CALVIN wrapper binarises the gripper as ``1 if g > 0 else -1`` (calvin.md §3.3)."""
+    """Every CALVIN wrapper binarises the gripper as ``1 if g > 0 else -1`` (docs/calvin.md §3.3)."""
     return 1.0 if float(g) > 0 else -1.0

@@ -22,6 +22,7 @@ from gevrm_cli.task_table import TASK_NAMES
 SAFE_Z = 0.60  # travel height of the TCP when carrying a block
 GRASP_DZ = -0.008  # TCP below the block centre when closing (fingertips stay above the surface)
 OPEN, CLOSE = 1.0, -1.0
+COLOR_BLOCKS = {c: f"block_{c}" for c in ("red", "blue", "pink")}  # the colour a task names
 CARRY = 0.45  # speed fraction while carrying: faster sideways moves let the 1 kg blocks slip out
 
 
@@ -224,131 +225,160 @@ class ScriptedExpert:
         return np.array([best, sc.SLOT_Y - 0.01, sc.PLANK_Z + 0.032])
 
     def _make_plan(self, task: str) -> list[_Step]:
-        env, lay = self.env, self.env.layout
-        color_blocks = {c: f"block_{c}" for c in ("red", "blue", "pink")}
         parts = task.split("_")
         if task.startswith("rotate_"):
-            name = color_blocks[parts[1]]
-            pos, byaw = self._block(name)
-            ang = np.deg2rad(85) * (1 if parts[3] == "left" else -1)
-            yaw = self._grasp_yaw(byaw, ref=np.pi / 2 - ang / 2, name=name)
-            return [
-                *self._pick(name, lift=0.02, yaw=yaw)[:3],
-                _Step("move", _dz(pos, 0.015), yaw, CLOSE, tol=0.01, speed=0.5),
-                _Step("move", _dz(pos, 0.015), yaw + ang, CLOSE, tol=0.01, speed=0.5),
-                _Step("move", _dz(pos, GRASP_DZ + 0.002), yaw + ang, CLOSE, tol=0.008, speed=0.4),
-                _Step("hold", g=OPEN, n=8),
-                _Step("move", _dz(pos, 0.10), yaw + ang, OPEN, tol=0.015),
-            ]
+            return self._plan_rotate(COLOR_BLOCKS[parts[1]], left=parts[3] == "left")
         if task.startswith("push_") and task != "push_into_drawer":
-            name = color_blocks[parts[1]]
-            pos, byaw = self._block(name)
-            lx, ly, _ = lay.block_dims(name)
-            half_x = abs(np.cos(byaw)) * lx / 2 + abs(np.sin(byaw)) * ly / 2
-            s = 1.0 if parts[3] == "right" else -1.0
-            z = sc.TABLE_Z + 0.016
-            start = np.array([pos[0] - s * (half_x + 0.03), pos[1], z])
-            end = np.array([pos[0] + s * 0.135, pos[1], z])
-            # yaw pi/2 keeps the hand's long side along x, away from the cabinet door and its handle
-            return self._press(start, end, yaw=np.pi / 2)
+            return self._plan_push(COLOR_BLOCKS[parts[1]], right=parts[3] == "right")
         if task in ("move_slider_left", "move_slider_right"):
-            v = env.joint_value("base__slide")
-            hx = lay.cabinet_x + sc.COMPARTMENT_DX - v  # handle x
-            z, y = sc.PLANK_Z + 0.07, sc.DOOR_HANDLE_Y + 0.015
-            if task == "move_slider_left":
-                start, end = np.array([hx + 0.035, y, z]), np.array([hx + 0.035 - (0.29 - v), y, z])
-            else:
-                start, end = np.array([hx - 0.035, y, z]), np.array([hx - 0.035 + v + 0.005, y, z])
-            return self._press(start, end, yaw=np.pi / 2, up=0.10)
+            return self._plan_slider(left=task == "move_slider_left")
         if task in ("open_drawer", "close_drawer"):
-            v = env.joint_value("base__drawer")
-            x = lay.drawer_x
-            face_y, bar_y = sc.DRAWER_FACE_Y - v, sc.DRAWER_HANDLE_Y - v
-            z = sc.DRAWER_HANDLE_Z - 0.003
-            if task == "open_drawer":
-                gap = (face_y + bar_y + 0.006) / 2
-                start, end = np.array([x, gap, z]), np.array([x, gap - (sc.DRAWER_RANGE - v) - 0.01, z])
-            else:
-                start = np.array([x, bar_y - 0.035, z])
-                end = np.array([x, start[1] + v + 0.005, z])
-            return self._press(start, end, yaw=np.pi / 2, up=0.10)
+            return self._plan_drawer(opening=task == "open_drawer")
         if task.startswith("lift_"):
-            name = color_blocks[parts[1]]
-            return self._pick(name, lift=0.10 if parts[3] != "slider" else 0.08)
+            return self._pick(COLOR_BLOCKS[parts[1]], lift=0.10 if parts[3] != "slider" else 0.08)
         if task in ("place_in_slider", "place_in_drawer"):
-            if self._held_block() is None:
-                return []
-            if task == "place_in_slider":
-                # enter the open compartment from the front, above and clear of the door and its handle
-                return self._place_at(self._free_shelf_spot(), travel_z=0.62, approach_y=-0.10)
-            v = env.joint_value("base__drawer")
-            y = sc.DRAWER_FACE_Y - v + 0.11
-            return self._place_at(np.array([lay.drawer_x, y, sc.DRAWER_FLOOR_Z + 0.035]), travel_z=0.56)
+            return self._plan_place(in_slider=task == "place_in_slider")
         if task == "stack_block":
-            held = self._held_block()
-            if held is None:
-                return []
-            others = [b for b in sc.BLOCKS if b != held]
-            tops = [(b, self._block(b)[0]) for b in others]
-            on_table = [(b, p) for b, p in tops if abs(p[2] - (sc.TABLE_Z + 0.02)) < 0.01] or tops
-            tcp = env.get_robot_obs()[:3]
-            _, target = min(on_table, key=lambda bp: np.linalg.norm(bp[1][:2] - tcp[:2]))
-            return self._place_at(_dz(target, 0.045))
+            return self._plan_stack()
         if task == "unstack_block":
-            top = max(sc.BLOCKS, key=lambda b: self._block(b)[0][2])
-            spot = self._free_table_spot(top)
-            plan = self._pick(top, lift=0.08)
-            pos = self._block(top)[0]
-            yaw = self._grasp_yaw(self._block(top)[1], name=top)
-            up = _dz(pos, 0.08)
-            return [
-                *plan,
-                _Step("move", np.array([spot[0], spot[1], up[2]]), yaw, CLOSE, tol=0.015),
-                _Step("move", spot, yaw, CLOSE, tol=0.01, speed=0.4),
-                _Step("hold", g=OPEN, n=8),
-                _Step("move", _dz(spot, 0.10), yaw, OPEN, tol=0.015),
-            ]
+            return self._plan_unstack()
         if task in ("turn_on_lightbulb", "turn_off_lightbulb"):
-            v = env.joint_value("base__switch")
-            d = lay.switch_dir
-            kx = lay.switch_x + d * v
-            z, y = sc.TABLE_Z + 0.03, sc.SWITCH_Y
-            off = sc.SWITCH_KNOB[0] / 2 + 0.02
-            if task == "turn_on_lightbulb":
-                start = np.array([kx - d * off, y, z])
-                end = np.array([lay.switch_x + d * (0.085 - off), y, z])
-            else:
-                start = np.array([kx + d * off, y, z])
-                end = np.array([lay.switch_x + d * (0.003 + off), y, z])
-            # yaw pi/2: the hand's long side runs along x, clear of the cabinet door behind the switch
-            return self._press(start, end, yaw=np.pi / 2)
+            return self._plan_switch(on=task == "turn_on_lightbulb")
         if task in ("turn_on_led", "turn_off_led"):
-            top = np.array([lay.button_x, sc.BUTTON_Y, sc.TABLE_Z + 0.035])
-            down = np.array([lay.button_x, sc.BUTTON_Y, sc.TABLE_Z + 0.004])
-            return [
-                _Step("move", _dz(top, 0.05), None, CLOSE, tol=0.012),
-                _Step("move", down, None, CLOSE, tol=0.004, speed=0.4, n=5),
-                _Step("move", _dz(top, 0.05), None, CLOSE, tol=0.015),
-            ]
+            return self._plan_button()
         if task == "push_into_drawer":
-            on_table = [b for b in sc.BLOCKS if abs(self._block(b)[0][2] - (sc.TABLE_Z + 0.02)) < 0.01]
-            if not on_table:
-                return []
-            name = on_table[0]
-            v = env.joint_value("base__drawer")
-            y = sc.DRAWER_FACE_Y - v + 0.11
-            pick = self._pick(name, lift=0.12)
-            pos, byaw = self._block(name)
-            yaw = self._grasp_yaw(byaw, name=name)
-            drop = np.array([lay.drawer_x, y, sc.DRAWER_FLOOR_Z + 0.06])
-            return [
-                *pick,
-                _Step("move", np.array([drop[0], drop[1], pos[2] + 0.12]), yaw, CLOSE, tol=0.015),
-                _Step("move", drop, yaw, CLOSE, tol=0.012, speed=0.5),
-                _Step("hold", g=OPEN, n=10),
-                _Step("move", _dz(drop, 0.12), yaw, OPEN, tol=0.015),
-            ]
+            return self._plan_push_into_drawer()
         raise ValueError(f"no expert for task {task!r}")
+
+    def _plan_rotate(self, name: str, left: bool) -> list[_Step]:
+        pos, byaw = self._block(name)
+        ang = np.deg2rad(85) * (1 if left else -1)
+        yaw = self._grasp_yaw(byaw, ref=np.pi / 2 - ang / 2, name=name)
+        return [
+            *self._pick(name, lift=0.02, yaw=yaw)[:3],
+            _Step("move", _dz(pos, 0.015), yaw, CLOSE, tol=0.01, speed=0.5),
+            _Step("move", _dz(pos, 0.015), yaw + ang, CLOSE, tol=0.01, speed=0.5),
+            _Step("move", _dz(pos, GRASP_DZ + 0.002), yaw + ang, CLOSE, tol=0.008, speed=0.4),
+            _Step("hold", g=OPEN, n=8),
+            _Step("move", _dz(pos, 0.10), yaw + ang, OPEN, tol=0.015),
+        ]
+
+    def _plan_push(self, name: str, right: bool) -> list[_Step]:
+        pos, byaw = self._block(name)
+        lx, ly, _ = self.env.layout.block_dims(name)
+        half_x = abs(np.cos(byaw)) * lx / 2 + abs(np.sin(byaw)) * ly / 2
+        s = 1.0 if right else -1.0
+        z = sc.TABLE_Z + 0.016
+        start = np.array([pos[0] - s * (half_x + 0.03), pos[1], z])
+        end = np.array([pos[0] + s * 0.135, pos[1], z])
+        # yaw pi/2 keeps the hand's long side along x, away from the cabinet door and its handle
+        return self._press(start, end, yaw=np.pi / 2)
+
+    def _plan_slider(self, left: bool) -> list[_Step]:
+        v = self.env.joint_value("base__slide")
+        hx = self.env.layout.cabinet_x + sc.COMPARTMENT_DX - v  # handle x
+        z, y = sc.PLANK_Z + 0.07, sc.DOOR_HANDLE_Y + 0.015
+        if left:
+            start, end = np.array([hx + 0.035, y, z]), np.array([hx + 0.035 - (0.29 - v), y, z])
+        else:
+            start, end = np.array([hx - 0.035, y, z]), np.array([hx - 0.035 + v + 0.005, y, z])
+        return self._press(start, end, yaw=np.pi / 2, up=0.10)
+
+    def _plan_drawer(self, opening: bool) -> list[_Step]:
+        v = self.env.joint_value("base__drawer")
+        x = self.env.layout.drawer_x
+        face_y, bar_y = sc.DRAWER_FACE_Y - v, sc.DRAWER_HANDLE_Y - v
+        z = sc.DRAWER_HANDLE_Z - 0.003
+        if opening:
+            gap = (face_y + bar_y + 0.006) / 2
+            start, end = np.array([x, gap, z]), np.array([x, gap - (sc.DRAWER_RANGE - v) - 0.01, z])
+        else:
+            start = np.array([x, bar_y - 0.035, z])
+            end = np.array([x, start[1] + v + 0.005, z])
+        return self._press(start, end, yaw=np.pi / 2, up=0.10)
+
+    def _plan_place(self, in_slider: bool) -> list[_Step]:
+        if self._held_block() is None:
+            return []
+        if in_slider:
+            # enter the open compartment from the front, above and clear of the door and its handle
+            return self._place_at(self._free_shelf_spot(), travel_z=0.62, approach_y=-0.10)
+        v = self.env.joint_value("base__drawer")
+        y = sc.DRAWER_FACE_Y - v + 0.11
+        return self._place_at(
+            np.array([self.env.layout.drawer_x, y, sc.DRAWER_FLOOR_Z + 0.035]), travel_z=0.56
+        )
+
+    def _plan_stack(self) -> list[_Step]:
+        held = self._held_block()
+        if held is None:
+            return []
+        others = [b for b in sc.BLOCKS if b != held]
+        tops = [(b, self._block(b)[0]) for b in others]
+        on_table = [(b, p) for b, p in tops if abs(p[2] - (sc.TABLE_Z + 0.02)) < 0.01] or tops
+        tcp = self.env.get_robot_obs()[:3]
+        _, target = min(on_table, key=lambda bp: np.linalg.norm(bp[1][:2] - tcp[:2]))
+        return self._place_at(_dz(target, 0.045))
+
+    def _plan_unstack(self) -> list[_Step]:
+        top = max(sc.BLOCKS, key=lambda b: self._block(b)[0][2])
+        spot = self._free_table_spot(top)
+        plan = self._pick(top, lift=0.08)
+        pos = self._block(top)[0]
+        yaw = self._grasp_yaw(self._block(top)[1], name=top)
+        up = _dz(pos, 0.08)
+        return [
+            *plan,
+            _Step("move", np.array([spot[0], spot[1], up[2]]), yaw, CLOSE, tol=0.015),
+            _Step("move", spot, yaw, CLOSE, tol=0.01, speed=0.4),
+            _Step("hold", g=OPEN, n=8),
+            _Step("move", _dz(spot, 0.10), yaw, OPEN, tol=0.015),
+        ]
+
+    def _plan_switch(self, on: bool) -> list[_Step]:
+        lay = self.env.layout
+        v = self.env.joint_value("base__switch")
+        d = lay.switch_dir
+        kx = lay.switch_x + d * v
+        z, y = sc.TABLE_Z + 0.03, sc.SWITCH_Y
+        off = sc.SWITCH_KNOB[0] / 2 + 0.02
+        if on:
+            start = np.array([kx - d * off, y, z])
+            end = np.array([lay.switch_x + d * (0.085 - off), y, z])
+        else:
+            start = np.array([kx + d * off, y, z])
+            end = np.array([lay.switch_x + d * (0.003 + off), y, z])
+        # yaw pi/2: the hand's long side runs along x, clear of the cabinet door behind the switch
+        return self._press(start, end, yaw=np.pi / 2)
+
+    def _plan_button(self) -> list[_Step]:
+        lay = self.env.layout
+        top = np.array([lay.button_x, sc.BUTTON_Y, sc.TABLE_Z + 0.035])
+        down = np.array([lay.button_x, sc.BUTTON_Y, sc.TABLE_Z + 0.004])
+        return [
+            _Step("move", _dz(top, 0.05), None, CLOSE, tol=0.012),
+            _Step("move", down, None, CLOSE, tol=0.004, speed=0.4, n=5),
+            _Step("move", _dz(top, 0.05), None, CLOSE, tol=0.015),
+        ]
+
+    def _plan_push_into_drawer(self) -> list[_Step]:
+        on_table = [b for b in sc.BLOCKS if abs(self._block(b)[0][2] - (sc.TABLE_Z + 0.02)) < 0.01]
+        if not on_table:
+            return []
+        name = on_table[0]
+        v = self.env.joint_value("base__drawer")
+        y = sc.DRAWER_FACE_Y - v + 0.11
+        pick = self._pick(name, lift=0.12)
+        pos, byaw = self._block(name)
+        yaw = self._grasp_yaw(byaw, name=name)
+        drop = np.array([self.env.layout.drawer_x, y, sc.DRAWER_FLOOR_Z + 0.06])
+        return [
+            *pick,
+            _Step("move", np.array([drop[0], drop[1], pos[2] + 0.12]), yaw, CLOSE, tol=0.015),
+            _Step("move", drop, yaw, CLOSE, tol=0.012, speed=0.5),
+            _Step("hold", g=OPEN, n=10),
+            _Step("move", _dz(drop, 0.12), yaw, OPEN, tol=0.015),
+        ]
 
 
 def expert_subtask(

@@ -1,9 +1,9 @@
 """Expert success rates per task and scene: how good the scripted demonstrations are.
 
-For every (scene, task) it draws CALVIN initial conditions (calvin.md §2.2) that satisfy the task's
-symbolic precondition (§2.3), prepares what a condition cannot express (a block held in the gripper,
-a block in the drawer, a stack), runs `ScriptedExpert` for at most ``EP_LEN`` = 360 steps and counts
-a success when the oracle fires, exactly as the CALVIN protocol judges a subtask.
+For every (scene, task) it draws CALVIN initial conditions (docs/calvin.md §2.2) that satisfy the
+task's symbolic precondition (docs/calvin.md §2.3), prepares what a condition cannot express (a block
+held in the gripper, a block in the drawer, a stack), runs `ScriptedExpert` for at most ``EP_LEN`` = 360
+steps and counts a success when the oracle fires, exactly as the CALVIN protocol judges a subtask.
 
     python -m gevrm_cli.sim.measure --trials 5 --scenes A,B,C,D
 """

@@ -1,6 +1,6 @@
 """Symbolic scene state and the tasks that make sense next, for long-horizon play collection.
 
-`symbolic_state` reads the env the way CALVIN's symbolic task model describes a scene (calvin.md §2.3:
+`symbolic_state` reads the env the way CALVIN's symbolic task model describes a scene (docs/calvin.md §2.3:
 slider left/right, drawer open/closed, lights, and where each block is: table, slider_left,
 slider_right, drawer, grasped, stacked_top/stacked_bottom). `feasible_tasks` lists the tasks whose
 CALVIN precondition holds there and that our scripted expert can carry out from that geometry.
@@ -18,7 +18,7 @@ COLORS = ("red", "blue", "pink")
 
 
 def symbolic_state(env: TabletopEnv) -> dict:
-    """CALVIN-style symbolic state of the env (block places as in calvin.md §2.3, or "unknown")."""
+    """CALVIN-style symbolic state of the env (block places as in docs/calvin.md §2.3, or "unknown")."""
     p, lay = env.p, env.layout
     links = env.table_links
     state: dict = {

@@ -4,10 +4,10 @@ All geometry is produced here from primitive boxes/cylinders (no CALVIN assets):
 surface is at z = 0.44, a sliding-door cabinet on the back of the desk (shelf = ``plank_link``), a
 drawer under the front edge (``drawer_link``), a push button (toggles the green LED) and a sliding
 switch (level-triggers the yellow light bulb), plus three blocks (red, blue, pink). The four scenes
-differ the way CALVIN's do (calvin.md §3.7): desk colour/texture, the x positions of cabinet, drawer,
+differ the way CALVIN's do (docs/calvin.md §3.7): desk colour/texture, the x positions of cabinet, drawer,
 button and switch, block sizes and the table slots the blocks are put on.
 
-`state_for_initial_condition` maps CALVIN's symbolic initial conditions (calvin.md §2.4) to
+`state_for_initial_condition` maps CALVIN's symbolic initial conditions (docs/calvin.md §2.4) to
 ``(robot_obs, scene_obs)`` for a scene, with CALVIN's yaw distribution.
 """
 
@@ -27,7 +27,7 @@ BLOCK_RGBA = {
     "block_blue": (0.0, 0.0, 1.0, 1.0),
     "block_pink": (1.0, 0.0, 1.0, 1.0),
 }
-# calvin.md §3.7: block sizes after CALVIN's 0.8 global scaling (x, y, z full extents).
+# docs/calvin.md §3.7: block sizes after CALVIN's 0.8 global scaling (x, y, z full extents).
 BLOCK_SIZES = {"small": (0.04, 0.04, 0.04), "middle": (0.056, 0.04, 0.04), "big": (0.08, 0.04, 0.04)}
 
 TABLE_Z = 0.44  # desk top surface
@@ -53,13 +53,13 @@ SLIDER_RANGE = 0.30
 DRAWER_RANGE = 0.22
 BUTTON_RANGE = 0.02
 SWITCH_RANGE = 0.09
-# Values CALVIN's initial conditions use (calvin.md §2.4).
+# Values CALVIN's initial conditions use (docs/calvin.md §2.4).
 SLIDER_LEFT_VALUE = 0.28
 DRAWER_OPEN_VALUE = 0.22
 SWITCH_ON_VALUE = 0.088
 
 ROBOT_BASE = (-0.34, -0.46, 0.24)
-# calvin.md §2.4: the fixed robot state of every evaluation chain.
+# docs/calvin.md §2.4: the fixed robot state of every evaluation chain.
 DEFAULT_ROBOT_OBS = np.array(
     [0.02586889, -0.2313129, 0.5712808, 3.09045411, -0.02908596, 1.50013585, 0.07999963,
      -1.21779124, 1.03987629, 2.11978254, -2.34205014, -0.87015899, 1.64119093, 0.55344928, 1.0]
@@ -135,7 +135,7 @@ def get_layout(scene: str) -> SceneLayout:
     return LAYOUTS[key]
 
 
-# ---------------------------------------------------------------- initial conditions (calvin.md §2.4)
+# ---------------------------------------------------------------- initial conditions (docs/calvin.md §2.4)
 
 
 def state_for_initial_condition(
@@ -192,7 +192,7 @@ def state_for_initial_condition(
 
 
 def fnv1_32(text: str) -> int:
-    """pyhash's ``fnv1_32()(text)``: FNV-1 from 0 over UTF-16-LE bytes (calvin.md §2.4)."""
+    """pyhash's ``fnv1_32()(text)``: FNV-1 from 0 over UTF-16-LE bytes (docs/calvin.md §2.4)."""
     h = 0
     for byte in text.encode("utf-16-le"):
         h = (h * 0x01000193) & 0xFFFFFFFF
@@ -252,7 +252,7 @@ HANDLE = (0.20, 0.20, 0.22, 1)
 
 
 def table_urdf(lay: SceneLayout) -> str:
-    """URDF text of the desk for ``lay`` (links named like CALVIN's table, calvin.md §2.5)."""
+    """URDF text of the desk for ``lay`` (links named like CALVIN's table, docs/calvin.md §2.5)."""
     x0, x1 = DESK_X
     y0, y1 = DESK_Y
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
@@ -370,7 +370,7 @@ def table_texture(lay: SceneLayout, size: int = 128) -> np.ndarray:
 def panda_urdf(data_path: str, detailed: bool = False) -> str:
     """pybullet_data's Panda with longer fingertips and CALVIN's extra links.
 
-    Link order matches CALVIN's panda_longer_finger (calvin.md §3.6): 9 left finger, 10 left tip,
+    Link order matches CALVIN's panda_longer_finger (docs/calvin.md §3.6): 9 left finger, 10 left tip,
     11 right finger, 12 right tip, 13 grasptarget, 14 gripper_cam, 15 tcp (0.14 m along the hand z).
     ``detailed=False`` draws the arm with its collision meshes (3.5k instead of ~100k triangles): the
     TinyRenderer cost of a frame drops about 3x and the arm still looks like a Panda.
@@ -409,7 +409,7 @@ def panda_urdf(data_path: str, detailed: bool = False) -> str:
     return text.replace("</robot>", extra + "</robot>")
 
 
-# CALVIN's symbolic initial-condition space (calvin.md §2.2). Key order matters twice:
+# CALVIN's symbolic initial-condition space (docs/calvin.md §2.2). Key order matters twice:
 # itertools.product enumerates in it, and CALVIN's FNV seed hashes str(dict.values()).
 POSSIBLE_CONDITIONS: dict[str, list] = {
     "led": [0, 1],

@@ -1,7 +1,7 @@
 """CALVIN's task oracle (calvin_env ``Tasks`` with ``new_playtable_tasks.yaml``), ported to our env.
 
 Each of the 34 tasks is judged on two ``env.get_info()`` dicts: the state when the subtask started and
-the current state, with CALVIN's thresholds (calvin.md §2.5). The table of tasks and their arguments
+the current state, with CALVIN's thresholds (docs/calvin.md §2.5). The table of tasks and their arguments
 (``name: [fn_name, *args]``, ids 0-33) is `gevrm_cli.task_table`, shared with the calvin_env adapter.
 Deliberately kept: the ``push_object_into`` "robot not touching" clause that is always true in calvin_env (a bug there).
 """

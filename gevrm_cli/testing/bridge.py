@@ -1,6 +1,6 @@
 """Format-faithful Bridge sample datasets made in code, for tests and bench/bench_ingest_bridge.py.
 
-* ``make_bridge_raw``: the WidowX collection layout (bridge_policy.md A.1): dated folders,
+* ``make_bridge_raw``: the WidowX collection layout (docs/bridge_policy.md §1.1): dated folders,
   ``raw/traj_group0/traj<N>/images<k>/im_<t>.jpg`` (T+1 JPEGs written by OpenCV), pickled
   ``obs_dict.pkl`` / ``policy_out.pkl`` / ``agent_data.pkl``, and ``lang.txt`` with paraphrases and
   a ``confidence`` line (one trajectory has none).

@@ -1,7 +1,7 @@
 """Small format-faithful sample datasets made in code (for tests, bench/ scripts and bug reports).
 
 ``make_calvin_split`` writes a CALVIN split folder exactly as the real ones are laid out
-(calvin.md §1): per-frame ``episode_XXXXXXX.npz`` with float64 low-dim arrays, inclusive
+(docs/calvin.md §1): per-frame ``episode_XXXXXXX.npz`` with float64 low-dim arrays, inclusive
 ``ep_start_end_ids.npy``, pickled ``scene_info.npy`` and ``auto_lang_ann.npy`` dicts, and
 ``statistics.yaml``. Images are smooth synthetic renders so compression behaves like sim data.
 """

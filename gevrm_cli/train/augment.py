@@ -12,7 +12,7 @@ import torch.nn.functional as F
 
 @dataclasses.dataclass
 class AugmentConfig:
-    """Bridge training augmentations, identical for obs and goal (bridge_policy.md B.1)."""
+    """Bridge training augmentations, identical for obs and goal (docs/bridge_policy.md §2.1)."""
 
     enabled: bool = True
     """Apply augmentations during training."""

@@ -2,7 +2,7 @@
 
 ``VideoClips`` indexes every clip start once at construction (no frames are read), opens the HDF5
 file lazily in each DataLoader worker, and returns float videos in [-1, 1] resized the way
-Open-Sora's ``resize_crop`` transform does (cover the target size, centre crop; opensora.md §5).
+Open-Sora's ``resize_crop`` transform does (cover the target size, centre crop; docs/opensora.md §5).
 
     clips = VideoClips("mini.h5", frames=17, size=64, source="lang")
     item = clips[0]   # {"video": (3, 17, 64, 64) float32, "text": "open the drawer", "episode": 0, "start": 12}

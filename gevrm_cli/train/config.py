@@ -2,7 +2,7 @@
 
 Its own module so that the data side (`train.batches`) and the stages can name the config without
 importing the loop in `train.trainer`. Defaults follow Open-Sora v1.2's trainer as the GEVRM planner
-uses it (opensora.md §7; GEVRM paper, planner hyperparameter table).
+uses it (docs/opensora.md §7; GEVRM paper, planner hyperparameter table).
 """
 
 from __future__ import annotations
@@ -21,6 +21,9 @@ class TrainConfig:
     """Optimizer steps to run (in total, counting the steps of a resumed run)."""
     batch_size: int = 6
     """Samples per step per process (the global batch is batch_size · world_size · grad_accum; GEVRM planner: 6)."""
+    global_batch_size: int | None = None
+    """Samples per optimizer step over all processes; when set, it replaces batch_size with
+    global_batch_size / (world_size · grad_accum), an error unless that divides evenly."""
     grad_accum: int = 1
     """Micro-batches accumulated per optimizer step."""
     lr: float = 1e-4
@@ -90,6 +93,29 @@ class TrainConfig:
             raise ConfigError("train.stop_after", self.stop_after, "must be >= 1 or null")
         if self.keep_last < 1:
             raise ConfigError("train.keep_last", self.keep_last, "must be >= 1")
+        if self.global_batch_size is not None and self.global_batch_size < 1:
+            raise ConfigError("train.global_batch_size", self.global_batch_size, "must be >= 1 or null")
+
+    def per_process(self, world_size: int) -> TrainConfig:
+        """This config for ``world_size`` processes: batch_size derived from global_batch_size (if set)."""
+        if self.global_batch_size is None:
+            return self
+        n = world_size * self.grad_accum
+        if self.global_batch_size % n:
+            raise ConfigError(
+                "train.global_batch_size", self.global_batch_size,
+                f"is not divisible by {world_size} processes x grad_accum {self.grad_accum}",
+            )  # fmt: skip
+        return dataclasses.replace(self, batch_size=self.global_batch_size // n)
+
+    def batch_line(self, world_size: int) -> str:
+        """The batch arithmetic in one line, as training prints it at the start."""
+        c = self.per_process(world_size)
+        total = c.batch_size * world_size * c.grad_accum
+        return (
+            f"batch: {c.batch_size} per process x {world_size} process(es) x grad_accum {c.grad_accum} "
+            f"= {total} samples per optimizer step"
+        )
 
 
 @dataclasses.dataclass

@@ -1,7 +1,7 @@
 """torchrun support for the common trainer: process group, per-rank device and seed, DDP/FSDP wrapping.
 
 Runs the same on one CPU process, under ``torchrun --nproc_per_node N`` on CPU (gloo) and on GPUs
-(nccl). Only rank 0 logs and writes files (DiT's ``create_logger`` convention, style.md §6.13).
+(nccl). Only rank 0 logs and writes files (DiT's ``create_logger`` convention, docs/conventions.md §13).
 
     info = setup_distributed("auto")
     model = wrap_model(model, info, sharding="ddp")
@@ -92,7 +92,7 @@ def wrap_model(model: nn.Module, info: DistInfo, sharding: Sharding = "ddp") -> 
         return FullyShardedDataParallel(
             model,
             device_id=info.device,
-            # ZeRO-2 as in Open-Sora v1.2 (opensora.md §7): shard gradients + optimizer state.
+            # ZeRO-2 as in Open-Sora v1.2 (docs/opensora.md §7): shard gradients + optimizer state.
             sharding_strategy=ShardingStrategy.SHARD_GRAD_OP,
             mixed_precision=MixedPrecision(param_dtype=torch.float32),
             use_orig_params=True,
@@ -113,7 +113,7 @@ def is_fsdp(model: nn.Module) -> bool:
 
 def unwrap_model(model: nn.Module) -> nn.Module:
     """Strip DDP (``.module``) and ``torch.compile`` (``._orig_mod``) wrappers, so state-dict keys
-    never carry their prefixes (style.md §6.6). FSDP models are returned as they are."""
+    never carry their prefixes (docs/conventions.md §6). FSDP models are returned as they are."""
     while True:
         if isinstance(model, nn.parallel.DistributedDataParallel):
             model = model.module

@@ -48,6 +48,10 @@ class EMA:
                 out[n] = v.to(out[n].dtype)
         return out
 
+    def tracked_state(self, model_state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """What ema.safetensors stores: the EMA values only, so frozen weights are not written twice."""
+        return {n: v.to(model_state[n].dtype) for n, v in self.shadow.items() if n in model_state}
+
     def load(self, state: dict[str, torch.Tensor], device: torch.device) -> None:
         for n in self.shadow:
             if n in state:

@@ -79,6 +79,8 @@ class GenerateConfig:
     """Seed of the initial noise (batch i uses seed + i)."""
     device: str = "auto"
     """cpu, cuda, auto."""
+    precision: str = "auto"
+    """Sampling autocast: auto (bf16 on CUDA, fp32 on CPU), fp32 or bf16 (``utils.inference_dtype``)."""
     ema: bool = True
     """Sample with the EMA weights when the checkpoint has them."""
     overwrite: bool = False
@@ -133,7 +135,7 @@ def generate_goals(cfg: GenerateConfig, progress: Progress | None = None) -> Gen
     if out.exists() and not cfg.overwrite:
         raise DatasetFormatError(out, "output exists (use --overwrite to replace it)")
     device = resolve_device(cfg.device)
-    planner = load_planner(cfg.planner, device, ema=cfg.ema)
+    planner = load_planner(cfg.planner, device, ema=cfg.ema, precision=cfg.precision)
     stored = ckpt.read_checkpoint_config(cfg.planner)
     tc = from_dict(ClipsConfig, stored.get("clips", {}), prefix="clips.")  # the clips it was trained on
     frames = cfg.frames or tc.frames

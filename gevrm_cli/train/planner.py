@@ -1,8 +1,8 @@
 """`gevrm train planner`: train the behavior planner's DiT with the masked rectified-flow loss.
 
-One step (GEVRM paper §4.1; opensora.md §9): VAE-encode the clip without gradients, look the
+One step (GEVRM paper §4.1; docs/opensora.md §9): VAE-encode the clip without gradients, look the
 instruction up in a per-instruction text-feature cache (the frozen encoder runs once per distinct
-instruction), draw one training mask per clip (GEVRM ratios: quarter_head 0.75, …), and regress the
+instruction, before step 1, into ``OUT/text_cache.safetensors``), draw one training mask per clip (GEVRM ratios: quarter_head 0.75, …), and regress the
 velocity on the generated frames only. Only the STDiT3 trains; the VAE comes from `gevrm train vae`
 (``--vae``) and is frozen. Checkpoints hold the whole planner (VAE + DiT) plus its PlannerConfig, so
 ``load_planner(ckpt)`` (policies/gevrm/factory.py) rebuilds it alone.
@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -23,15 +25,17 @@ import torch
 from gevrm_cli import checkpoint as ckpt
 from gevrm_cli.config import from_dict, to_dict
 from gevrm_cli.data.reader import open_dataset
-from gevrm_cli.errors import ConfigError
+from gevrm_cli.errors import ConfigError, GevrmError
+from gevrm_cli.instructions import VAL_INSTRUCTIONS
 from gevrm_cli.models.checkpoints_opensora import load_opensora_stdit3, load_opensora_vae
 from gevrm_cli.models.masks import MaskGenerator, check_condition_latents
-from gevrm_cli.models.planner import Planner, PlannerConfig, build_text_encoder
-from gevrm_cli.models.text import CachedTextEncoder, TextEmbeddingCache
+from gevrm_cli.models.planner import Planner, PlannerConfig, TextConfig, build_text_encoder
+from gevrm_cli.models.text import TEXT_CACHE_FILE, TextEmbeddingCache
 from gevrm_cli.models.vae3d import VideoVAEConfig, check_frame_count
 from gevrm_cli.progress import Progress
 from gevrm_cli.train.clips import ClipsConfig, VideoClips
 from gevrm_cli.train.config import TrainConfig, TrainResult
+from gevrm_cli.train.distributed import is_main_process
 from gevrm_cli.train.trainer import train
 from gevrm_cli.train.vae import collate_clips
 from gevrm_cli.utils import sha256_file
@@ -131,6 +135,13 @@ def _planner_config(
         if stored.get("kind") != "planner":
             raise ConfigError("--init", cfg.init, f"is a {stored.get('kind')} checkpoint, not a planner")
         pcfg = from_dict(PlannerConfig, stored["planner"], prefix="planner.")
+        # where T5 lives and runs is this machine's (the recipe's), not the --init run's
+        mine = cfg.planner.text
+        text = dataclasses.replace(
+            pcfg.text, t5_path=mine.t5_path or pcfg.text.t5_path, cache_path=mine.cache_path,
+            device=mine.device, dtype=mine.dtype,
+        )  # fmt: skip
+        pcfg = dataclasses.replace(pcfg, text=text)
     elif cfg.vae:
         _, stored = ckpt.load_weights(cfg.vae, ema=False)
         if stored.get("kind") != "vae":
@@ -139,14 +150,17 @@ def _planner_config(
     return dataclasses.replace(pcfg, fps=fps), state
 
 
-def build_planner(cfg: PlannerTrainConfig, fps: float) -> TrainablePlanner:
+def build_planner(
+    cfg: PlannerTrainConfig, fps: float, texts: Sequence[str] | None = None
+) -> TrainablePlanner:
+    """The planner to train; with ``texts`` (the data's instructions) their embeddings are computed
+    once into the run's text cache first (:func:`prepare_text_cache`), and the planner reads them there."""
     pcfg, state = _planner_config(cfg, fps)
     mf = pcfg.vae.micro_frame_size
     check_condition_latents(pcfg.masks, check_frame_count(cfg.clips.frames, "clips.frames", mf))
-    text = CachedTextEncoder(
-        TextEmbeddingCache(), fallback=build_text_encoder(pcfg.text)
-    )  # per-instruction cache
-    planner = TrainablePlanner(pcfg, text_encoder=text)
+    if texts is not None:
+        pcfg = dataclasses.replace(pcfg, text=prepare_text_cache(pcfg.text, texts, Path(cfg.train.out)))
+    planner = TrainablePlanner(pcfg, text_encoder=build_text_encoder(pcfg.text))  # cached per instruction
     planner.loaded = loaded = {"init": cfg.init, "vae": cfg.vae}
     if state is not None:
         planner.load_state_dict(state)
@@ -169,6 +183,40 @@ def build_planner(cfg: PlannerTrainConfig, fps: float) -> TrainablePlanner:
         log.info("text encoder: T5 from %s", loaded["t5"])
     planner.vae.requires_grad_(False).eval()
     return planner
+
+
+def prepare_text_cache(
+    text: TextConfig, texts: Sequence[str], out: Path, wait_s: float = 3600.0
+) -> TextConfig:
+    """Compute the embeddings of ``texts`` and of CALVIN's validation instructions once, into
+    ``out/text_cache.safetensors``; return ``text`` reading that file.
+
+    Rank 0 encodes only what no cache holds yet (``text.cache_path``, then the run's own file, so a
+    --resume encodes nothing and T5 is never loaded); the other ranks wait for the file instead of
+    running T5 themselves. Evaluation finds the file in the run folder (``factory.run_text_cache``).
+    """
+    want = list(dict.fromkeys([*texts, *VAL_INSTRUCTIONS.values()]))
+    path = out / TEXT_CACHE_FILE
+    if is_main_process():
+        cache = TextEmbeddingCache()
+        for src in (text.cache_path, path):
+            if src and Path(src).is_file():
+                cache.entries.update(TextEmbeddingCache.load(src).entries)
+        missing = [t for t in want if t not in cache]
+        t0 = time.perf_counter()
+        if missing:  # only then is the encoder built (T5 loaded)
+            with torch.random.fork_rng(devices=[]):  # loading T5 must not move the model init's seed
+                cache.add(build_text_encoder(dataclasses.replace(text, cache_path=None)).fallback, missing)
+        if missing or not path.is_file():
+            cache.save(path)
+            log.info("text cache %s: %d encoded in %.1fs", path, len(missing), time.perf_counter() - t0)
+    else:
+        deadline = time.monotonic() + wait_s
+        while not (path.is_file() and all(t in TextEmbeddingCache.load(path) for t in want)):
+            if time.monotonic() > deadline:
+                raise GevrmError(f"{path}: rank 0 did not write the text cache within {wait_s:.0f}s")
+            time.sleep(2.0)
+    return dataclasses.replace(text, cache_path=str(path.resolve()))
 
 
 def _load_released(loader: Any, module: torch.nn.Module, path: str, allow: list[str]) -> dict[str, Any]:
@@ -219,7 +267,7 @@ def train_planner(cfg: PlannerTrainConfig, progress: Progress | None = None) -> 
         data = VideoClips(cfg.data, cfg.clips)
         base_collate = collate_clips
     torch.manual_seed(cfg.train.seed)  # model init is part of the run's seed
-    planner = build_planner(cfg, fps)
+    planner = build_planner(cfg, fps, texts=data.texts)
 
     def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
         return {**base_collate(items), "fps": torch.tensor(fps)}

@@ -1,7 +1,7 @@
 """`gevrm train policy`: train the goal-guided policy (state alignment + diffusion or MLP head).
 
 Each sample is (current static frame x_t, goal frame x_goal, action chunk a_{t:t+H}) with the goal
-relabelled from the same episode (bridge_policy.md A.4: a future frame uniformly in
+relabelled from the same episode (docs/bridge_policy.md §1.4: a future frame uniformly in
 [min_offset, max_offset] rows ahead, or a fixed offset; clipped to the episode end). Training applies
 the bridge augmentations (random resized crop, brightness, contrast, saturation, hue) with the
 *same* parameters on x_t and x_goal. Objective J = J_φ + λ J_ψ (GEVRM paper, Eq. 5); Adam lr 3e-4,

@@ -8,7 +8,7 @@ metrics, atomic safetensors checkpoints and bit-for-bit ``resume`` on CPU.
     cfg = TrainConfig(steps=2000, batch_size=8, lr=1e-4, ema_decay=0.99, out="runs/planner")
     result = train(model, loss_fn, dataset, cfg, config=stage_cfg, progress=bar)
 
-The defaults follow Open-Sora v1.2's trainer as used by the GEVRM planner (opensora.md §7; GEVRM
+The defaults follow Open-Sora v1.2's trainer as used by the GEVRM planner (docs/opensora.md §7; GEVRM
 paper, planner hyperparameter table): AdamW, weight decay 0, betas (0.9, 0.999), a warm-up of
 ``lr·(step+1)/(warmup+1)`` and then a constant rate, grad-norm clip 1.0, an fp32 EMA updated every step.
 Numbers (TrainConfig's defaults): lr 1e-4, eps 1e-15, warm-up 1000, EMA 0.99, batch 6 per process.
@@ -221,6 +221,7 @@ class Trainer:
         self.cfg, self.loss_fn = cfg, loss_fn
         self.evaluate = evaluate
         self.info = info = info or setup_distributed(cfg.device)
+        self.cfg = cfg = cfg.per_process(info.world_size)  # global_batch_size -> batch_size per process
         self.out = Path(cfg.out)
         if info.is_main:
             self.out.mkdir(parents=True, exist_ok=True)
@@ -229,10 +230,9 @@ class Trainer:
         if info.is_main:
             if config is not None:
                 _write_yaml(self.out / "config.yaml", self.run_config)
-            write_json(
-                self.out / "run.json",
-                {**run_metadata(), "world_size": info.world_size, "train": to_dict(cfg)},
-            )
+            batch = cfg.batch_line(info.world_size)  # what one optimizer step sees, over all processes
+            meta = {**run_metadata(), "world_size": info.world_size, "batch": batch, "train": to_dict(cfg)}
+            write_json(self.out / "run.json", meta)
 
         seed_all(rank_seed(cfg.seed, info))
         self.base = unwrap_model(model).to(info.device)
@@ -385,7 +385,7 @@ class Trainer:
                 model_sd,
                 self.run_config,
                 train_state,
-                ema_state=self.ema.state_dict(model_sd) if self.ema else None,
+                ema_state=self.ema.tracked_state(model_sd) if self.ema else None,
                 metric=metric,
                 keep_last=self.cfg.keep_last,
                 keep_top_k=self.cfg.keep_top_k,

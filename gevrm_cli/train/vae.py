@@ -1,6 +1,6 @@
 """`gevrm train vae`: train or fine-tune the planner's video VAE (2D spatial + causal 3D temporal).
 
-Objective, following Open-Sora v1.2's VAE training (opensora.md §2): pixel reconstruction (L1)
+Objective, following Open-Sora v1.2's VAE training (docs/opensora.md §2): pixel reconstruction (L1)
 + a small KL to N(0, I) on both posteriors + an optional LPIPS perceptual term (when its weights
 are on disk) + an optional latent term asking the temporal VAE to reproduce the spatial latents.
 GEVRM paper §5 fine-tunes the VAE on the robot data before the DiT (30k iterations on real robots).

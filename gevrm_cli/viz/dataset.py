@@ -6,7 +6,7 @@
 
 Everything goes through ``rr.send_columns`` in blocks of frames (one chunk per block instead of one
 message per frame), and images are JPEG: frames stored as JPEG are passed through byte-for-byte,
-others are encoded once at ``jpeg_quality`` (ecosystem.md §2.4: raw frames made LeRobot's viewer
+others are encoded once at ``jpeg_quality`` (docs/ecosystem.md §2.4: raw frames made LeRobot's viewer
 8× bigger, #3054). Timelines: ``frame`` (index inside the episode), ``time`` (seconds since the
 episode start, a *duration*, not a 1970 timestamp) and ``row`` (row in the file).
 """
@@ -25,7 +25,7 @@ from gevrm_cli.progress import Progress, ensure
 from gevrm_cli.viz.png import encode_jpeg
 
 ACTION_KEYS = (S.ACTIONS, S.REL_ACTIONS, S.RAW_ACTIONS)
-# CALVIN dimension names (calvin.md §1.3, §1.4); other sources get 0..D-1.
+# CALVIN dimension names (docs/calvin.md §1.3, §1.4); other sources get 0..D-1.
 DIM_NAMES = {
     S.ACTIONS: ["x", "y", "z", "euler_x", "euler_y", "euler_z", "gripper"],
     S.REL_ACTIONS: ["dx", "dy", "dz", "d_euler_x", "d_euler_y", "d_euler_z", "gripper"],

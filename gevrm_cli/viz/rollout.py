@@ -10,7 +10,7 @@ Entities: ``rollout/obs/perturbed`` (what the policy sees), ``rollout/obs/clean`
 ``rollout/completed`` and ``rollout/events``. Fixed paths keep one live layout for every chain; the
 ``step`` timeline counts env steps over the whole evaluation (so chains follow each other instead of
 overwriting), ``chain_step`` restarts per chain and ``chain`` is the chain index.
-Frames are JPEG (ecosystem.md §2.4: live rollouts → JPEG) and logged every ``every`` steps.
+Frames are JPEG (docs/ecosystem.md §2.4: live rollouts → JPEG) and logged every ``every`` steps.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@
 Several sinks combine (``--save f.rrd --serve`` writes the file and serves live). With no sink flag,
 a machine with a display spawns the viewer and a headless one saves to the default path (LeRobot
 #342: spawning without a display crashes). ``--serve`` binds 127.0.0.1 unless ``--bind`` says
-otherwise, because rerun's own default is 0.0.0.0 (ecosystem.md §2.2).
+otherwise, because rerun's own default is 0.0.0.0 (docs/ecosystem.md §2.2).
 """
 
 from __future__ import annotations
@@ -134,7 +134,7 @@ def open_recording(
 ) -> Iterator[Any]:
     """A ``rr.RecordingStream`` attached to the chosen sinks; flushed and closed on exit.
 
-    Attach the sinks before logging so nothing piles up in memory (ecosystem.md §2.2).
+    Attach the sinks before logging so nothing piles up in memory (docs/ecosystem.md §2.2).
     """
     from gevrm_cli.errors import require_package
 

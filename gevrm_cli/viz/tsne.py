@@ -21,8 +21,7 @@ neighbours, repulsion by Barnes–Hut or by FFT-accelerated interpolation (FIt-S
 
 ``"auto"``: numpy exact below 256 points (well under a second, and independent of thread counts),
 torch below 3000, Barnes–Hut below 10 000 and FFT above (openTSNE's rule); torch up to
-``MAX_POINTS`` if openTSNE is missing. On an idle 2-core machine torch against Barnes–Hut took
-4.7 vs 6.6 s at 2000 points and 9.7 vs 9.2 s at 3000 (1000 iterations).
+``MAX_POINTS`` if openTSNE is missing (the crossovers: bench/README.md §2.9).
 tests/viz/test_viz_tsne.py checks that every method keeps the exact method's neighbourhoods;
 bench/bench_tsne.py measures the speed-up.
 """
@@ -66,8 +65,8 @@ class TSNEConfig:
     """exact (numpy, O(N²)), torch (exact, faster), bh (Barnes–Hut), fft (interpolation) or auto
     (see the module doc)."""
     n_jobs: int = 0
-    """Threads for openTSNE and the torch method; 0 = all cores torch may use. On an idle 2-core box 2 threads beat 1
-    (1000 points BH 4.3 vs 7.2 s, 20 000 FFT 91 s); on a box shared with other jobs 1 can be faster."""
+    """Threads for openTSNE and the torch method; 0 = all cores torch may use (on a machine shared with other
+    jobs 1 can be faster: bench/README.md §2.9)."""
 
     def __post_init__(self) -> None:
         if self.perplexity <= 0:
@@ -253,11 +252,11 @@ def _torch_exact(
 ) -> np.ndarray:
     """The exact method's iterations in torch: the same gradients and schedule in fewer N×N passes.
 
-    Why it is faster than the numpy loop (1000 points: about 1.4 ms against 6 ms per step):
+    Why it is faster than the numpy loop (per-step times: bench/README.md §2.9):
     * 1 + |y_i − y_j|² comes out of one matmul of (N, 4) factors [y, |y|², 1]·[−2y, 1, |y|² + 1]ᵀ;
     * exag·p⊙num − num²/Z = exag·num⊙(p − num/(exag·Z)): two in-place passes and one product;
     * the matrix is symmetric, so the row sums and Σ_j w_ij y_j are one (3, N)·(N, N) product,
-      which BLAS ran 1.7x faster than (N, N)·(N, 3) here;
+      which BLAS runs faster than (N, N)·(N, 3);
     * every elementwise pass runs on torch's threads.
     """
     import torch
@@ -324,8 +323,8 @@ def _opentsne(
     ee = min(cfg.exaggeration_iters, cfg.n_iter)
     init = _initial_layout(x, cfg.seed, np.float64)
     # Same schedule as the exact method: exaggerated phase with momentum 0.5, then 0.8.
-    # Exact neighbours in the Barnes–Hut range: 1000 points 0.06 s against Annoy's 0.34-0.44 s
-    # (openTSNE's "auto" picks Annoy from 1000 points on), and no approximation.
+    # Exact neighbours in the Barnes–Hut range: faster than Annoy there (openTSNE's "auto" picks it
+    # from 1000 points on) and no approximation (bench/README.md §2.9).
     affinities = otsne.affinity.PerplexityBasedNN(
         x,
         perplexity=perplexity,

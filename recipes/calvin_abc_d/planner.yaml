@@ -5,6 +5,14 @@
 #       --data calvin_abc.h5 --vae runs/calvin/vae --set planner.text.t5_path=/weights/t5-v1_1-xxl \
 #       --set train.sharding=fsdp --out runs/calvin/planner
 # (the paper trains the real-robot DiT for 12,000 iterations; set train.steps for your budget)
+# train.batch_size is PER PROCESS (Open-Sora's bs is per GPU): 8 GPUs x 6 = 48 clips per step; set
+# train.global_batch_size instead to fix the total. Activation checkpointing is on (stdit.grad_checkpoint,
+# as Open-Sora trains XL/2): without it ~23k tokens x 56 blocks of activations do not fit an 80 GB GPU.
+# T5: rank 0 encodes every training instruction and CALVIN's 34 validation ones ONCE (on its GPU, bf16)
+# into runs/calvin/planner/text_cache.safetensors before step 1; the other ranks, --resume and
+# `gevrm eval` read that file and never load T5 (planner.text.device / dtype say where it would run).
+# Condition frames: Open-Sora's condition_frame_length counts LATENT frames; we read the paper's "5"
+# as 5 pixel frames = 2 latents (masks.condition_latents below; gevrm.yaml condition_frames: 5).
 # Start from the released Open-Sora v1.2 weights (as GEVRM does), loaded strictly; the run's config.json
 # ("pretrained") and log say what was loaded, with each file's sha256:
 #   --set model.stdit_init=/weights/OpenSora-STDiT-v3 --set model.vae_init=/weights/OpenSora-VAE-v1.2  (instead of --vae)
@@ -19,10 +27,13 @@ planner:
     shift: [-0.1, 0.34, 0.27, 0.98]
     scale: [3.85, 2.32, 2.33, 3.06]
   stdit: {hidden_size: 1152, depth: 28, num_heads: 16, patch_size: [1, 2, 2], qk_norm: true, freeze_y_embedder: true,
-          caption_channels: 4096, model_max_length: 300}
+          caption_channels: 4096, model_max_length: 300, grad_checkpoint: true}
   text:
     kind: t5
-    t5_path: null  # a local DeepFloyd/t5-v1_1-xxl folder (required)
+    t5_path: null  # a local DeepFloyd/t5-v1_1-xxl folder (required unless the run's text cache holds every instruction)
+    t5_dim: 4096   # checked against the folder's config.json d_model
+    device: auto   # cuda:LOCAL_RANK when CUDA is available, else cpu
+    dtype: auto    # bf16 on CUDA, fp32 on CPU
     hash: {dim: 4096, max_length: 300}
   flow: {sample_method: logit-normal, use_timestep_transform: true, num_sampling_steps: 50, cfg_scale: 7.0}
   masks:  # GEVRM appendix "Random Mask settings"

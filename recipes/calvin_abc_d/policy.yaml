@@ -4,8 +4,9 @@
 # τ 0.1, DDPM cosine 20 steps, MLP-ResNet 3 x 256 with dropout 0.1 and LayerNorm, chunks of 4,
 # Adam lr 3e-4, 2000 warm-up steps then cosine decay over 2e6 steps, batch 256, EMA 0.998.
 #   gevrm train policy --recipe recipes/calvin_abc_d/policy.yaml --data calvin_abc.h5 --out runs/abc_d/policy
-#   torchrun --nproc_per_node 8 -m gevrm_cli train policy --recipe recipes/calvin_abc_d/policy.yaml --data calvin_abc.h5 \
-#       --set train.batch_size=32        # 8 x 32 = the global batch of 256
+#   torchrun --nproc_per_node 8 -m gevrm_cli train policy --recipe recipes/calvin_abc_d/policy.yaml --data calvin_abc.h5
+# train.global_batch_size 256 is the paper's batch over all processes: each of 8 processes takes 32
+# (train.batch_size is per process and is derived; a count that does not divide 256 is refused).
 model:
   kind: diffusion
   encoder: {depths: [3, 4, 6, 3], base_width: 64, groups: 4, act: swish, add_spatial_coordinates: true, input_norm: bridge}
@@ -32,7 +33,7 @@ dataset:
   augment: {enabled: true, crop_scale: [0.8, 1.0], crop_ratio: [0.9, 1.1], brightness: 0.2, contrast: [0.8, 1.2], saturation: [0.8, 1.2], hue: 0.1}
 train:
   steps: 2000000
-  batch_size: 256
+  global_batch_size: 256  # per process: 256 / (processes x grad_accum)
   lr: 3.0e-4
   betas: [0.9, 0.999]
   eps: 1.0e-8

@@ -306,7 +306,7 @@ def test_policy_settings_from_set_override_the_agent_yaml(tmp_path):
     )
     assert cfg.policy_options == {"replan_every": 10, "temperature": 0, "action_chunk": 2}
     pol = load_policy(cfg.policy, cfg.checkpoint, options=cfg.policy_options)
-    assert (pol.cfg.replan_every, pol.cfg.temperature, pol.cfg.action_chunk) == (10, 0.0, 2)
-    assert pol.cfg.goals == "oracle"  # what the YAML set and no --set touched stays
+    assert (pol.config.replan_every, pol.config.temperature, pol.config.action_chunk) == (10, 0.0, 2)
+    assert pol.config.goals == "oracle"  # what the YAML set and no --set touched stays
     plain = load_policy("gevrm", str(folder), options={"replan_every": 7})  # a checkpoint folder too
-    assert plain.cfg.replan_every == 7 and plain.cfg.goals == "oracle"
+    assert plain.config.replan_every == 7 and plain.config.goals == "oracle"

@@ -268,4 +268,4 @@ def test_bad_server_answers_are_failed_chains_and_no_server_is_one_line(
     )
     assert "cannot connect to the policy server" in capsys.readouterr().err
     assert run(["eval", "--policy", "random", "--action-chunk", "2", "--out", str(tmp_path / "c")]) == 2
-    assert "applies to ws:// policies" in capsys.readouterr().err
+    assert "applies to ws:// and gevrm policies" in capsys.readouterr().err

@@ -36,6 +36,28 @@ def test_generate_shapes_dtype_and_seed(planner: Planner) -> None:
     assert floats.shape == (1, 5, 32, 32, 3)
 
 
+def test_one_generator_per_clip_gives_each_clip_its_one_clip_result(planner: Planner) -> None:
+    """Batched closed-loop planning: clip i of a batch with generators g_0..g_B equals a one-clip call
+    with g_i (same noise draws; only float rounding of the batched networks differs)."""
+    obs = np.random.default_rng(1).integers(0, 256, (3, 1, 32, 32, 3), dtype=np.uint8)
+    ins = ["open the drawer", "lift the red block", "turn on the led"]
+    kw = dict(num_frames=5, steps=2, cfg_scale=3.0)
+    one = [
+        planner.generate(obs[i : i + 1], ins[i : i + 1], generator=torch.Generator().manual_seed(i), **kw)
+        for i in range(3)
+    ]
+    gens = [torch.Generator().manual_seed(i) for i in range(3)]
+    batch = planner.generate(obs, ins, generator=gens, **kw)
+    diff = (batch.int() - torch.cat(one).int()).abs()
+    assert diff.max() <= 1 and (diff > 0).float().mean() < 1e-3  # a rare neighbouring uint8 level
+    for i, g in enumerate(gens):  # each generator advanced exactly as in its one-clip call
+        ref = torch.Generator().manual_seed(i)
+        planner.generate(obs[i : i + 1], ins[i : i + 1], generator=ref, **kw)
+        assert torch.equal(g.get_state(), ref.get_state())
+    with pytest.raises(ValueError, match="2 generators for 3 clips"):
+        planner.generate(obs, ins, generator=gens[:2], **kw)
+
+
 def test_generate_rejects_illegal_counts(planner: Planner) -> None:
     obs = np.zeros((1, 2, 16, 16, 3), np.uint8)
     with pytest.raises(ConfigError, match="condition_frames=2.*nearest legal count is 1"):

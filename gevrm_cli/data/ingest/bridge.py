@@ -4,7 +4,7 @@
     gevrm ingest bridge bridgedata_numpy_256 --out bridge.h5 --format numpy
     gevrm ingest bridge bridge_dataset/1.0.0 --out bridge.h5 --split train
 
-Formats (bridge_policy.md A.1–A.3), one gevrm episode per trajectory:
+Formats (docs/bridge_policy.md §1.1–1.3), one gevrm episode per trajectory:
 
 * raw: ``.../traj<N>/images<k>/im_<t>.jpg`` (T+1 frames), ``obs_dict.pkl`` (``full_state`` (T+1, 7)),
   ``policy_out.pkl`` (T commanded actions), ``lang.txt``. Dated folders before 2021-07-23 get the

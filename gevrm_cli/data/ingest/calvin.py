@@ -2,7 +2,7 @@
 
     gevrm ingest calvin task_D_D/training --out calvin_d_train.h5 --resize 128x128 --workers 2
 
-Reads one ``episode_XXXXXXX.npz`` per frame (keys and dtypes: calvin.md §1.2; real files store
+Reads one ``episode_XXXXXXX.npz`` per frame (keys and dtypes: docs/calvin.md §1.2; real files store
 actions/obs as float64, kept as is), segments from ``ep_start_end_ids.npy`` (inclusive), scenes from
 ``scene_info.npy``, language windows from ``lang_annotations/auto_lang_ann.npy`` (``end`` exclusive as
 the annotator writes it) and copies ``statistics.yaml`` / ``.hydra/merged_config.yaml`` verbatim.
@@ -36,11 +36,10 @@ from gevrm_cli.progress import Progress
 
 FRAME_RE = re.compile(r"^episode_(\d{7})\.npz$")
 # Frames per work item (also the resume granularity inside long play segments). Small items keep
-# the pipeline's fill and drain short now that a frame reads in ~1 ms: 800 frames with 2 workers
-# took a median 1.19 s in 32-frame items against 1.37 s in 256-frame ones (6 paired runs).
+# the pipeline's fill and drain short (bench/README.md §2.5).
 BLOCK = 32
 
-# Expected per-frame shapes (calvin.md §1.2); images are checked for rank/channels only since
+# Expected per-frame shapes (docs/calvin.md §1.2); images are checked for rank/channels only since
 # re-rendered datasets use other sizes.
 LOWDIM_SHAPES = {"actions": (7,), "rel_actions": (7,), "robot_obs": (15,), "scene_obs": (24,)}
 ACTION_SPACE = {
@@ -208,29 +207,7 @@ def ingest_calvin(src: str | Path, opts: CalvinOptions, progress: Progress | Non
             root, "not a folder (expected a CALVIN split folder such as task_D_D/training)"
         )
     summary = IngestSummary(out=str(opts.out), source_format="calvin")
-    ids = _list_frames(root)
-    if len(ids) == 0:
-        hint = (
-            " (it holds training/ and validation/: pass one of them)" if (root / "training").is_dir() else ""
-        )
-        raise DatasetFormatError(root, f"no episode_XXXXXXX.npz frame files: not a CALVIN split folder{hint}")
-    segs = _segments(root, ids, summary.notes)
-    if opts.frame_range is not None:
-        lo, hi = opts.frame_range
-        if hi < lo:
-            raise ConfigError("--frames", f"{lo}:{hi}", "end before start")
-        segs = np.stack([np.maximum(segs[:, 0], lo), np.minimum(segs[:, 1], hi)], 1)
-        segs = segs[segs[:, 1] >= segs[:, 0]]
-        if len(segs) == 0:
-            raise ConfigError("--frames", f"{lo}:{hi}", f"selects no frames inside the segments of {root}")
-    have = set(ids.tolist())
-    for s, (a, b) in enumerate(segs):
-        missing = [f for f in range(int(a), int(b) + 1) if f not in have]
-        if missing and not opts.skip_bad:
-            raise DatasetFormatError(
-                root / f"episode_{missing[0]:07d}.npz",
-                f"segment {s} [{a}, {b}] points at {len(missing)} missing frame file(s), first this one",
-            )
+    segs = _selected_segments(root, opts, summary.notes)
     lang = read_lang(root, opts.lang_folder)
     if lang is None and opts.require_lang:
         raise DatasetFormatError(
@@ -277,46 +254,11 @@ def ingest_calvin(src: str | Path, opts: CalvinOptions, progress: Progress | Non
     if writer._ep_start is not None:
         writer.end_episode()
 
-    # Language windows: frame ids → rows. A window must lie inside one ingested episode.
     emb_rows: list[int] = []
     dropped = 0
     if lang is not None:
-        writer.flush_rows()
-        fids = writer.f[S.FRAMES][S.FRAME_ID][...]
-        starts = writer.f[S.EPISODES]["start"][...]
-        lengths = writer.f[S.EPISODES]["length"][...]
-        for i, ((a, e), ann, task) in enumerate(zip(lang["indx"], lang["ann"], lang["task"])):
-            r0 = int(np.searchsorted(fids, a))
-            r1 = int(np.searchsorted(fids, e - 1))  # last frame of the window (end is exclusive)
-            if r0 >= len(fids) or r1 >= len(fids) or fids[r0] != a or fids[r1] != e - 1:
-                dropped += 1
-                continue
-            ep = int(np.searchsorted(starts, r0, side="right") - 1)
-            if r1 >= starts[ep] + lengths[ep] or r1 - r0 != e - 1 - a:
-                dropped += 1
-                continue
-            writer.add_lang(ep, r0, r1 + 1, ann, task)
-            emb_rows.append(i)
-        if dropped:
-            summary.notes.append(
-                f"{dropped} language window(s) fall outside the ingested frames and were dropped"
-            )
-        writer.set_attr("lang_end", "exclusive (auto_lang_ann indx end = start + length)")
-        writer.set_attr("lang_source", lang["path"])
-    for name, rel in (
-        ("statistics.yaml", "statistics.yaml"),
-        ("merged_config.yaml", ".hydra/merged_config.yaml"),
-    ):
-        if (root / rel).is_file():
-            writer.set_meta(name, (root / rel).read_text())
-    val_emb = root / opts.lang_folder / "embeddings.npy"
-    if val_emb.is_file():
-        d = load_npy(val_emb)
-        if isinstance(d, dict):
-            writer.set_meta(
-                "validation_instructions.json",
-                json.dumps({str(k): [str(a) for a in v.get("ann", [])] for k, v in d.items()}),
-            )
+        emb_rows, dropped = _add_lang_windows(writer, lang, summary.notes)
+    _copy_meta(writer, root, opts.lang_folder)
     if ranges:
         writer.set_attr("scene_info", {n: [a, b] for n, a, b in ranges})
     embs = None
@@ -325,3 +267,78 @@ def ingest_calvin(src: str | Path, opts: CalvinOptions, progress: Progress | Non
     path = writer.finalize(lang_embeddings=embs)
     summary.extra["language_windows_dropped"] = dropped
     return finish_summary(summary, path)
+
+
+def _selected_segments(root: Path, opts: CalvinOptions, notes: list[str]) -> np.ndarray:
+    """The (start, end) frame ids (inclusive) to ingest: the split's segments cut to ``--frames``,
+    refused when one points at a missing frame file (unless ``--skip-bad``)."""
+    ids = _list_frames(root)
+    if len(ids) == 0:
+        hint = (
+            " (it holds training/ and validation/: pass one of them)" if (root / "training").is_dir() else ""
+        )
+        raise DatasetFormatError(root, f"no episode_XXXXXXX.npz frame files: not a CALVIN split folder{hint}")
+    segs = _segments(root, ids, notes)
+    if opts.frame_range is not None:
+        lo, hi = opts.frame_range
+        if hi < lo:
+            raise ConfigError("--frames", f"{lo}:{hi}", "end before start")
+        segs = np.stack([np.maximum(segs[:, 0], lo), np.minimum(segs[:, 1], hi)], 1)
+        segs = segs[segs[:, 1] >= segs[:, 0]]
+        if len(segs) == 0:
+            raise ConfigError("--frames", f"{lo}:{hi}", f"selects no frames inside the segments of {root}")
+    have = set(ids.tolist())
+    for s, (a, b) in enumerate(segs):
+        missing = [f for f in range(int(a), int(b) + 1) if f not in have]
+        if missing and not opts.skip_bad:
+            raise DatasetFormatError(
+                root / f"episode_{missing[0]:07d}.npz",
+                f"segment {s} [{a}, {b}] points at {len(missing)} missing frame file(s), first this one",
+            )
+    return segs
+
+
+def _add_lang_windows(writer: DatasetWriter, lang: dict[str, Any], notes: list[str]) -> tuple[list[int], int]:
+    """Language windows: frame ids → rows; a window must lie inside one ingested episode. Returns
+    the annotation rows kept (for their embeddings) and the number dropped."""
+    emb_rows: list[int] = []
+    dropped = 0
+    writer.flush_rows()
+    fids = writer.f[S.FRAMES][S.FRAME_ID][...]
+    starts = writer.f[S.EPISODES]["start"][...]
+    lengths = writer.f[S.EPISODES]["length"][...]
+    for i, ((a, e), ann, task) in enumerate(zip(lang["indx"], lang["ann"], lang["task"])):
+        r0 = int(np.searchsorted(fids, a))
+        r1 = int(np.searchsorted(fids, e - 1))  # last frame of the window (end is exclusive)
+        if r0 >= len(fids) or r1 >= len(fids) or fids[r0] != a or fids[r1] != e - 1:
+            dropped += 1
+            continue
+        ep = int(np.searchsorted(starts, r0, side="right") - 1)
+        if r1 >= starts[ep] + lengths[ep] or r1 - r0 != e - 1 - a:
+            dropped += 1
+            continue
+        writer.add_lang(ep, r0, r1 + 1, ann, task)
+        emb_rows.append(i)
+    if dropped:
+        notes.append(f"{dropped} language window(s) fall outside the ingested frames and were dropped")
+    writer.set_attr("lang_end", "exclusive (auto_lang_ann indx end = start + length)")
+    writer.set_attr("lang_source", lang["path"])
+    return emb_rows, dropped
+
+
+def _copy_meta(writer: DatasetWriter, root: Path, lang_folder: str) -> None:
+    """statistics.yaml, the Hydra config and the validation instructions, copied verbatim."""
+    for name, rel in (
+        ("statistics.yaml", "statistics.yaml"),
+        ("merged_config.yaml", ".hydra/merged_config.yaml"),
+    ):
+        if (root / rel).is_file():
+            writer.set_meta(name, (root / rel).read_text())
+    val_emb = root / lang_folder / "embeddings.npy"
+    if val_emb.is_file():
+        d = load_npy(val_emb)
+        if isinstance(d, dict):
+            writer.set_meta(
+                "validation_instructions.json",
+                json.dumps({str(k): [str(a) for a in v.get("ann", [])] for k, v in d.items()}),
+            )

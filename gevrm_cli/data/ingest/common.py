@@ -215,9 +215,9 @@ def run_ingest(
                 writer.end_episode()
             if on_block is not None:
                 on_block(blk)
-            # A commit (HDF5 flush, index rows, sidecar) costs the writer ~20 ms; with short
-            # items that was a fifth of its CPU. Committing every COMMIT_EVERY_S bounds what a
-            # kill loses to that much work (the test hook's slow items commit every time).
+            # A commit (HDF5 flush, index rows, sidecar) is costly for the writer with short items
+            # (bench/README.md §2.6). Committing every COMMIT_EVERY_S bounds what a kill loses to
+            # that much work (the test hook's slow items commit every time).
             now = time.monotonic()
             if delay or now - last_commit >= COMMIT_EVERY_S or i == start + len(remaining) - 1:
                 writer.commit(

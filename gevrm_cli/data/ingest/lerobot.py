@@ -5,7 +5,7 @@
 Reads ``meta/info.json`` (fps, features, path templates), the episode table (v2: ``meta/episodes.jsonl``;
 v3: ``meta/episodes/*/*.parquet`` with data/video file indices and timestamps), tasks (v2:
 ``meta/tasks.jsonl``; v3: ``meta/tasks.parquet``), the parquet frames and the mp4 videos
-(decoded with cv2; layout: ecosystem.md §1.3). One gevrm episode per LeRobot episode:
+(decoded with cv2; layout: docs/ecosystem.md §1). One gevrm episode per LeRobot episode:
 
 * ``action`` → ``actions``, ``observation.state`` → ``state``, ``timestamp`` → ``timestamp``,
   ``frame_index`` → ``frame_id``; other numeric features keep their name with ``.`` → ``_``.

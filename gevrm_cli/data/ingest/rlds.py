@@ -4,7 +4,7 @@
     block = read_rlds_record((str(shards[0]), offset, length, 0), BridgeOptions(out="b.h5"))
 
 The container (TFRecord framing, ``tf.train.Example`` decoding) is tfrecord.py; this module maps the
-feature names of ``kpertsch/bridge_rlds_builder`` (bridge_policy.md A.3) to the arrays of one episode
+feature names of ``kpertsch/bridge_rlds_builder`` (docs/bridge_policy.md §1.3) to the arrays of one episode
 and relabels its actions exactly as the raw and numpy readers do (bridge_common.py).
 """
 

@@ -3,7 +3,7 @@
     records = scan_tfrecord("bridge_dataset-train.tfrecord-00000-of-01024")   # [(offset, length)]
     ex = parse_example(read_record(path, *records[0]))                         # {key: Feature}
 
-Two layers, each small enough to check by eye (bridge_policy.md A.3):
+Two layers, each small enough to check by eye (docs/bridge_policy.md §1.3):
 
 1. TFRecord framing: ``uint64 len (LE) | uint32 masked_crc32c(len) | data | uint32 masked_crc32c(data)``.
    Both CRCs are verified; a short read or a CRC mismatch is a DatasetFormatError naming the shard
@@ -94,8 +94,8 @@ _TABLE16 = _make_table16()
 
 def crc32c(data: bytes | memoryview) -> int:
     """CRC-32C of ``data``: google-crc32c's C (SSE4.2/ARMv8 CRC instructions where the CPU has
-    them; 52x the numpy fallback in bench_ingest_bridge.py, which mattered: the record checks were
-    15 % of RLDS decoding), else :func:`crc32c_numpy`."""
+    them; the record checks are a noticeable share of RLDS decoding, bench/README.md §2.7), else
+    :func:`crc32c_numpy`."""
     if _google_crc32c is not None:
         return int(_google_crc32c.value(data))
     return crc32c_numpy(data)

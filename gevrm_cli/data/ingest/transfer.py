@@ -1,21 +1,13 @@
-"""Worker processes → the writer: decoded blocks through RAM-backed files.
+"""Worker processes → the writer: decoded blocks through RAM-backed memory, not the pool's pipe.
 
-Pickling decoded frames through the pool's pipe cost the writer ~10 ms of CPU per MiB (measured:
-472 MiB of frames took 3.4-6 s of writer CPU and 40-160 s wall on the shared 2-core machine,
-against 0.2 s and 3 s through files): with 2 workers the writer became the bottleneck and ingest
-ran at half the speed of 1 process. Large arrays now go through a file in /dev/shm that the
-writer maps; only names, shapes and dtypes are pickled, and an all-zero camera (Bridge RLDS's
-dummies) travels as its shape alone.
+Pickling decoded frames through the pipe made the writer the bottleneck of a ``--workers`` ingest, so
+large arrays go through a file in /dev/shm that the writer maps; only names, shapes and dtypes are
+pickled, and an all-zero camera (Bridge RLDS's dummies) travels as its shape alone.
 
 Camera arrays go into slots of a shared-memory arena mapped before the pool forks, reused block
-after block; a file per block got fresh tmpfs pages every time, and allocating them was most of the
-transfer's cost (a 600-frame RLDS ingest: 0.22-0.28 s of worker CPU for 235 MB). A worker that finds
-no free slot, or a block larger than one, falls back to a file, so nothing ever waits for a slot.
-
-Tried and measured against this (bench/README.md): compressing the camera chunks in the workers
-as a second pool task once a block's first row is known, so the writer only copies bytes. The
-extra pass through /dev/shm cost more than the writer saved (600-frame RLDS, 2 workers, median
-of 6 interleaved runs: 2.00 s against 1.72 s), so the writer compresses.
+after block, because fresh tmpfs pages per block were most of the transfer's cost. A worker that finds
+no free slot, or a block larger than one, falls back to a file, so nothing ever waits for a slot. The
+writer, not the workers, compresses (the alternative lost). Figures: bench/README.md §2.4, §2.2.
 """
 
 from __future__ import annotations

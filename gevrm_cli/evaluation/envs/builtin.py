@@ -46,7 +46,8 @@ class BuiltinEvalEnv:
 
     def _fingerprint(self) -> dict[str, Any]:
         """Hash and mean colour of a fixed reference frame (chain 0's start, 64 px), so a result shows
-        when the pixels differ from another run's (renderer, GL stack, scene textures; user_needs.md §7.2)."""
+        when the pixels differ from another run's (renderer, GL stack, scene textures;
+        docs/evaluation.md §2.3)."""
         import hashlib
 
         from gevrm_cli.evaluation.sequences import get_sequences
@@ -59,11 +60,15 @@ class BuiltinEvalEnv:
             "mean_rgb": [round(float(v), 3) for v in img.reshape(-1, 3).mean(axis=0)],
         }
 
-    def reset_to(self, condition: dict[str, Any]) -> dict[str, Any]:
+    def reset_to(self, condition: dict[str, Any], edit: Any = None) -> dict[str, Any]:
+        """Reset to CALVIN's start state of ``condition``; ``edit(robot_obs, scene_obs)`` may change it
+        first (the robot-init and object-swap axes)."""
         from gevrm_cli.sim.scene import state_for_initial_condition
 
-        # rng=None: CALVIN's own FNV-1 seeding of the block slots and yaws (calvin.md §2.4).
+        # rng=None: CALVIN's own FNV-1 seeding of the block slots and yaws (docs/calvin.md §2.4).
         robot_obs, scene_obs = state_for_initial_condition(self.scene, condition, None)
+        if edit is not None:
+            robot_obs, scene_obs = edit(robot_obs, scene_obs)
         obs = self.raw.reset(robot_obs=robot_obs, scene_obs=scene_obs)
         self._info = None
         return obs

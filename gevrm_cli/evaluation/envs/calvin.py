@@ -58,10 +58,15 @@ class _CalvinEvalEnv:
     def _reset_state(self, robot_obs: np.ndarray, scene_obs: np.ndarray) -> dict[str, Any]:
         raise NotImplementedError
 
-    def reset_to(self, condition: dict[str, Any]) -> dict[str, Any]:
+    def reset_to(self, condition: dict[str, Any], edit: Any = None) -> dict[str, Any]:
+        """CALVIN's start state of ``condition``, changed by ``edit(robot_obs, scene_obs)`` if given:
+        calvin_env's ``reset(robot_obs=, scene_obs=)`` takes any joints and block poses."""
         from gevrm_cli.evaluation.sequences import calvin_scene_state
 
-        return self._reset_state(*calvin_scene_state(condition))
+        robot_obs, scene_obs = calvin_scene_state(condition)
+        if edit is not None:
+            robot_obs, scene_obs = edit(robot_obs, scene_obs)
+        return self._reset_state(robot_obs, scene_obs)
 
     def _fingerprint(self) -> dict[str, Any]:
         # harmless for what follows: every reset starts from a cleared simulator (CalvinCore.reset)

@@ -8,7 +8,7 @@ Nothing is pickled: each message is a 4-byte big-endian length, a JSON header, t
 the arrays the header lists (name, dtype from a fixed allow-list, shape).
 
 The oracle is calvin_env's own ``Tasks`` configured with gevrm's one task table (`gevrm_cli.task_table`,
-calvin.md §2.5), which the gevrm side sends as ``--tasks JSON`` at start-up (gevrm need not be
+docs/calvin.md §2.5), which the gevrm side sends as ``--tasks JSON`` at start-up (gevrm need not be
 importable here). Every chain starts from exactly its initial state whatever ran before
 (`CalvinCore.reset` clears what calvin_env's own reset keeps), so paired arms and any ``--workers`` see
 bit-identical chains. ``describe`` reports what ran, from the process that ran it (calvin_env commit,
@@ -275,7 +275,7 @@ class CalvinCore:
         return obs
 
     def step(self, action: np.ndarray) -> dict[str, Any]:
-        # a fresh array: the pinned calvin_env scales the caller's action in place (calvin.md §3.9)
+        # a fresh array: the pinned calvin_env scales the caller's action in place (docs/calvin.md §3.9)
         obs, _, _, self.info = self.env.step(np.array(action, dtype=np.float64))
         return obs
 

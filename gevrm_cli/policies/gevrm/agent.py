@@ -28,6 +28,8 @@ This is the wrapper the evaluator runs (``reset()``, ``step(obs, instruction)``,
 ``factory.load_agent`` builds it from a checkpoint or a gevrm YAML.
 """
 
+# size: Algorithm 1 one env at a time and batched over lockstep envs (step_batch: one planner call,
+# one policy forward) advance the same per-loop state, so the two stay in one class.
 from __future__ import annotations
 
 from collections import deque
@@ -42,7 +44,10 @@ from gevrm_cli.policies.gevrm.modeling import GoalConditionedPolicy, lowdim_vect
 
 
 class GoalPlanner(Protocol):
-    """What the closed loop needs from the behavior planner (``models.planner.Planner``)."""
+    """What the closed loop needs from the behavior planner (``models.planner.Planner``).
+
+    ``generator`` is one generator, or one per clip (batched planning across lockstep envs: row i then
+    samples what a one-clip call with generator i samples)."""
 
     def generate(
         self,
@@ -51,12 +56,16 @@ class GoalPlanner(Protocol):
         num_frames: int,
         steps: int | None = None,
         cfg_scale: float | None = None,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
     ) -> torch.Tensor: ...
 
 
 class GoalSource(Protocol):
-    """Where the frames of a plan come from: :class:`PlannerGoals`, or evaluation's ``OracleGoals``."""
+    """Where the frames of a plan come from: :class:`PlannerGoals`, or evaluation's ``OracleGoals``.
+
+    Optional: ``plan_batch(histories, instructions, generators) -> list`` makes the plans of several
+    closed loops sharing this source in one call (``GevrmPolicy.step_batch``); without it each plans alone.
+    """
 
     kind: str
     """The ``goals`` setting it implements (planner | oracle)."""
@@ -109,22 +118,47 @@ class PlannerGoals:
     def plan(
         self, history: Sequence[np.ndarray], instruction: str, generator: torch.Generator
     ) -> torch.Tensor:
-        c = self.config
+        return self._generate([self._condition(history)], [instruction], self._generator(generator))[0]
+
+    def plan_batch(
+        self,
+        histories: Sequence[Sequence[np.ndarray]],
+        instructions: Sequence[str],
+        generators: Sequence[torch.Generator],
+    ) -> list[torch.Tensor]:
+        """:meth:`plan` of several closed loops in one planner call (row i: history, instruction and
+        agent generator i). Each row's planner seed is drawn from its own generator as :meth:`plan` draws
+        it, so row i equals that loop's one-row plan up to float rounding of the batched networks."""
+        gens = [self._generator(g) for g in generators]
+        return self._generate([self._condition(h) for h in histories], list(instructions), gens)
+
+    def _condition(self, history: Sequence[np.ndarray]) -> torch.Tensor:
+        """(1, Tc, S, S, 3) uint8 condition frames of one history, at the planner's training size."""
         hist = list(history)[:: self.stride]  # condition frames as far apart as in training
         cond = torch.from_numpy(np.stack(hist))[None]  # (1, Tc, H, W, 3)
-        size = c.planner_size
+        size = self.config.planner_size
         if size is not None and tuple(cond.shape[2:4]) != (size, size):
             x = preprocess_images(cond[0], int(size))  # (Tc, 3, S, S); CALVIN frames are square
             cond = (x.permute(0, 2, 3, 1) * 255).round().to(torch.uint8)[None]
+        return cond
+
+    def _generate(
+        self,
+        conds: list[torch.Tensor],
+        instructions: list[str],
+        generator: torch.Generator | list[torch.Generator],
+    ) -> list[torch.Tensor]:
+        c = self.config
         clip = self.planner.generate(
-            cond,
-            [instruction],
+            torch.cat(conds),
+            instructions,
             c.goal_frames,
             steps=c.planner_steps,
             cfg_scale=c.cfg_scale,
-            generator=self._generator(generator),
+            generator=generator,
         )
-        return torch.as_tensor(clip)[0, c.condition_frames :]  # (M, H, W, 3): generated future only
+        clip = torch.as_tensor(clip)[:, c.condition_frames :]  # (B, M, H, W, 3): generated future only
+        return [clip[b] for b in range(clip.shape[0])]
 
     def _generator(self, agent_gen: torch.Generator) -> torch.Generator:
         """A generator on the planner's device, seeded from the agent's (one draw per plan)."""
@@ -233,6 +267,7 @@ class GevrmPolicy:
             "lowdim": list(self.model.config.lowdim),
             "action_chunk": c.action_chunk,
             "sampling_steps": c.sampling_steps,
+            "precision": "bf16" if getattr(self.model, "inference_dtype", None) is torch.bfloat16 else "fp32",
             "privileged": c.goals == "oracle",
         }
 
@@ -240,7 +275,8 @@ class GevrmPolicy:
     def fork(self) -> GevrmPolicy:
         """Another closed loop on the same networks (its own history, goals, queue and sampler)."""
         goals = self.goals.fork() if self.goals is not None else None
-        return GevrmPolicy(self.model, self.config, goals, task_vector=self.task_vector)
+        # type(self): lockstep batches only members of one class, so a subclass's forks stay that class
+        return type(self)(self.model, self.config, goals, task_vector=self.task_vector)
 
     def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
         """One control step of Algorithm 1 → a (7,) action (gripper ±1 when the model binarises it)."""
@@ -254,16 +290,20 @@ class GevrmPolicy:
     def step_batch(
         cls, members: list[GevrmPolicy], obs: list[dict[str, Any]], instructions: list[str]
     ) -> np.ndarray:
-        """One control step of each member (forks sharing one model) → (B, 7), with one batched policy
-        forward for the members whose queue is empty. Planning stays per member (every replan_every steps).
-        Each row draws its noise from its member's own generator, so a row equals that member's
-        :meth:`step` up to float rounding of the batched matmuls."""
+        """One control step of each member (forks sharing one model) → (B, 7): one planner call for the
+        members due to re-plan (when they share a goal source with ``plan_batch``, as planner forks do),
+        then one batched policy forward for the members whose queue is empty. Each row draws its noise
+        from its member's own generator, in the order :meth:`step` draws it, so a row equals that
+        member's :meth:`step` up to float rounding of the batched networks."""
         model = members[0].model
         if any(m.model is not model or m.config != members[0].config for m in members):
             raise ValueError("step_batch needs forks of one GevrmPolicy (same model and config)")
         imgs = [static_image(o) for o in obs]  # validate every row before any member's state moves
         lows = [m._lowdim(o, ins) for m, o, ins in zip(members, obs, instructions)]
-        need = [i for i, m in enumerate(members) if m._advance(imgs[i], instructions[i])]
+        need = [i for i, m in enumerate(members) if m._observe(imgs[i])]
+        due = [i for i in need if members[i]._plan_due()]
+        if due:
+            cls._plan_rows([members[i] for i in due], [instructions[i] for i in due])
         if need:
             chunks = cls._query_rows(
                 [members[i] for i in need], [imgs[i] for i in need], [lows[i] for i in need]
@@ -273,18 +313,32 @@ class GevrmPolicy:
         return np.stack([m._pop() for m in members])
 
     def _advance(self, img: np.ndarray, instruction: str) -> bool:
-        """Book-keeping before the action of this step; True when the policy must be queried."""
+        """Book-keeping before the action of this step (re-planning when due); True when the policy
+        must be queried."""
+        if not self._observe(img):
+            return False
+        if self._plan_due():
+            self._set_plan(self._plan(instruction, img))
+        return True
+
+    def _observe(self, img: np.ndarray) -> bool:
+        """Append ``img`` to the history; True when the queue is empty (the policy must be queried)."""
         if not self._history:
             for _ in range(self._history.maxlen or 1):  # pad the history with the first frame
                 self._history.append(img)
         else:
             self._history.append(img)
-        if self._queue:
-            return False
-        if self.model.uses_images and (self._goals is None or self._since_plan >= self.config.replan_every):
-            self._goals = self._plan(instruction, img)
-            self._since_plan = 0
-        return True
+        return not self._queue
+
+    def _plan_due(self) -> bool:
+        """Whether this query needs a new plan first (no plan yet, or replan_every steps since the last)."""
+        return self.model.uses_images and (
+            self._goals is None or self._since_plan >= self.config.replan_every
+        )
+
+    def _set_plan(self, goals: torch.Tensor) -> None:
+        self._goals = goals
+        self._since_plan = 0
 
     def _pop(self) -> np.ndarray:
         self._since_plan += 1
@@ -311,7 +365,25 @@ class GevrmPolicy:
         """Goals {x_{m,goal}} of a new plan as (M, 3, S, S) floats in [0, 1] (``img`` is history[-1])."""
         self.n_plans += 1
         frames = self.goals.plan(self._history, instruction, self._gen)  # type: ignore[union-attr]
+        return self._goal_images(frames)
+
+    def _goal_images(self, frames: torch.Tensor) -> torch.Tensor:
         return preprocess_images(torch.as_tensor(frames), self.model.config.image_size).to(self.device)
+
+    @staticmethod
+    def _plan_rows(members: list[GevrmPolicy], instructions: list[str]) -> None:
+        """New plans for ``members`` (all due): one ``plan_batch`` call when they share a goal source
+        that has one, else one :meth:`_plan` each."""
+        source = members[0].goals
+        batch = getattr(source, "plan_batch", None)
+        if len(members) == 1 or not callable(batch) or any(m.goals is not source for m in members):
+            for m, ins in zip(members, instructions):
+                m._set_plan(m._plan(ins, m._history[-1]))
+            return
+        plans = batch([m._history for m in members], instructions, [m._gen for m in members])
+        for m, frames in zip(members, plans):
+            m.n_plans += 1
+            m._set_plan(m._goal_images(frames))
 
     def _stride(self) -> int:
         return self.goals.stride if self.goals is not None else 1
@@ -344,8 +416,12 @@ class GevrmPolicy:
         if c.ensemble is None:
             out = self.model.postprocess(chunk[None])[0].cpu().double().numpy()
             return [out[i].copy() for i in range(c.action_chunk)]
-        # ACT temporal ensembling: chunk q predicted steps t_q .. t_q + H - 1; at step t average the
-        # predictions for t, the oldest weighted most (w_i = exp(-m i)).
+        return self._ensembled(chunk)
+
+    def _ensembled(self, chunk: torch.Tensor) -> list[np.ndarray]:
+        """ACT temporal ensembling: chunk q predicted steps t_q .. t_q + H - 1; at step t average the
+        predictions for t, the oldest weighted most (w_i = exp(-m i)). ``chunk``: (H, A) un-normalised."""
+        c = self.config
         self._pending.append(chunk.cpu().double().numpy())
         while len(self._pending) > self.model.config.horizon:
             self._pending.popleft()
@@ -363,8 +439,6 @@ class GevrmPolicy:
     ) -> list[list[np.ndarray]]:
         """:meth:`_query` for several members in one forward (row i: member i's goal and generator)."""
         first, c = members[0], members[0].config
-        if c.ensemble is not None:  # each member averages its own chunk history: no shared forward
-            return [m._query(img, low) for m, img, low in zip(members, imgs, lows)]
         model = first.model
         x = goal = None
         if model.uses_images:
@@ -375,9 +449,11 @@ class GevrmPolicy:
         chunk = model.sample(
             x, goal, steps=c.sampling_steps, temperature=c.temperature, generator=gens, lowdim=lowdim
         )
-        out = model.postprocess(chunk).cpu().double().numpy()  # (B, H, A)
         for m in members:
             m.n_queries += 1
+        if c.ensemble is not None:  # one forward; each member averages its own chunk history
+            return [m._ensembled(chunk[b]) for b, m in enumerate(members)]
+        out = model.postprocess(chunk).cpu().double().numpy()  # (B, H, A)
         return [[out[b, i].copy() for i in range(c.action_chunk)] for b in range(len(members))]
 
 

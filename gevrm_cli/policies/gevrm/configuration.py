@@ -172,7 +172,7 @@ class PolicyModelConfig:
 
 
 LOWDIM_DIMS = {"robot_obs": 18, "robot_delta": 7, "scene_obs": 33, "task": 34}
-"""Size of each lowdim input as the network sees it (CALVIN layouts, calvin.md §1.3, with every Euler
+"""Size of each lowdim input as the network sees it (CALVIN layouts, docs/calvin.md §1.3, with every Euler
 angle as sin/cos: robot_obs 15 → 18, scene_obs 24 → 33; 34 tasks)."""
 
 
@@ -194,7 +194,9 @@ class GevrmPolicyConfig:
     replan_every: int = 20
     """L_test: control steps between goal generations (fixed_interval_number 20)."""
     condition_frames: int = 5
-    """History frames given to the planner (condition_frame_length 5)."""
+    """History frames given to the planner, in PIXEL frames (the paper's condition_frame_length 5).
+    A stated reading: Open-Sora's ``condition_frame_length`` counts latent frames, so the paper's 5
+    could mean 5 latents (17 pixel frames); we read 5 pixel frames = 2 latents (1 + 4k -> 1 + k)."""
     goal_frames: int = 51
     """Frames the planner generates in total, condition frames included (paper: 51, 15 latents)."""
     planner_steps: int | None = None
@@ -228,6 +230,19 @@ class GevrmPolicyConfig:
     """Seed of the planner and policy samplers (reset per chain by seed())."""
     device: str = "cpu"
     """torch device of both networks."""
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    """Autocast of planner and policy sampling: auto is bf16 on CUDA (the paper's Table 6) and fp32 on
+    CPU; TF32 matmuls are on whenever the device is CUDA."""
+    t5_path: str | None = None
+    """The planner's T5 folder on this machine (None: the path its checkpoint recorded); loaded only for
+    an instruction that the text cache lacks."""
+    text_cache: str | None = None
+    """Instruction-embedding cache (None: ``text_cache.safetensors`` of the planner's run folder, which
+    `gevrm train planner` writes with its training instructions and CALVIN's 34 validation ones)."""
+    text_device: str = "auto"
+    """Where T5 runs when it is needed: auto (this process's GPU, else cpu), cpu, cuda, cuda:N."""
+    text_dtype: Literal["auto", "fp32", "bf16", "fp16"] = "auto"
+    """T5's weight dtype: auto is bf16 on CUDA, fp32 on CPU."""
 
     def __post_init__(self) -> None:
         if self.replan_every < 1 or self.action_chunk < 1 or self.oracle_max_steps < 1:

@@ -1,7 +1,7 @@
 """GEVRM's goal-guided diffusion policy π_φ(a | z, ẑ): DDPM with ε-prediction over action chunks.
 
 GEVRM paper §4.2, Eqs. 4–6, with the constants of jaxrl_m's ``GCDDPMBCAgent`` that GEVRM's appendix
-reproduces (bridge_policy.md B.2): cosine β schedule with 20 steps; score network = learnable
+reproduces (docs/bridge_policy.md §2.2): cosine β schedule with 20 steps; score network = learnable
 Fourier time features (32) → MLP(64, 32), concatenated with [z, ẑ] and the flattened noisy chunk,
 into an MLP-ResNet (3 blocks, hidden 256, dropout 0.1, LayerNorm); the loss sums the squared error
 over action dimensions and averages over batch and chunk; the sampler clips to ±2 after every

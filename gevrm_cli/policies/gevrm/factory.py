@@ -25,12 +25,12 @@ from gevrm_cli import checkpoint as ckpt
 from gevrm_cli.config import from_dict, load_config, to_dict
 from gevrm_cli.errors import ConfigError
 from gevrm_cli.models.planner import Planner, PlannerConfig
-from gevrm_cli.models.text import TextEncoder
+from gevrm_cli.models.text import TEXT_CACHE_FILE, TextEncoder
 from gevrm_cli.policies.gevrm.agent import GevrmPolicy, GoalSource, PlannerGoals
 from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig, PolicyModelConfig
 from gevrm_cli.policies.gevrm.diffusion import DiffusionPolicy
 from gevrm_cli.policies.gevrm.modeling import GoalConditionedPolicy, MLPPolicy
-from gevrm_cli.utils import resolve_device
+from gevrm_cli.utils import enable_tf32, inference_dtype, resolve_device
 
 # the state baseline is the MLP head without image encoders (a deterministic BC regressor)
 POLICY_CLASSES: dict[str, type[GoalConditionedPolicy]] = {
@@ -68,11 +68,20 @@ def load_planner(
     device: str | torch.device = "cpu",
     ema: bool = True,
     text_encoder: TextEncoder | None = None,
+    *,
+    precision: str = "fp32",
+    t5_path: str | None = None,
+    text_cache: str | None = None,
+    text_device: str | None = None,
+    text_dtype: str | None = None,
 ) -> Planner:
     """A trained planner (eval mode) from a `gevrm train planner` checkpoint or run folder.
 
     The EMA weights are used when present (Open-Sora samples from the EMA). The clips it was trained
     on are in the checkpoint's config (``planner_clips`` reads what the closed loop needs of them).
+    Instructions come from ``text_cache`` (default: the run folder's ``text_cache.safetensors``) and
+    each other one is encoded once; T5 (``t5_path``, else the recorded one) loads only for those.
+    ``precision`` (auto | fp32 | bf16) is the autocast of ``generate``.
     """
     state, stored = ckpt.load_weights(path, ema=ema)
     if stored.get("kind") != "planner":
@@ -80,9 +89,26 @@ def load_planner(
             "--planner", str(path), f"is a {stored.get('kind') or 'non-gevrm'} checkpoint, not a planner"
         )
     pcfg = from_dict(PlannerConfig, stored["planner"], prefix="planner.")
-    planner = Planner(pcfg, text_encoder=text_encoder)
+    text = pcfg.text
+    recorded = text.cache_path if text.cache_path and Path(text.cache_path).is_file() else None
+    text = dataclasses.replace(
+        text, t5_path=t5_path or text.t5_path, cache_path=text_cache or run_text_cache(path) or recorded,
+        device=text_device or text.device, dtype=text_dtype or text.dtype,  # type: ignore[arg-type]
+    )  # fmt: skip
+    planner = Planner(dataclasses.replace(pcfg, text=text), text_encoder=text_encoder)
     planner.load_state_dict(state)
-    return planner.to(_device(device)).eval()
+    dev = _device(device)
+    planner.inference_dtype = inference_dtype(precision, dev)
+    enable_tf32(dev)
+    return planner.to(dev).eval()
+
+
+def run_text_cache(path: str | Path) -> str | None:
+    """The ``text_cache.safetensors`` that `gevrm train planner` wrote into the run of checkpoint ``path``."""
+    found = ckpt.resolve_checkpoint(path).resolve()
+    run = found.parent.parent if found.parent.name == "checkpoints" else found.parent
+    cache = run / TEXT_CACHE_FILE
+    return str(cache) if cache.is_file() else None
 
 
 def planner_clips(path: str | Path) -> tuple[int | None, int]:
@@ -119,8 +145,9 @@ def load_agent_config(
         return str(path.parent / p) if p and not Path(p).is_absolute() and not Path(p).exists() else p
 
     return dataclasses.replace(
-        cfg, checkpoint=near_yaml(cfg.checkpoint) or "", planner=near_yaml(cfg.planner)
-    )
+        cfg, checkpoint=near_yaml(cfg.checkpoint) or "", planner=near_yaml(cfg.planner),
+        t5_path=near_yaml(cfg.t5_path), text_cache=near_yaml(cfg.text_cache),
+    )  # fmt: skip
 
 
 def load_agent(
@@ -133,15 +160,20 @@ def load_agent(
     """The closed-loop GEVRM policy for `gevrm eval --policy gevrm --checkpoint X` (see
     :func:`load_agent_config` for X). ``oracle(config)`` makes the goal source for goals=oracle and
     ``task_vector`` the ``task`` lowdim input; evaluation passes both (they need the simulator)."""
-    cfg = load_agent_config(checkpoint, str(resolve_device(device)), overrides)
+    cfg = load_agent_config(checkpoint, str(resolve_device(device, field="device")), overrides)
     model = load_policy_model(cfg.checkpoint, device=cfg.device)
+    model.inference_dtype = inference_dtype(cfg.precision, torch.device(cfg.device))
+    enable_tf32(torch.device(cfg.device))
     goals: GoalSource | None = None
     if cfg.goals == "planner":
         if not cfg.planner:
             raise ConfigError(
                 "planner", None, f"{checkpoint}: goals=planner needs `planner:` (a planner checkpoint)"
             )
-        planner = load_planner(cfg.planner, device=cfg.device)
+        planner = load_planner(
+            cfg.planner, device=cfg.device, precision=cfg.precision, t5_path=cfg.t5_path,
+            text_cache=cfg.text_cache, text_device=cfg.text_device, text_dtype=cfg.text_dtype,
+        )  # fmt: skip
         size, interval = planner_clips(cfg.planner)
         # the planner's training geometry becomes typed config: resize to its size, space its frames
         cfg = dataclasses.replace(
@@ -165,4 +197,5 @@ __all__ = [
     "load_planner",
     "load_policy_model",
     "planner_clips",
+    "run_text_cache",
 ]

@@ -28,6 +28,7 @@ from torch import nn
 from gevrm_cli.models.alignment import StateAlignment
 from gevrm_cli.models.resnet import ResNetEncoder
 from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig, ScoreNetConfig, lowdim_dim
+from gevrm_cli.utils import inference_autocast
 
 
 def robot_delta(robot_obs: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
@@ -190,6 +191,8 @@ class GoalConditionedPolicy(nn.Module):
         std = config.lowdim_std if config.lowdim_std is not None else [1.0] * n_low
         self.register_buffer("lowdim_mean", torch.tensor(mean, dtype=torch.float32), persistent=False)
         self.register_buffer("lowdim_std", torch.tensor(std, dtype=torch.float32), persistent=False)
+        self.inference_dtype: torch.dtype | None = None
+        """Autocast dtype of ``sample`` (``utils.inference_dtype``; ``factory.load_agent`` sets it)."""
 
     @property
     def feature_dim(self) -> int:
@@ -279,8 +282,9 @@ class GoalConditionedPolicy(nn.Module):
     ) -> torch.Tensor:
         """Un-normalised action chunks (B, H, A) for (obs, goal) images (Eq. 6 for the diffusion head)."""
         self._check(obs, goal, lowdim=lowdim)
-        cond, _, _ = self.condition(obs, goal, lowdim)
-        return self.sample_from_cond(cond, steps, temperature, generator)
+        with inference_autocast(self.lowdim_mean.device, self.inference_dtype):
+            cond, _, _ = self.condition(obs, goal, lowdim)
+            return self.sample_from_cond(cond, steps, temperature, generator).float()
 
     def sample_from_cond(
         self,

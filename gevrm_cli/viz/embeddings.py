@@ -220,7 +220,7 @@ def log_tsne(rec: Any, layouts: dict[str, Layout], radius: float = 0.0) -> dict[
 
 def tsne_png(layouts: dict[str, Layout], path: str | Path, size: int = 480) -> Path:
     """Static fallback: per checkpoint, by-task (top) and by-time (bottom) scatter plots side by side."""
-    from gevrm_cli.viz.png import side_by_side, stack_rows, write_png
+    from gevrm_cli.viz.png import legend, side_by_side, stack_rows, write_png
 
     classes = task_classes(layouts)
     cid = {t: i for i, t in enumerate(classes)}
@@ -237,7 +237,18 @@ def tsne_png(layouts: dict[str, Layout], path: str | Path, size: int = 480) -> P
             xy, colormap(time_in_trajectory(eps, tasks, frames)), size=size, title=f"{name}: by time"
         )
         cols.append(stack_rows([by_task, by_time]))
-    return write_png(path, side_by_side(cols))
+    notes = ["by time: viridis, dark = start", "of the subtask, bright = its end"]
+    if any(lay.goal is not None for lay in layouts.values()):
+        # every frame of a window shares its goal frame, so goal embeddings coincide per window
+        notes += [
+            "goal embeddings (z-hat): one point",
+            "per language window (its frames",
+            "share one goal frame)",
+        ]
+    key = legend(
+        [(t, tuple(int(v) for v in colors[cid[t]])) for t in classes], cols[0].shape[0], tuple(notes)
+    )
+    return write_png(path, side_by_side([*cols, key]))
 
 
 __all__ = [

@@ -91,6 +91,33 @@ def scatter(
     return img
 
 
+def legend(
+    entries: list[tuple[str, tuple[int, int, int]]], height: int, notes: tuple[str, ...] = ()
+) -> np.ndarray:
+    """A white (height, W, 3) panel: one coloured dot and name per entry, then free-text notes, so a
+    figure says what its colours are. Entries that do not fit the height are counted in a last line."""
+    import cv2
+
+    line, width = 14, 240
+    img = np.full((height, width, 3), 255, np.uint8)
+    rows = max(1, (height - 8) // line - len(notes))
+    shown = entries if len(entries) <= rows else entries[: rows - 1]
+    y = 14
+    for name, color in shown:
+        cv2.circle(img, (10, y - 4), 4, tuple(int(v) for v in color), -1, cv2.LINE_AA)
+        cv2.putText(img, name[:34], (20, y), cv2.FONT_HERSHEY_SIMPLEX, 0.36, (0, 0, 0), 1, cv2.LINE_AA)
+        y += line
+    if len(shown) < len(entries):
+        cv2.putText(
+            img, f"+{len(entries) - len(shown)} more", (20, y), cv2.FONT_HERSHEY_SIMPLEX, 0.36, (0, 0, 0), 1
+        )
+        y += line
+    for note in notes:
+        cv2.putText(img, note[:40], (4, y), cv2.FONT_HERSHEY_SIMPLEX, 0.34, (60, 60, 60), 1, cv2.LINE_AA)
+        y += line
+    return img
+
+
 def side_by_side(images: list[np.ndarray], gap: int = 8) -> np.ndarray:
     """Concatenate equally tall RGB images horizontally with white gaps."""
     h = max(i.shape[0] for i in images)
@@ -117,6 +144,7 @@ __all__ = [
     "colormap",
     "encode_jpeg",
     "goal_strip",
+    "legend",
     "palette",
     "scatter",
     "side_by_side",

@@ -186,3 +186,20 @@ def test_torch_method_takes_the_exact_methods_steps() -> None:
     assert torch.get_num_threads() == threads
     again = [tsne(x, TSNEConfig(method="torch", n_iter=60, seed=1)) for _ in range(2)]
     np.testing.assert_array_equal(again[0], again[1])  # reproducible run to run
+
+
+def test_tsne_png_names_its_colours_and_says_goals_share_a_point() -> None:
+    """The PNG carries a legend panel: each task's palette colour beside its name, and the goal note."""
+    import numpy as np
+
+    from gevrm_cli.viz.png import legend, palette
+
+    colors = palette(3)
+    entries = [(f"task_{i}", tuple(int(v) for v in colors[i])) for i in range(3)]
+    panel = legend(entries, height=200, notes=("goal embeddings (z-hat): one point",))
+    assert panel.shape == (200, 240, 3)
+    for i in range(3):  # the dot of entry i sits at x = 10, y = 10 + 14 i, in that entry's colour
+        assert np.abs(panel[10 + 14 * i, 10].astype(int) - colors[i].astype(int)).max() <= 8
+    assert (panel[50:60, 4:200] < 200).any()  # the note's text is drawn below the entries
+    many = legend([(f"t{i}", (0, 0, 0)) for i in range(40)], height=120)
+    assert (many[:, 20:] < 128).any() and many.shape[0] == 120  # overflow is counted, not drawn off-panel

@@ -41,7 +41,7 @@ class DemoConfig:
     """Static camera side (px) for collection, training and evaluation."""
     vae_steps: int = 300
     planner_steps: int = 600
-    policy_steps: int = 2000
+    policy_steps: int = 4000  # the CPU recipe's steps (README "What the policies need": 2000 left it short)
     state_steps: int = 3000
     chains: int = 50
     """Evaluation chains per arm (50: a Wilson 95 % interval of about ±13 points at 30 % success)."""

@@ -1,5 +1,5 @@
 # Tiny CPU recipe: a small goal-guided diffusion policy on expert chains of the embedded benchmark at
-# 64 px (`gevrm collect --mode chains`; 2000 steps: about 5 min on one torch thread).
+# 64 px (`gevrm collect --mode chains`; 4000 steps: about 10 min on one torch thread).
 #   gevrm train policy --recipe recipes/minicalvin/policy.yaml --data mini.h5 --out runs/mini/policy
 # Ablations: --set model.goal_fusion=late --set model.sa_lambda=1 (the paper's two encoders with state
 # alignment), --set model.kind=mlp (Table 7 "MLP"). The paper's design is recipes/calvin_abc_d/policy.yaml.
@@ -43,7 +43,7 @@ dataset:
   lang_only: true
   augment: {enabled: true}
 train:
-  steps: 2000
+  steps: 4000  # 2000 steps: 17/50 first subtasks with oracle goals, 4000: 28/50 (README "What the policies need")
   batch_size: 32
   lr: 1.0e-3
   warmup_steps: 100

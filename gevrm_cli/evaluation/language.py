@@ -182,7 +182,7 @@ def language_use(policy: dict[str, Any] | None) -> dict[str, Any]:
     if name == "random" or cls.endswith("RandomPolicy"):
         return {"language_conditioned": False, "why": "the random policy ignores its input"}
     lookup = " (the task input is a lookup of the exact instruction string)"
-    if policy.get("kind") == "state":  # the privileged-state baseline: no goal images at all
+    if policy.get("kind") in ("state", "state_diffusion"):  # privileged-state baselines: no goal images
         return {"language_conditioned": True, "why": "its only language is the task input" + lookup}
     if policy.get("goals") == "oracle":
         why = "goals=oracle: the goal source replays the expert on the true task and takes no language"

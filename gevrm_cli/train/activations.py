@@ -176,7 +176,7 @@ def policy_activations(model_cfg: PolicyModelConfig, batch: int, precision: str 
                 )
     with mode:
         s = model_cfg.image_size
-        images = model_cfg.kind != "state"
+        images = model_cfg.uses_images
         obs = torch.rand(batch, 3, s, s) if images else None
         goal = torch.rand(batch, 3, s, s) if images else None
         actions = torch.rand(batch, model_cfg.horizon, model_cfg.action_dim)

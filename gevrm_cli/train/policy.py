@@ -353,7 +353,7 @@ def _dataset(
         cfg.model.image_size,
         seed=cfg.train.seed,
         lowdim=cfg.model.lowdim,
-        images=cfg.model.kind != "state",
+        images=cfg.model.uses_images,
         resample_goals=resample_goals,
     )
 

@@ -155,3 +155,28 @@ def test_preprocess_images_from_uint8():
     assert y.shape == (2, 3, 16, 16) and float(y.min()) >= 0.0 and float(y.max()) <= 1.0
     with pytest.raises(ValueError, match="uint8"):
         preprocess_images(x[0], 16)
+
+
+def test_state_diffusion_has_no_encoders_and_overfits_a_lowdim_batch():
+    """kind=state_diffusion: the DDPM head on lowdim inputs only; on 8 fixed samples the loss falls 3x."""
+    torch.manual_seed(0)
+    cfg = PolicyModelConfig(
+        kind="state_diffusion",
+        lowdim=["robot_obs"],
+        score=ScoreNetConfig(hidden_dim=64, num_blocks=2, diffusion_steps=10),
+        horizon=2,
+    )
+    m = DiffusionPolicy(cfg)
+    assert not m.uses_images and m.encoder is None and m.cond_dim == 18
+    low, acts = torch.rand(8, 18), torch.rand(8, 2, 7) * 2 - 1
+    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(400):
+        loss, _ = m(None, None, acts, lowdim=low)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert sum(losses[-50:]) / 50 < sum(losses[:20]) / 20 / 3
+    with pytest.raises(ValueError, match="needs lowdim"):
+        PolicyModelConfig(kind="state_diffusion")

@@ -35,7 +35,7 @@ def tiny(kind: str) -> PolicyModelConfig:
         alignment=AlignmentConfig(num_prototypes=8),
         image_size=16,
         score=ScoreNetConfig(hidden_dim=16, num_blocks=1, diffusion_steps=4),
-        lowdim=["robot_obs"] if kind == "state" else [],
+        lowdim=["robot_obs"] if kind.startswith("state") else [],
     )
 
 
@@ -76,8 +76,8 @@ def test_every_kind_saves_loads_to_the_same_actions_and_acts(kind: str, tmp_path
     folder = _save(model, tmp_path)
     loaded = load_policy_model(folder)
     x = torch.rand(2, 3, 16, 16)
-    low = torch.rand(2, 18) if kind == "state" else None
-    imgs = (None, None) if kind == "state" else (x, x)
+    low = torch.rand(2, 18) if kind.startswith("state") else None
+    imgs = (None, None) if kind.startswith("state") else (x, x)
     want = model.sample(*imgs, generator=torch.Generator().manual_seed(1), lowdim=low)
     got = loaded.sample(*imgs, generator=torch.Generator().manual_seed(1), lowdim=low)
     torch.testing.assert_close(got, want)
@@ -89,7 +89,7 @@ def test_every_kind_saves_loads_to_the_same_actions_and_acts(kind: str, tmp_path
     agent.reset()
     a = agent.step(obs, "open the drawer")
     assert a.shape == (7,) and a[6] in (-1.0, 1.0)
-    assert (agent.goals is None) == (kind == "state")  # the state baseline needs no goal images
+    assert (agent.goals is None) == (kind.startswith("state"))  # the state baselines need no goal images
 
 
 def test_oracle_goals_are_supplied_by_the_caller(tmp_path: Path) -> None:

@@ -64,10 +64,11 @@ class ScoreNetConfig:
 class PolicyModelConfig:
     """Architecture + action handling of a goal-guided policy; saved as config.json in checkpoints."""
 
-    kind: Literal["diffusion", "mlp", "state"] = "diffusion"
-    """diffusion (GEVRM), mlp (the deterministic baseline of the paper's Table 7), or state: a
-    privileged-state behaviour-cloning baseline (no images: an MLP on the ``lowdim`` vectors, e.g.
-    robot_obs + scene_obs + task id). It tells in minutes whether data and closed loop are sound."""
+    kind: Literal["diffusion", "mlp", "state", "state_diffusion"] = "diffusion"
+    """diffusion (GEVRM), mlp (the deterministic baseline of the paper's Table 7), or a
+    privileged-state behaviour-cloning baseline without images, on the ``lowdim`` vectors (e.g.
+    robot_obs + scene_obs + task id): state (an MLP regressor) or state_diffusion (the DDPM head).
+    It tells in minutes whether data and closed loop are sound."""
     encoder: ResNetConfig = field(default_factory=ResNetConfig)
     """Architecture of f_ψ and f_ψ'."""
     shared_encoder: bool = False
@@ -123,6 +124,11 @@ class PolicyModelConfig:
     lowdim_std: list[float] | None = None
     """Per-dimension std of the concatenated lowdim vector."""
 
+    @property
+    def uses_images(self) -> bool:
+        """False for the privileged-state baselines (kind state / state_diffusion)."""
+        return self.kind not in ("state", "state_diffusion")
+
     def __post_init__(self) -> None:
         self.lowdim = list(self.lowdim)
         for key in self.lowdim:
@@ -130,8 +136,8 @@ class PolicyModelConfig:
                 raise ValueError(f"lowdim={self.lowdim!r}: {key!r} is not one of {', '.join(LOWDIM_DIMS)}")
         if len(set(self.lowdim)) != len(self.lowdim):
             raise ValueError(f"lowdim={self.lowdim!r}: an input is listed twice")
-        if self.kind == "state" and not self.lowdim:
-            raise ValueError("kind=state needs lowdim inputs, e.g. [robot_obs, scene_obs, task]")
+        if not self.uses_images and not self.lowdim:
+            raise ValueError(f"kind={self.kind} needs lowdim inputs, e.g. [robot_obs, scene_obs, task]")
         n_low = sum(LOWDIM_DIMS[k] for k in self.lowdim)
         for name in ("lowdim_mean", "lowdim_std"):
             v = getattr(self, name)

@@ -37,6 +37,7 @@ POLICY_CLASSES: dict[str, type[GoalConditionedPolicy]] = {
     "diffusion": DiffusionPolicy,
     "mlp": MLPPolicy,
     "state": MLPPolicy,
+    "state_diffusion": DiffusionPolicy,
 }
 """The network class of each ``PolicyModelConfig.kind`` (a plain mapping, no registry)."""
 

@@ -172,7 +172,7 @@ class GoalConditionedPolicy(nn.Module):
     def __init__(self, config: PolicyModelConfig) -> None:
         super().__init__()
         self.config = config
-        self.uses_images = config.kind != "state"
+        self.uses_images = config.uses_images
         self.early = config.goal_fusion == "early"
         enc_cfg = dataclasses.replace(config.encoder, in_channels=6) if self.early else config.encoder
         self.encoder = ResNetEncoder(enc_cfg) if self.uses_images else None  # f_ψ, current state

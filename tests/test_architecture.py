@@ -221,7 +221,7 @@ MAY_IMPORT: dict[str, set[str]] = {
     "data": SHARED,
     "metrics": SHARED | {"data"},
     "viz": SHARED | {"data"},
-    "testing": SHARED | {"data"},
+    "testing": SHARED | {"data", "models"},  # fake released checkpoints are written from the real modules
     "train": SHARED | {"policies", "models", "data", "metrics"},
     "evaluation": SHARED | {"policies", "models", "sim", "data"},
     "demo": SHARED | {"evaluation"},  # runs gevrm commands as children; renders with evaluation.report

@@ -18,7 +18,13 @@ from gevrm_cli.utils import to_json_text, write_json
 
 
 def encode(
-    vae: Annotated[Path, typer.Option("--vae", help="VAE checkpoint or run folder (`gevrm train vae`).")],
+    vae: Annotated[
+        Path,
+        typer.Option(
+            "--vae",
+            help="VAE checkpoint or run folder (`gevrm train vae`), or the released OpenSora-VAE-v1.2 folder.",
+        ),
+    ],
     data: Annotated[Path, typer.Option("--data", help="Source gevrm HDF5 dataset.")],
     out_path: Annotated[Path, typer.Option("--out", "-o", help="Latents HDF5 to write.")] = Path(
         "latents.h5"
@@ -33,13 +39,17 @@ def encode(
     """Encode every training clip with the VAE once; `gevrm train planner --data LATENTS` then skips the VAE.
 
     Clip settings come from --set clips.* (or a recipe with a `clips:` section); use the planner
-    recipe's values. A JSON summary is written next to the output.
+    recipe's values. A JSON summary is written next to the output. --vae may be the released
+    hpcai-tech/OpenSora-VAE-v1.2 folder (architecture: --set vae_model.*, default OpenSoraVAE_V1_2).
+    Under `torchrun --nproc-per-node N` each rank encodes its slice and rank 0 merges one output.
 
     Examples:
         gevrm encode --vae runs/vae --data mini.h5 --out mini_latents.h5 --set clips.frames=17 --set clips.size=64
         gevrm encode --vae runs/calvin/vae --data calvin_abc.h5 --set clips.frames=51 --set clips.size=256 --device cuda
+        torchrun --nproc-per-node 8 --no-python gevrm encode --vae weights/OpenSora-VAE-v1.2 --data calvin_abc.h5 --device cuda
     """
     from gevrm_cli.config import load_config
+    from gevrm_cli.train.distributed import is_main_process
     from gevrm_cli.train.encode import EncodeConfig, encode_latents
 
     cfg = load_config(
@@ -54,8 +64,10 @@ def encode(
         overwrite=overwrite,
     )
     with output_lock(out_path):  # before --overwrite replaces anything
-        with progress("clip", enabled=not as_json) as bar:
+        with progress("clip", enabled=not as_json and is_main_process()) as bar:
             summary = encode_latents(cfg, progress=bar)
+        if not is_main_process():
+            return  # rank 0 merged the output and reports
         write_json(out_path.with_suffix(".json"), summary)
     if as_json:
         out.print_json(to_json_text(summary))

@@ -61,7 +61,7 @@ class TrainConfig:
     precision: Literal["fp32", "bf16"] = "fp32"
     """bf16 = autocast to bfloat16 (fp32 master weights), as Open-Sora trains."""
     sharding: Literal["ddp", "fsdp"] = "ddp"
-    """Multi-process wrapping: DDP, or FSDP (ZeRO-2 style, CUDA only) for XL models."""
+    """Multi-process wrapping: DDP, or FSDP (``fully_shard`` per block, ZeRO-2; CPU needs >= 2 processes) for XL models."""
     num_workers: int = 0
     """DataLoader worker processes."""
     shuffle: bool = True

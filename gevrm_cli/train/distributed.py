@@ -11,9 +11,12 @@ Runs the same on one CPU process, under ``torchrun --nproc_per_node N`` on CPU (
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import os
+import warnings
+from collections.abc import Iterator
 from typing import Literal
 
 import torch
@@ -76,27 +79,14 @@ def rank_seed(seed: int, info: DistInfo) -> int:
 
 
 def wrap_model(model: nn.Module, info: DistInfo, sharding: Sharding = "ddp") -> nn.Module:
-    """DDP (default) or FSDP for multi-process runs; the bare module for one process."""
-    if sharding == "fsdp":
-        if info.device.type != "cuda":
-            raise ConfigError(
-                "train.sharding", "fsdp", "FSDP needs CUDA GPUs; on CPU use train.sharding=ddp (gloo DDP)"
-            )
-        from torch.distributed.fsdp import FullyShardedDataParallel, MixedPrecision, ShardingStrategy
+    """DDP (default) or FSDP for multi-process runs; the bare module for one process.
 
-        if not dist.is_initialized():
-            # A one-GPU FSDP run still needs a process group.
-            os.environ.setdefault("MASTER_ADDR", "127.0.0.1")
-            os.environ.setdefault("MASTER_PORT", "29517")
-            dist.init_process_group("nccl", rank=0, world_size=1)
-        return FullyShardedDataParallel(
-            model,
-            device_id=info.device,
-            # ZeRO-2 as in Open-Sora v1.2 (docs/opensora.md §7): shard gradients + optimizer state.
-            sharding_strategy=ShardingStrategy.SHARD_GRAD_OP,
-            mixed_precision=MixedPrecision(param_dtype=torch.float32),
-            use_orig_params=True,
-        )
+    FSDP is torch's ``fully_shard`` applied in place to ``model.fsdp_units()`` (per block, then the
+    module that holds the rest; the whole model where it defines none): what no unit holds (the
+    planner's frozen VAE) stays a replicated plain module, so it is neither gathered nor reduced.
+    """
+    if sharding == "fsdp":
+        return _fully_shard(model, info)
     if not info.distributed:
         return model
     if any(p.requires_grad for p in model.parameters()):
@@ -105,10 +95,73 @@ def wrap_model(model: nn.Module, info: DistInfo, sharding: Sharding = "ddp") -> 
     return model
 
 
-def is_fsdp(model: nn.Module) -> bool:
-    from torch.distributed.fsdp import FullyShardedDataParallel
+def _fully_shard(model: nn.Module, info: DistInfo) -> nn.Module:
+    from torch.distributed.device_mesh import init_device_mesh
+    from torch.distributed.fsdp import fully_shard
+    from torch.distributed.tensor import DTensor
 
-    return isinstance(model, FullyShardedDataParallel)
+    if info.device.type != "cuda" and not info.distributed:
+        raise ConfigError(
+            "train.sharding", "fsdp", "FSDP on CPU needs torchrun with >= 2 processes (gloo); else use ddp"
+        )
+    if not dist.is_initialized():
+        # A one-GPU FSDP run still needs a process group.
+        os.environ.setdefault("MASTER_ADDR", "127.0.0.1")
+        os.environ.setdefault("MASTER_PORT", "29517")
+        dist.init_process_group("nccl", rank=0, world_size=1)
+    mesh = init_device_mesh(info.device.type, (info.world_size,))
+    units = model.fsdp_units() if hasattr(model, "fsdp_units") else [model]
+    # STDiT3 returns a slice (a view); the loss reads it out of place, so FSDP's warning is noise.
+    warnings.filterwarnings("ignore", message="FSDP2-wrapped module .* returned a view tensor")
+    for unit in units:  # inner units first: fully_shard of a parent skips parameters already sharded
+        # reshard_after_forward=False: ZeRO-2 as Open-Sora v1.2 (docs/opensora.md §7), now per block.
+        fully_shard(unit, mesh=mesh, reshard_after_forward=False)
+    loose = [n for n, p in model.named_parameters() if p.requires_grad and not isinstance(p, DTensor)]
+    if loose:
+        raise ConfigError("train.sharding", "fsdp", f"trainable {loose[0]} is in no fsdp_units() unit")
+    return model
+
+
+def no_sync(model: nn.Module, sync: bool) -> contextlib.AbstractContextManager[None]:
+    """Skip the gradient all-reduce / reduce-scatter of a non-final micro-batch (DDP and FSDP)."""
+    if sync:
+        return contextlib.nullcontext()
+    if hasattr(model, "no_sync"):
+        return model.no_sync()
+    if is_fsdp(model):
+        return _fsdp_no_sync(model)
+    return contextlib.nullcontext()
+
+
+@contextlib.contextmanager
+def _fsdp_no_sync(model: nn.Module) -> Iterator[None]:
+    units = _fsdp_modules(model)
+    for u in units:
+        u.set_requires_gradient_sync(False, recurse=False)
+    try:
+        yield
+    finally:
+        for u in units:
+            u.set_requires_gradient_sync(True, recurse=False)
+
+
+def clip_grad_norm(params: list[nn.Parameter], max_norm: float) -> float:
+    """``clip_grad_norm_`` over all ranks' shards under FSDP (DTensor gradients); the total norm."""
+    norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+    if hasattr(norm, "full_tensor"):  # a DTensor under FSDP: the norm over every shard
+        norm = norm.full_tensor()
+    return float(norm)
+
+
+def _fsdp_modules(model: nn.Module) -> list[nn.Module]:
+    from torch.distributed.fsdp import FSDPModule
+
+    return [m for m in model.modules() if isinstance(m, FSDPModule)]
+
+
+def is_fsdp(model: nn.Module) -> bool:
+    """True where ``wrap_model(..., "fsdp")`` sharded some unit of ``model``."""
+    return bool(_fsdp_modules(model))
 
 
 def unwrap_model(model: nn.Module) -> nn.Module:

@@ -8,9 +8,10 @@ weights allocated); activations from one forward at the recipe's shapes on fake 
 (train/activations.py, checked against measured CPU peaks by tests/train/test_dry_run.py).
 
 Per-GPU memory models the wrapping train/distributed.py does today: DDP (fp32 weights, gradients,
-DDP's gradient buckets, Adam, EMA on every rank) and FSDP ``SHARD_GRAD_OP`` over one unit
-(``use_orig_params``): parameters unsharded from forward to backward, the flat gradient (frozen VAE
-included) unsharded during the backward, Adam sharded 1/N, the fp32 EMA whole on every rank. Not
+DDP's gradient buckets, Adam, EMA on every rank) and FSDP (``fully_shard`` per STDiT block, ZeRO-2:
+``reshard_after_forward=False``): parameters unsharded from forward to backward, the frozen VAE
+replicated outside every unit, gradients unsharded at most whole (an upper bound: each block's is freed
+once reduce-scattered), Adam and the fp32 EMA sharded 1/N. Not
 counted: the VAE's no-grad encode of each clip (absent with `gevrm encode` latents), the CUDA context
 (~0.5 GiB), allocator fragmentation and NCCL buffers.
 """
@@ -89,9 +90,8 @@ def t5_params(t5_path: str | None) -> tuple[int, str]:
 
 
 def _per_gpu(params: ParamCount, act: int, gpus: int) -> dict[str, dict[str, int]]:
-    """Peak bytes per GPU (the backward pass) under DDP and under FSDP SHARD_GRAD_OP over one unit."""
+    """Peak bytes per GPU (the backward pass) under DDP and under FSDP (per-block ZeRO-2 units)."""
     w_all, tr = params.state_bytes, 4 * params.trainable  # fp32 master weights, fp32 grads
-    flat = 4 * params.total  # FSDP's one flat parameter includes the frozen VAE, so its gradient does too
     ddp = {
         "weights": w_all,
         "gradients": tr,
@@ -101,10 +101,10 @@ def _per_gpu(params: ParamCount, act: int, gpus: int) -> dict[str, dict[str, int
         "activations": act,
     }
     fsdp = {
-        "weights": w_all + w_all // gpus,  # unsharded from forward to backward + the local shard
-        "gradients": flat + flat // gpus,  # the unsharded flat gradient, then its reduce-scattered shard
+        "weights": w_all + tr // gpus,  # unsharded from forward to backward + the trainable shard
+        "gradients": tr + tr // gpus,  # upper bound: unsharded block gradients, then their shards
         "adam": 2 * tr // gpus,
-        "ema": tr,  # EMA.shadow: a full fp32 copy on every rank
+        "ema": tr // gpus,  # EMA.shadow: this rank's shards only (gathered at checkpoint time)
         "activations": act,
     }
     for d in (ddp, fsdp):
@@ -223,7 +223,7 @@ def planner_dry_run(cfg: PlannerTrainConfig, gpus: int = 1) -> dict[str, Any]:
             "t5": t5_where,
             "vae": (
                 "inside the planner module on every rank's GPU: fp32, frozen, replicated under DDP and "
-                "FSDP (in FSDP's flat gradient too); encodes each clip under no_grad unless --data is "
+                "FSDP (in no FSDP unit); encodes each clip under no_grad unless --data is "
                 "`gevrm encode` latents"
             ),
         },
@@ -283,8 +283,8 @@ def policy_dry_run(cfg: PolicyTrainConfig, gpus: int = 1) -> dict[str, Any]:
 def _finish(report: dict[str, Any], gpus: int) -> dict[str, Any]:
     report["fits"] = {k: v["total"] <= GPU_GIB * GIB for k, v in report["per_gpu"].items()}
     report["assumes"] = (
-        f"{gpus} process(es), one per GPU; train/distributed.py's wrapping (DDP, or FSDP SHARD_GRAD_OP over "
-        "one unit); activations traced with CPU kernels on fake tensors; VAE encode, CUDA context and "
+        f"{gpus} process(es), one per GPU; train/distributed.py's wrapping (DDP, or FSDP fully_shard per "
+        "STDiT block, ZeRO-2); activations traced with CPU kernels on fake tensors; VAE encode, CUDA context and "
         "fragmentation not counted"
     )
     return report

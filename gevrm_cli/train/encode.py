@@ -11,6 +11,12 @@ File (format ``gevrm-latents``, version 1)::
 
     gevrm encode --vae runs/vae --data mini.h5 --out mini_latents.h5 --set clips.frames=17 --set clips.size=64
     gevrm train planner --recipe recipes/minicalvin/planner.yaml --data mini_latents.h5 --vae runs/vae
+
+``--vae`` also takes the released hpcai-tech/OpenSora-VAE-v1.2 folder (or its ``model.safetensors``),
+loaded strictly into ``vae_model`` (default: OpenSoraVAE_V1_2). Under ``torchrun --nproc-per-node N``
+rank r encodes the r-th contiguous slice of the clips into a part file beside ``out`` (a filesystem
+every rank sees) and rank 0 merges the parts into ``out`` atomically; rank r draws its posterior
+samples from ``seed + r``, so only ``sample=False`` gives the one-process file exactly.
 """
 
 from __future__ import annotations
@@ -32,14 +38,16 @@ from gevrm_cli import checkpoint as ckpt
 from gevrm_cli.config import from_dict, to_dict
 from gevrm_cli.data.reader import open_dataset
 from gevrm_cli.errors import DatasetFormatError, GevrmError
-from gevrm_cli.models.vae3d import check_frame_count
+from gevrm_cli.models.vae3d import VideoAutoencoder, VideoVAEConfig, check_frame_count
 from gevrm_cli.progress import Progress, ensure
 from gevrm_cli.train.clips import ClipsConfig, VideoClips
 from gevrm_cli.train.vae import collate_clips, load_vae
-from gevrm_cli.utils import atomic_path, resolve_device, sha256_file
+from gevrm_cli.utils import atomic_path, sha256_file
 
 LATENTS_FORMAT = "gevrm-latents"
 LATENTS_VERSION = 1
+OPENSORA_VAE = "opensora-v1.2"
+"""``vae_kind`` attribute of latents made with the released Open-Sora VAE (else ``gevrm``)."""
 
 
 @dataclasses.dataclass
@@ -47,7 +55,9 @@ class EncodeConfig:
     """`gevrm encode` settings."""
 
     vae: str = ""
-    """VAE checkpoint (`gevrm train vae`)."""
+    """VAE checkpoint (`gevrm train vae`), or the released OpenSora-VAE-v1.2 folder / model.safetensors."""
+    vae_model: VideoVAEConfig = dataclasses.field(default_factory=VideoVAEConfig.opensora_v1_2)
+    """Architecture of a released VAE given as ``vae`` (a gevrm checkpoint carries its own)."""
     data: str = ""
     """Source gevrm HDF5 dataset."""
     out: str = "latents.h5"
@@ -75,13 +85,49 @@ def is_latents_file(path: str | Path) -> bool:
     return (fmt.decode() if isinstance(fmt, bytes) else fmt) == LATENTS_FORMAT
 
 
+def released_vae_file(path: str | Path) -> Path | None:
+    """``model.safetensors`` of a released Open-Sora VAE (a .safetensors file, or a folder without a
+    gevrm checkpoint's config); None for a gevrm checkpoint or run folder."""
+    path = Path(path)
+    if path.is_file() and path.suffix == ".safetensors":
+        return path
+    conf = path / ckpt.CONFIG_FILE
+    if (path / ckpt.MODEL_FILE).is_file() and conf.is_file():
+        try:
+            stored = json.loads(conf.read_text())
+        except json.JSONDecodeError:
+            return None
+        if "kind" not in stored and "model" not in stored:  # the hub's config.json, not ours
+            return path / ckpt.MODEL_FILE
+    return None
+
+
+def open_vae(cfg: EncodeConfig, device: torch.device) -> tuple[VideoAutoencoder, Path, str]:
+    """(VAE in eval mode, its weights file, vae_kind) from a gevrm checkpoint or a released folder."""
+    from gevrm_cli.models.checkpoints_opensora import load_opensora_vae
+
+    released = released_vae_file(cfg.vae)
+    if released is None:
+        return load_vae(cfg.vae, device), ckpt.resolve_checkpoint(cfg.vae) / ckpt.MODEL_FILE, "gevrm"
+    vae = VideoAutoencoder(cfg.vae_model)
+    load_opensora_vae(vae, released)  # strict: every published key, equal shapes
+    return vae.to(device).eval(), released, OPENSORA_VAE
+
+
+def _part_path(out: Path, rank: int, world: int) -> Path:
+    return out.with_name(f".{out.name}.part{rank}-of-{world}.h5")
+
+
 def encode_latents(cfg: EncodeConfig, progress: Progress | None = None) -> dict[str, Any]:
-    """Encode every clip of ``cfg.data``; returns a summary dict."""
+    """Encode every clip of ``cfg.data`` (this rank's slice under torchrun); returns a summary dict."""
+    from gevrm_cli.train.distributed import barrier, setup_distributed
+
     out = Path(cfg.out)
     if out.exists() and not cfg.overwrite:
         raise DatasetFormatError(out, "output exists (use --overwrite to replace it)")
-    device = resolve_device(cfg.device)
-    vae = load_vae(cfg.vae, device)
+    info = setup_distributed(cfg.device)
+    device = info.device
+    vae, weights, vae_kind = open_vae(cfg, device)
     check_frame_count(cfg.clips.frames, "clips.frames", vae.cfg.micro_frame_size)
     clips = VideoClips(cfg.data, cfg.clips)
     n = len(clips)
@@ -89,38 +135,42 @@ def encode_latents(cfg: EncodeConfig, progress: Progress | None = None) -> dict[
         raise GevrmError(f"nothing to encode: {clips.selection_report()}")
     with open_dataset(cfg.data) as ds:
         fps = float(ds.fps) / cfg.clips.frame_interval
-    vdir = ckpt.resolve_checkpoint(cfg.vae)
     shape = (n, *vae.latent_shape(cfg.clips.frames, cfg.clips.size, cfg.clips.size))
+    lo, hi = n * info.rank // info.world_size, n * (info.rank + 1) // info.world_size
     bar = ensure(progress)
-    bar.start(n, "encode")
+    bar.start(hi - lo, "encode")
     t0 = time.perf_counter()
-    g = torch.Generator(device).manual_seed(cfg.seed)
-    with atomic_path(out, suffix=".h5") as tmp, h5py.File(tmp, "w") as f:
-        lat = f.create_dataset("latents", shape, dtype=np.float32, chunks=(1, *shape[1:]))
-        strs = h5py.string_dtype("utf-8")
-        f.create_dataset("text", data=np.array(clips.texts, dtype=object), dtype=strs)
-        f.create_dataset("task", data=np.array(clips.tasks, dtype=object), dtype=strs)
-        f.create_dataset("episode", data=clips.episodes)
-        f.create_dataset("start", data=clips.starts)
-        f.attrs.update(
-            {
-                "format": LATENTS_FORMAT,
-                "format_version": LATENTS_VERSION,
-                "fps": fps,
-                "source": str(Path(cfg.data).resolve()),
-                "vae": str(vdir.resolve()),
-                "vae_sha256": sha256_file(vdir / ckpt.MODEL_FILE),
-                "clips": json.dumps(to_dict(cfg.clips)),
-                "sample": bool(cfg.sample),
-                "created_by": f"gevrm {__version__} encode",
-            }
-        )
-        for b0 in range(0, n, cfg.batch_size):
-            batch = collate_clips([clips[i] for i in range(b0, min(b0 + cfg.batch_size, n))])
+    g = torch.Generator(device).manual_seed(cfg.seed + info.rank)  # one process: seed, as before
+    attrs = {
+        "format": LATENTS_FORMAT,
+        "format_version": LATENTS_VERSION,
+        "fps": fps,
+        "source": str(Path(cfg.data).resolve()),
+        "vae": str((weights.parent if vae_kind == "gevrm" else Path(cfg.vae)).resolve()),
+        "vae_sha256": sha256_file(weights),
+        "vae_kind": vae_kind,
+        "clips": json.dumps(to_dict(cfg.clips)),
+        "sample": bool(cfg.sample),
+        "created_by": f"gevrm {__version__} encode",
+    }
+    if vae_kind != "gevrm":
+        attrs["vae_model"] = json.dumps(to_dict(cfg.vae_model))
+    part = out if not info.distributed else _part_path(out, info.rank, info.world_size)
+    with atomic_path(part, suffix=".h5") as tmp, h5py.File(tmp, "w") as f:
+        chunks = (1, *shape[1:]) if hi > lo else None  # a rank of more ranks than clips writes none
+        lat = f.create_dataset("latents", (hi - lo, *shape[1:]), dtype=np.float32, chunks=chunks)
+        if not info.distributed:
+            _write_index(f, clips, attrs)
+        for b0 in range(lo, hi, cfg.batch_size):
+            batch = collate_clips([clips[i] for i in range(b0, min(b0 + cfg.batch_size, hi))])
             with torch.no_grad():
                 z = vae.encode(batch["video"].to(device), generator=g, sample=cfg.sample)
-            lat[b0 : b0 + z.shape[0]] = z.float().cpu().numpy()
+            lat[b0 - lo : b0 - lo + z.shape[0]] = z.float().cpu().numpy()
             bar.advance(z.shape[0])
+    if info.distributed:
+        barrier(info)  # every part is on disk
+        if info.is_main:
+            _merge_parts(out, info.world_size, shape, clips, attrs)
     elapsed = time.perf_counter() - t0
     return {
         "out": str(out),
@@ -128,7 +178,38 @@ def encode_latents(cfg: EncodeConfig, progress: Progress | None = None) -> dict[
         "latent_shape": list(shape[1:]),
         "seconds": elapsed,
         "clips_per_s": n / elapsed,
+        "world_size": info.world_size,
     }
+
+
+def _write_index(f: h5py.File, clips: VideoClips, attrs: dict[str, Any]) -> None:
+    strs = h5py.string_dtype("utf-8")
+    f.create_dataset("text", data=np.array(clips.texts, dtype=object), dtype=strs)
+    f.create_dataset("task", data=np.array(clips.tasks, dtype=object), dtype=strs)
+    f.create_dataset("episode", data=clips.episodes)
+    f.create_dataset("start", data=clips.starts)
+    f.attrs.update(attrs)
+
+
+def _merge_parts(
+    out: Path, world: int, shape: tuple[int, ...], clips: VideoClips, attrs: dict[str, Any]
+) -> None:
+    """Rank 0: the ranks' part files, in rank order, into ``out`` (atomically); the parts removed."""
+    parts = [_part_path(out, r, world) for r in range(world)]
+    with atomic_path(out, suffix=".h5") as tmp, h5py.File(tmp, "w") as f:
+        lat = f.create_dataset("latents", shape, dtype=np.float32, chunks=(1, *shape[1:]))
+        _write_index(f, clips, attrs)
+        row = 0
+        for part in parts:
+            with h5py.File(part, "r") as src:
+                m = src["latents"].shape[0]
+                for i in range(0, m, 256):  # bounded memory however large a part is
+                    lat[row + i : row + min(i + 256, m)] = src["latents"][i : i + 256]
+                row += m
+        if row != shape[0]:
+            raise GevrmError(f"{out}: the rank parts hold {row} clips, expected {shape[0]}")
+    for part in parts:
+        part.unlink()
 
 
 class LatentClips(Dataset):

@@ -123,6 +123,11 @@ class TrainablePlanner(Planner):
                 x0 = self.vae.encode(batch["video"].float())
         return self.training_loss(None, batch["text"], latents=x0, fps=float(batch["fps"]))
 
+    def fsdp_units(self) -> list[torch.nn.Module]:
+        """FSDP units (train.sharding=fsdp): each STDiT3 block, then the STDiT3 for its embedders and
+        final layer; the frozen VAE is in none, so it stays replicated and is never gathered."""
+        return [*self.stdit.spatial_blocks, *self.stdit.temporal_blocks, self.stdit]
+
 
 def _planner_config(
     cfg: PlannerTrainConfig, fps: float
@@ -246,20 +251,40 @@ def _loss(model: torch.nn.Module, batch: dict[str, Any]) -> tuple[torch.Tensor, 
     return loss, {k: v for k, v in info.items() if k != "loss"}
 
 
+def _released_latents_vae(
+    cfg: PlannerTrainConfig, attrs: dict[str, Any], clips: ClipsConfig
+) -> PlannerTrainConfig:
+    """Latents from the released Open-Sora VAE: that VAE becomes ``model.vae_init`` (unless --init)."""
+    from gevrm_cli.train.encode import released_vae_file
+
+    given = cfg.model.vae_init
+    file = released_vae_file(given) if given else None
+    if cfg.vae or (given and (file is None or sha256_file(file) != attrs["vae_sha256"])):
+        raise ConfigError(
+            "--vae" if cfg.vae else "model.vae_init", cfg.vae or given,
+            f"differs from the released VAE that encoded {cfg.data} ({attrs['vae']})",
+        )  # fmt: skip
+    model = cfg.model if cfg.init else dataclasses.replace(cfg.model, vae_init=given or attrs["vae"])
+    return dataclasses.replace(cfg, model=model, clips=clips)
+
+
 def train_planner(cfg: PlannerTrainConfig, progress: Progress | None = None) -> TrainResult:
     """Train the planner DiT on ``cfg.data``; checkpoints (whole planner) under ``cfg.train.out``."""
-    from gevrm_cli.train.encode import LatentClips, collate_latents, is_latents_file
+    from gevrm_cli.train.encode import OPENSORA_VAE, LatentClips, collate_latents, is_latents_file
 
     data: torch.utils.data.Dataset
     if is_latents_file(cfg.data):
         data = LatentClips(cfg.data)
         fps = float(data.attrs["fps"])
-        if cfg.vae and ckpt.model_sha256(cfg.vae) != data.attrs["vae_sha256"]:
-            raise ConfigError(
-                "--vae", cfg.vae, f"differs from the VAE that encoded {cfg.data} ({data.attrs['vae']})"
-            )
-        # The clip settings (and, without --vae, the VAE) are those the latents were made with.
-        cfg = dataclasses.replace(cfg, vae=cfg.vae or data.attrs["vae"], clips=data.clips)
+        if data.attrs.get("vae_kind") == OPENSORA_VAE:
+            cfg = _released_latents_vae(cfg, data.attrs, data.clips)
+        else:
+            if cfg.vae and ckpt.model_sha256(cfg.vae) != data.attrs["vae_sha256"]:
+                raise ConfigError(
+                    "--vae", cfg.vae, f"differs from the VAE that encoded {cfg.data} ({data.attrs['vae']})"
+                )
+            # The clip settings (and, without --vae, the VAE) are those the latents were made with.
+            cfg = dataclasses.replace(cfg, vae=cfg.vae or data.attrs["vae"], clips=data.clips)
         base_collate = collate_latents
     else:
         with open_dataset(cfg.data) as ds:

@@ -14,9 +14,10 @@ paper, planner hyperparameter table): AdamW, weight decay 0, betas (0.9, 0.999),
 Numbers (TrainConfig's defaults): lr 1e-4, eps 1e-15, warm-up 1000, EMA 0.99, batch 6 per process.
 """
 
+# size: one loop for every stage: restore (incl. DDP <-> FSDP resume), step, log, checkpoint, fit;
+# split, each part would need the others' state (optimizer, EMA, wrapped model, RNG).
 from __future__ import annotations
 
-import contextlib
 import copy
 import csv
 import dataclasses
@@ -44,7 +45,9 @@ from gevrm_cli.train.distributed import (
     DistInfo,
     all_reduce_mean,
     barrier,
+    clip_grad_norm,
     is_fsdp,
+    no_sync,
     rank_seed,
     setup_distributed,
     unwrap_model,
@@ -159,6 +162,46 @@ def _optim_state(model: nn.Module, opt: torch.optim.Optimizer) -> dict[str, Any]
     return opt.state_dict()
 
 
+def _load_optim_state(
+    model: nn.Module, opt: torch.optim.Optimizer, state: dict[str, Any], names: list[str]
+) -> None:
+    """Load an optimizer state saved under either mode: DDP/one process saves integer ids, FSDP
+    parameter names (the full state dict); a checkpoint of the other mode is converted by name."""
+    by_name = any(isinstance(i, str) for g in state["param_groups"] for i in g["params"])
+    if is_fsdp(model):
+        from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
+
+        if not by_name:
+            state = _optim_ids_to_names(state, names)
+        set_optimizer_state_dict(model, opt, state, options=StateDictOptions(full_state_dict=True))
+        return
+    if by_name:
+        state = _optim_names_to_ids(state, names)
+    opt.load_state_dict(state)
+
+
+def _optim_ids_to_names(state: dict[str, Any], names: list[str]) -> dict[str, Any]:
+    ids = [i for g in state["param_groups"] for i in g["params"]]
+    if sorted(ids) != list(range(len(names))):
+        n = len(ids)
+        raise ConfigError("--resume", "ddp", f"optimizer state of {n} parameters does not fit this fsdp run")
+    return {
+        "state": {names[i]: v for i, v in state["state"].items()},
+        "param_groups": [{**g, "params": [names[i] for i in g["params"]]} for g in state["param_groups"]],
+    }
+
+
+def _optim_names_to_ids(state: dict[str, Any], names: list[str]) -> dict[str, Any]:
+    index = {n: i for i, n in enumerate(names)}
+    missing = [n for g in state["param_groups"] for n in g["params"] if n not in index]
+    if missing or len(index) != sum(len(g["params"]) for g in state["param_groups"]):
+        raise ConfigError("--resume", "fsdp", f"optimizer state does not fit this ddp run ({missing[:1]})")
+    return {
+        "state": {index[n]: v for n, v in state["state"].items()},
+        "param_groups": [{**g, "params": [index[n] for n in g["params"]]} for g in state["param_groups"]],
+    }
+
+
 def _prepare_out(out: Path, cfg: TrainConfig, info: DistInfo) -> Path | None:
     """Refuse to mix runs; return the checkpoint to resume from (or None)."""
     root = out / "checkpoints"
@@ -241,8 +284,11 @@ class Trainer:
             # Weights go in before wrapping (FSDP shards what it wraps) and before the EMA copies them.
             weights, _ = ckpt.load_weights(resume_from, ema=False)
             self.base.load_state_dict(weights)
-        self.ema = EMA(self.base, cfg.ema_decay) if cfg.ema_decay is not None else None
+        sharded = cfg.sharding == "fsdp"
+        self.ema = EMA(self.base, cfg.ema_decay) if cfg.ema_decay is not None and not sharded else None
         self.model = wrap_model(self.base, info, cfg.sharding)
+        if cfg.ema_decay is not None and sharded:  # under FSDP the shadow is of this rank's shards only
+            self.ema = EMA(self.model, cfg.ema_decay)
         self.params = [p for p in self.model.parameters() if p.requires_grad]
         if not self.params:
             raise ConfigError("model", type(self.base).__name__, "has no trainable parameters")
@@ -286,20 +332,19 @@ class Trainer:
 
             self.ema.load(load_file(str(ema_file)), self.info.device)
             self.ema.num_updates = int(state["ema_updates"])
-        if is_fsdp(self.model):
-            from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
-
-            set_optimizer_state_dict(
-                self.model, self.opt, state["optimizer"], options=StateDictOptions(full_state_dict=True)
-            )
-        else:
-            self.opt.load_state_dict(state["optimizer"])
+        _load_optim_state(self.model, self.opt, state["optimizer"], self._param_names())
         self.sched.load_state_dict(state["scheduler"])
         rngs = state["rng"]
         if len(rngs) == self.info.world_size:
             set_rng_state(rngs[self.info.rank])
         else:  # a different world size cannot continue the same random streams
             seed_all(rank_seed(self.cfg.seed + self.start_step, self.info))
+
+    def _param_names(self) -> list[str]:
+        """Names of ``self.params`` in order (what the optimizer's integer ids stand for)."""
+        return [
+            strip_prefixes({n: p}).popitem()[0] for n, p in self.model.named_parameters() if p.requires_grad
+        ]
 
     def step(self) -> StepStats:
         """One optimizer step over ``grad_accum`` micro-batches (gradients all-reduced on the last)."""
@@ -309,8 +354,7 @@ class Trainer:
         for micro in range(cfg.grad_accum):
             batch = to_device(next(self.data), self.info.device)
             n = batch_len(batch, cfg.batch_size)
-            sync = micro == cfg.grad_accum - 1 or not hasattr(model, "no_sync")
-            with contextlib.nullcontext() if sync else model.no_sync():
+            with no_sync(model, sync=micro == cfg.grad_accum - 1):
                 with self.autocast:
                     loss, step_info = self.loss_fn(model, batch)
                 if not torch.isfinite(loss.detach()):
@@ -326,7 +370,7 @@ class Trainer:
         grad_norm = None
         if cfg.grad_clip is not None:
             if is_fsdp(model):
-                grad_norm = float(model.clip_grad_norm_(cfg.grad_clip))  # type: ignore[operator]
+                grad_norm = clip_grad_norm(self.params, cfg.grad_clip)
             else:
                 grad_norm = float(torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip))
         lr = self.opt.param_groups[0]["lr"]
@@ -369,6 +413,7 @@ class Trainer:
         losses, self._since_ckpt = self._since_ckpt, []
         metric = all_reduce_mean(sum(losses) / len(losses), self.info) if losses else None
         model_sd = _model_state(self.model)
+        shadow = self.ema.full_shadow() if self.ema else None  # collective under FSDP
         train_state = {
             "step": self.step_num,
             "optimizer": _optim_state(self.model, self.opt),
@@ -385,20 +430,22 @@ class Trainer:
                 model_sd,
                 self.run_config,
                 train_state,
-                ema_state=self.ema.tracked_state(model_sd) if self.ema else None,
+                ema_state=self.ema.tracked_state(model_sd, shadow) if self.ema else None,
                 metric=metric,
                 keep_last=self.cfg.keep_last,
                 keep_top_k=self.cfg.keep_top_k,
             )
             if self.evaluate is not None:
-                self._evaluate(model_sd)
+                self._evaluate(model_sd, shadow)
         barrier(self.info)
 
-    def _evaluate(self, model_sd: dict[str, torch.Tensor]) -> None:
+    def _evaluate(
+        self, model_sd: dict[str, torch.Tensor], shadow: dict[str, torch.Tensor] | None = None
+    ) -> None:
         """``evaluate`` on the weights just saved (the EMA's, as sampling uses them); a metrics row."""
         model = copy.deepcopy(self.base)
         if self.ema is not None:
-            model.load_state_dict(self.ema.state_dict(model_sd))
+            model.load_state_dict(self.ema.state_dict(model_sd, shadow))
         row = {"step": self.step_num, **self.evaluate(model)}  # type: ignore[misc]
         self.history.append(row)
         self.metrics.write(row)

@@ -112,6 +112,16 @@ def _per_gpu(params: ParamCount, act: int, gpus: int) -> dict[str, dict[str, int
     return {"ddp": ddp, "fsdp": fsdp}
 
 
+def _state_bytes(p: ParamCount, train: TrainConfig) -> dict[str, int]:
+    """Bytes of fp32 weights, gradients, Adam's two moments and the EMA shadow (trainable tensors only)."""
+    return {
+        "weights_fp32": p.state_bytes,
+        "gradients_fp32": 4 * p.trainable,
+        "adam": 8 * p.trainable,
+        "ema_fp32": 4 * p.trainable if train.ema_decay is not None else 0,
+    }
+
+
 def _checkpoint(params: ParamCount, train: TrainConfig) -> dict[str, Any]:
     """On-disk bytes of one checkpoint folder (checkpoint.save_checkpoint) and of the run's kept ones."""
     ema = 4 * params.trainable if train.ema_decay is not None else 0  # EMA-tracked tensors only (fp32)
@@ -205,12 +215,7 @@ def planner_dry_run(cfg: PlannerTrainConfig, gpus: int = 1) -> dict[str, Any]:
             "buffers": both.buffers,
             "total": both.total,
         },
-        "state_bytes": {
-            "weights_fp32": both.state_bytes,
-            "gradients_fp32": 4 * both.trainable,
-            "adam": 8 * both.trainable,
-            "ema_fp32": 4 * both.trainable if train.ema_decay is not None else 0,
-        },
+        "state_bytes": _state_bytes(both, train),
         "checkpoint": _checkpoint(both, train),
         "activations": {
             "without_checkpointing": act.saved,
@@ -261,12 +266,7 @@ def policy_dry_run(cfg: PolicyTrainConfig, gpus: int = 1) -> dict[str, Any]:
             "buffers": p.buffers,
             "total": p.total,
         },
-        "state_bytes": {
-            "weights_fp32": p.state_bytes,
-            "gradients_fp32": 4 * p.trainable,
-            "adam": 8 * p.trainable,
-            "ema_fp32": 4 * p.trainable if train.ema_decay is not None else 0,
-        },
+        "state_bytes": _state_bytes(p, train),
         "checkpoint": _checkpoint(p, train),
         "activations": {
             "without_checkpointing": act.saved,

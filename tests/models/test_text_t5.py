@@ -10,22 +10,12 @@ import pytest
 import torch
 
 from gevrm_cli.errors import ConfigError, DatasetFormatError
-from gevrm_cli.models import planner as planner_mod
 from gevrm_cli.models.planner import Planner, PlannerConfig, TextConfig, build_text_encoder
 from gevrm_cli.models.stdit import STDiTConfig
 from gevrm_cli.models.text import HashTextConfig, HashTextEncoder, TextEmbeddingCache, t5_checkpoint_width
 from gevrm_cli.testing.t5 import T5_V1_1_XXL, FakeT5Encoder, t5_encoder_shapes, write_fake_t5
 
 torch.set_num_threads(1)
-
-
-@pytest.fixture
-def fake_t5(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    """A 32-wide T5 folder in the published layout; T5TextEncoder replaced by the counting stand-in."""
-    monkeypatch.setattr(FakeT5Encoder, "loads", 0)
-    monkeypatch.setattr(FakeT5Encoder, "encoded", [])
-    monkeypatch.setattr(planner_mod, "T5TextEncoder", FakeT5Encoder)
-    return write_fake_t5(tmp_path / "t5", d_model=32)
 
 
 def t5_text(path: Path, **kw) -> TextConfig:

@@ -17,7 +17,7 @@ from gevrm_cli.instructions import VAL_INSTRUCTIONS
 from gevrm_cli.models import planner as planner_mod
 from gevrm_cli.models.text import TEXT_CACHE_FILE, TextEmbeddingCache
 from gevrm_cli.policies.gevrm.factory import load_planner
-from gevrm_cli.testing.t5 import FakeT5Encoder, write_fake_t5
+from gevrm_cli.testing.t5 import FakeT5Encoder
 from gevrm_cli.train.planner import PlannerTrainConfig, prepare_text_cache, train_planner
 
 from .conftest import CLIPS, RECIPE, TASKS
@@ -28,14 +28,6 @@ def _cfg(data: Path, vae: Path, out: Path, t5: Path, **train) -> PlannerTrainCon
     t = {"steps": 2, "batch_size": 2, "device": "cpu", "out": str(out), "warmup_steps": 1, **train}
     sets = [*CLIPS, *text, "planner.stdit.model_max_length=300", *(f"train.{k}={v}" for k, v in t.items())]
     return load_config(PlannerTrainConfig, RECIPE, sets, data=str(data), vae=str(vae))
-
-
-@pytest.fixture
-def fake_t5(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    monkeypatch.setattr(FakeT5Encoder, "loads", 0)
-    monkeypatch.setattr(FakeT5Encoder, "encoded", [])
-    monkeypatch.setattr(planner_mod, "T5TextEncoder", FakeT5Encoder)
-    return write_fake_t5(tmp_path / "t5", d_model=32)
 
 
 def test_t5_runs_once_per_instruction_and_never_again_on_resume_or_in_eval(

@@ -94,7 +94,8 @@ class EvalConfig:
     """torch device for learned policies: auto (cuda when CUDA is available, else cpu), cpu, cuda, cuda:N.
     Under torchrun, cuda is each rank's cuda:LOCAL_RANK (``utils.resolve_device``)."""
     action_chunk: int = 1
-    """ws:// policies: actions of each answered chunk executed open loop before the next query."""
+    """Actions of each answered chunk executed open loop before the next query: ws:// policies, and gevrm's
+    closed loop (moved into ``policy_options`` as its ``action_chunk``)."""
     envs_per_worker: int = 1
     """Environments stepped in lockstep per process, one batched policy forward per step. Results do not depend on it."""
     shard_wait_s: float = 86400.0

@@ -32,7 +32,7 @@ from gevrm_cli.policies.gevrm.diffusion import DiffusionPolicy
 from gevrm_cli.policies.gevrm.modeling import GoalConditionedPolicy, MLPPolicy
 from gevrm_cli.utils import enable_tf32, inference_dtype, resolve_device
 
-# the state baseline is the MLP head without image encoders (a deterministic BC regressor)
+# the state baselines have no image encoders: state is the MLP regressor, state_diffusion the DDPM head
 POLICY_CLASSES: dict[str, type[GoalConditionedPolicy]] = {
     "diffusion": DiffusionPolicy,
     "mlp": MLPPolicy,

@@ -72,11 +72,20 @@ def _dry_run(stage: str, cfg: object, gpus: int, as_json: bool) -> None:
     out.print(table)
 
 
-def _need_data(data: Optional[Path]) -> None:
+def _check_mode(dry_run: bool, gpus: int, data: Optional[Path], **run_only: object) -> None:
+    """A training run needs --data; a dry run reads only the recipe, so options it would ignore are refused."""
     from gevrm_cli.errors import ConfigError
 
-    if data is None:
-        raise ConfigError("--data", None, "a dataset is required (or pass --dry-run to estimate memory)")
+    if not dry_run:
+        if gpus != 1:
+            raise ConfigError("--gpus", gpus, "only sizes a --dry-run estimate (torchrun sets the processes)")
+        if data is None:
+            raise ConfigError("--data", None, "a dataset is required (or pass --dry-run to estimate memory)")
+        return
+    for name, value in {"data": data, **run_only}.items():
+        if value not in (None, False):
+            flag = "--" + {"vae_ckpt": "vae"}.get(name, name).replace("_", "-")
+            raise ConfigError(flag, value, "a --dry-run reads only the recipe (and --set): drop it")
 
 
 def _render(title: str, summary: dict, as_json: bool) -> None:
@@ -156,9 +165,10 @@ def planner(
     from gevrm_cli.config import load_config
     from gevrm_cli.train.planner import PlannerTrainConfig, train_planner
 
-    if not dry_run:
-        _need_data(data)
-
+    _check_mode(
+        dry_run, gpus, data, vae_ckpt=vae_ckpt, init=init, steps=steps, seed=seed, device=device,
+        resume=resume, overwrite=overwrite,
+    )  # fmt: skip
     fixed_train = {k: v for k, v in {"steps": steps, "seed": seed, "device": device}.items() if v is not None}
     cfg = load_config(
         PlannerTrainConfig,
@@ -168,7 +178,7 @@ def planner(
         vae=str(vae_ckpt) if vae_ckpt else None,
         init=str(init) if init else None,
     )
-    if dry_run:  # the recipe's architecture and shapes (a --vae/--init checkpoint is not read)
+    if dry_run:  # the recipe's architecture and shapes (_check_mode refused --vae/--init)
         return _dry_run("planner", cfg, gpus, as_json)
     cfg = _apply_train(cfg, fixed_train, out_dir, resume, overwrite)
     # Rank 0 locks the run folder before --overwrite deletes or --resume reads anything.
@@ -236,9 +246,10 @@ def policy(
     from gevrm_cli.config import load_config
     from gevrm_cli.train.policy import PolicyTrainConfig, train_policy
 
-    if not dry_run:
-        _need_data(data)
-
+    _check_mode(
+        dry_run, gpus, data, init=init, val_data=val_data, steps=steps, seed=seed, device=device,
+        resume=resume, overwrite=overwrite,
+    )  # fmt: skip
     fixed_train = {k: v for k, v in {"steps": steps, "seed": seed, "device": device}.items() if v is not None}
     cfg = load_config(
         PolicyTrainConfig,

@@ -141,6 +141,25 @@ def test_dry_run_cli(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli([*base, "--gpus", "0"]) == 2
 
 
+@pytest.mark.parametrize(
+    "extra",
+    [["--vae", "runs/vae"], ["--init", "runs/x"], ["--data", "x.h5"], ["--steps", "5"], ["--resume"]],
+)
+def test_dry_run_refuses_options_it_would_ignore(
+    extra: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    base = ["train", "planner", "--recipe", "recipes/minicalvin/planner.yaml", "--dry-run"]
+    assert cli([*base, *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and extra[0] in err and "reads only the recipe" in err
+
+
+def test_gpus_without_dry_run_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["train", "policy", "--recipe", "recipes/minicalvin/policy.yaml", "--data", "x.h5", "--gpus", "8"]
+    assert cli(argv) == 2
+    assert "--gpus" in capsys.readouterr().err
+
+
 def test_checkpoint_sizes_match_dry_run_and_ema_skips_frozen(tiny_h5: Path, tmp_path: Path, capsys) -> None:
     """A planner checkpoint's files are the sizes --dry-run states; ema.safetensors holds only the
     EMA-tracked (trainable) tensors, and load_weights(ema=True) lays them over model.safetensors."""

@@ -58,7 +58,9 @@ def write_models(root: Path) -> dict[str, Path]:
     )
     yamls = {}
     for name, goals in (("gevrm-planner", {"goals": "planner"}), ("visual-oracle", {"goals": "oracle"})):
-        body = {"checkpoint": str(policy), "planner": str(planner), **DEMO_AGENT, **goals}
+        body = {"checkpoint": str(policy), **DEMO_AGENT, **goals}
+        if goals["goals"] == "planner":  # a planner under oracle goals is refused
+            body["planner"] = str(planner)
         yamls[name] = root / f"{name}.yaml"
         yamls[name].write_text(yaml.safe_dump(body, sort_keys=False))
     return yamls

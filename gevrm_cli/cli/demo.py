@@ -48,7 +48,7 @@ def demo(
 
     Runs each stage as the `gevrm` command a user would type (listed in the report), several at
     once up to --workers cores, with its output in RUN/logs/<stage>.log. A finished stage is reused
-    only while its command, recipe and agent files and upstream outputs are unchanged: edit a recipe
+    only while its command, training and eval recipes and upstream outputs are unchanged: edit a recipe
     and the stages that depend on it rerun. Rerun the same command to resume after an interruption. Ends with RUN/report.md, RUN/report.json, RUN/goals.rrd, RUN/videos/*.mp4.
 
     Examples:

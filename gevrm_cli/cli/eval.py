@@ -5,7 +5,7 @@ gevrm eval --policy random --chains 10 --perturb rotation --paired --out runs/ev
 gevrm eval --policy mypkg.policy:MyPolicy --checkpoint ckpt/ --perturb all --workers 2 --resume
 gevrm eval --policy random --chains 10 --perturb rotation,rotation+noise --severity all --out runs/eval_sev
 gevrm eval --policy ws://127.0.0.1:8000 --action-chunk 4 --chains 10
-gevrm eval --policy gevrm --checkpoint gevrm.yaml --envs-per-worker 8
+gevrm eval --recipe eval.yaml --envs-per-worker 8      # eval.yaml: policy: {name: gevrm, checkpoint: ..., goals: ...}
 torchrun --nproc-per-node 2 --no-python gevrm eval --policy expert --chains 100 --static-size 0
 """
 
@@ -141,7 +141,8 @@ def eval_cmd(
       gevrm eval --policy expert --chains 10 --perturb profile   # every axis at 1, 3, 5: one table, one figure
       gevrm eval --env calvin --calvin-root task_D_D --calvin-python ~/calvin/.venv/bin/python --chain-ids 13,40-59
       gevrm eval --policy ws://127.0.0.1:8000 --action-chunk 4 --chains 10  # an openpi-protocol server
-      gevrm eval --policy gevrm --checkpoint gevrm.yaml --envs-per-worker 8  # one batched forward per step
+      gevrm eval --recipe eval.yaml --envs-per-worker 8  # policy: {name: gevrm, ...}; one batched forward per step
+      gevrm eval --policy gevrm --checkpoint runs/policy/checkpoints/last --set policy.replan_every=10
     """
     from gevrm_cli.config import load_config
     from gevrm_cli.errors import ConfigError
@@ -194,6 +195,15 @@ def eval_cmd(
         overwrite=overwrite or None,
     )
     rank0 = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 draws a bar
+    if cfg.policy == "gevrm":
+        from gevrm_cli.evaluation.policy_loader import agent_yaml_notice
+        from gevrm_cli.policies.gevrm.factory import load_agent_config
+
+        # a bad closed-loop setting fails here in one line, before the output folder or any worker
+        load_agent_config(cfg.checkpoint, cfg.device, cfg.policy_options)
+        notice = agent_yaml_notice(cfg.checkpoint)
+        if notice and rank0:  # here, not in the policy loader: once per run, not per worker or env
+            err.print(f"[yellow]warning:[/yellow] {notice}", highlight=False, soft_wrap=True)
     with contextlib.ExitStack() as stack:
         # Rank 0 locks the folder before --overwrite deletes or --resume reads anything; the other
         # ranks write only their own chains.rankN.jsonl.

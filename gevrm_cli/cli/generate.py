@@ -1,7 +1,7 @@
 """`gevrm generate`: sample goal videos with a trained planner into a generated-goals HDF5.
 
-    gevrm generate --planner runs/planner --data mini.h5 --out gen.h5
-    gevrm generate --planner runs/planner --data calvin_d.h5 --condition-frames 5 --frames 51 \\
+    gevrm generate runs/planner --data mini.h5 --out gen.h5
+    gevrm generate runs/planner --data calvin_d.h5 --condition-frames 5 --frames 51 \\
         --steps 50 --cfg 7 --episodes 0,1,2 --out gen.h5
 """
 
@@ -13,7 +13,7 @@ from typing import Annotated, Optional
 import typer
 
 from gevrm_cli.cli.console import kv_table, out, progress
-from gevrm_cli.cli.options import JsonOpt, OverwriteOpt, SeedOpt
+from gevrm_cli.cli.options import JsonOpt, OverwriteOpt, SeedOpt, positional, required_input
 from gevrm_cli.locks import output_lock
 from gevrm_cli.utils import to_json_text, write_json
 
@@ -38,10 +38,16 @@ def _episodes(text: str | None) -> list[int] | None:
 
 
 def generate(
-    planner: Annotated[
-        Path, typer.Option("--planner", help="Planner checkpoint or run folder (`gevrm train planner`).")
-    ],
+    # Required, so listed before the defaulted PLANNER argument (Python's order; the CLI takes any order).
     data: Annotated[Path, typer.Option("--data", help="Source gevrm HDF5 dataset with language windows.")],
+    planner: Annotated[
+        Optional[Path],
+        typer.Argument(help="Planner checkpoint or run folder (`gevrm train planner`).", show_default=False),
+    ] = None,
+    # --planner was the only spelling before PLANNER became positional; kept hidden so scripts keep working.
+    planner_opt: Annotated[
+        Optional[Path], typer.Option("--planner", hidden=True, help="Same as PLANNER.")
+    ] = None,
     out_path: Annotated[Path, typer.Option("--out", "-o", help="Generated-goals HDF5 to write.")] = Path(
         "gen.h5"
     ),
@@ -97,12 +103,14 @@ def generate(
     A JSON summary is written next to the output (gen.h5 -> gen.json).
 
     Examples:
-        gevrm generate --planner runs/planner --data mini.h5 --out gen.h5
-        gevrm generate --planner runs/planner --data calvin_d.h5 --frames 51 --steps 50 --cfg 7 --out gen.h5
-        gevrm generate --planner runs/planner --data mini.h5 --reconstruct --out recon.h5   # VAE ceiling
+        gevrm generate runs/planner --data mini.h5 --out gen.h5
+        gevrm generate runs/planner --data calvin_d.h5 --frames 51 --steps 50 --cfg 7 --out gen.h5
+        gevrm generate runs/planner --data mini.h5 --reconstruct --out recon.h5   # VAE ceiling
     """
     from gevrm_cli.train.generate import GenerateConfig, generate_goals
 
+    planner = positional(planner, planner_opt, "PLANNER", "--planner")
+    planner = required_input(planner, "PLANNER", "gevrm generate PLANNER --data DATA")
     cfg = GenerateConfig(
         planner=str(planner),
         data=str(data),

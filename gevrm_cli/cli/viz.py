@@ -2,7 +2,7 @@
 
 gevrm viz dataset calvin_d.h5 --episode 3 --max-frames 2000 --save runs/viz/ep3.rrd
 gevrm viz goals runs/generate/goals.h5 --png runs/viz/png
-gevrm viz tsne --embeddings runs/emb_sa.npz --embeddings runs/emb_nosa.npz --label SA --label no-SA
+gevrm viz tsne runs/emb_sa.npz runs/emb_nosa.npz --label SA --label no-SA
 gevrm viz perturb calvin_d.h5 --seed 0 --serve
 """
 
@@ -15,7 +15,7 @@ from typing import Annotated, Any, Optional
 import typer
 
 from gevrm_cli.cli.console import err, human_bytes, kv_table, out, progress
-from gevrm_cli.cli.options import DataArg, JsonOpt, SeedOpt
+from gevrm_cli.cli.options import DataArg, JsonOpt, SeedOpt, positional
 from gevrm_cli.errors import ConfigError
 from gevrm_cli.viz.sinks import DEFAULT_GRPC_PORT, LOOPBACK
 
@@ -224,7 +224,7 @@ def _policy_embeddings(
                 "--perturb",
                 perturb,
                 "this gevrm's embed stage cannot perturb its inputs yet; export perturbed embeddings another way "
-                "and pass them with --embeddings",
+                "and pass them as EMBEDDINGS files",
             )
         extra["perturb"] = perturb
     path = (
@@ -246,6 +246,10 @@ def _policy_embeddings(
 
 @app.command("tsne")
 def tsne_cmd(
+    embeddings: Annotated[
+        Optional[list[Path]],
+        typer.Argument(help="Embeddings files from `gevrm embed`, one view each.", show_default=False),
+    ] = None,
     policy: Annotated[
         Optional[Path], typer.Option("--policy", help="Policy checkpoint (e.g. with SA).")
     ] = None,
@@ -255,9 +259,10 @@ def tsne_cmd(
     data: Annotated[
         Optional[Path], typer.Option("--data", help="Dataset to embed with --policy/--compare.")
     ] = None,
-    embeddings: Annotated[
+    # --embeddings was the only spelling before EMBEDDINGS became positional; kept hidden for scripts.
+    embeddings_opt: Annotated[
         Optional[list[Path]],
-        typer.Option("--embeddings", help="Embeddings file from `gevrm embed` (repeatable)."),
+        typer.Option("--embeddings", hidden=True, help="Same as EMBEDDINGS (repeatable)."),
     ] = None,
     label: Annotated[
         Optional[list[str]], typer.Option("--label", help="View name per input, in order.")
@@ -294,7 +299,7 @@ def tsne_cmd(
 
     Examples:
         gevrm viz tsne --policy runs/sa/checkpoints/last --compare runs/nosa/checkpoints/last --data calvin_d.h5
-        gevrm viz tsne --embeddings emb_sa.npz --embeddings emb_nosa.npz --label SA --label no-SA --png runs/viz
+        gevrm viz tsne emb_sa.npz emb_nosa.npz --label SA --label no-SA --png runs/viz
     """
     import tempfile
 
@@ -306,11 +311,9 @@ def tsne_cmd(
     from gevrm_cli.viz.tsne import TSNEConfig, resolve_method
 
     ckpts = [p for p in (policy, compare) if p is not None]
-    files = list(embeddings or [])
+    files = list(positional(embeddings, embeddings_opt, "EMBEDDINGS", "--embeddings") or [])
     if not ckpts and not files:
-        raise ConfigError(
-            "--policy/--embeddings", None, "give a checkpoint (with --data) or an embeddings file"
-        )
+        raise ConfigError("EMBEDDINGS/--policy", None, "give embeddings files or a checkpoint (with --data)")
     if ckpts and data is None:
         raise ConfigError("--data", None, "needed with --policy/--compare (the frames to embed)")
     if compare is not None and policy is None:

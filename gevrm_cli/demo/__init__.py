@@ -21,8 +21,8 @@ from gevrm_cli.demo.plan import (
     default_recipes,
     plan,
     table_stages,
-    write_gevrm_yaml,
-    write_table_yamls,
+    write_eval_recipe,
+    write_table_recipes,
 )
 from gevrm_cli.demo.report import build_report, eval_rows, report_markdown
 from gevrm_cli.utils import write_json
@@ -49,11 +49,11 @@ def run_demo(cfg: DemoConfig, on_stage: Callable[[Stage, str, float], None] | No
 
     run = cfg.out.resolve()
     run.mkdir(parents=True, exist_ok=True)
-    write_gevrm_yaml(run)
-    write_gevrm_yaml(run, "oracle-goals", goals="oracle")
-    write_gevrm_yaml(run, "state", "policy_state", **STATE_AGENT)
+    write_eval_recipe(run)
+    write_eval_recipe(run, "oracle-goals", goals="oracle")
+    write_eval_recipe(run, "state", "policy_state", **STATE_AGENT)
     if cfg.tables:
-        write_table_yamls(run)
+        write_table_recipes(run)
     result = run_stages(run, plan(cfg), on_stage=on_stage, cpus=cfg.workers)
     rep = build_report(cfg, result)
     write_json(run / "report.json", rep)

@@ -2,7 +2,7 @@
 upstream stages are done, several at once when the CPU budget allows, and reused only when nothing
 it depends on changed.
 
-A stage's cache key hashes its command line, the bytes of its input files (recipes, agent YAMLs)
+A stage's cache key hashes its command line, the bytes of its input files (training and eval recipes)
 and the output digests of its upstream stages, so an edited recipe or a retrained upstream stage
 reruns everything downstream of it instead of silently reusing stale results. ``RUN/stages/<name>.json``
 records the key of a finished stage; ``<name>.started.json`` the key of one that was started, so a
@@ -51,7 +51,7 @@ class Stage:
     after: tuple[str, ...] = ()
     """Upstream stages: this one starts when they are done, and reruns when their outputs change."""
     inputs: tuple[str, ...] = ()
-    """Files (absolute or run-relative) whose bytes are part of the cache key: recipes, agent YAMLs."""
+    """Files (absolute or run-relative) whose bytes are part of the cache key: training and eval recipes."""
     cpus: int = 1
     """CPU cores the stage keeps busy (its --workers, or its torch threads)."""
     resumable: bool = False

@@ -82,11 +82,17 @@ def default_recipes() -> Path:
     return here
 
 
-def _eval_stage(cfg: DemoConfig, name: str, agent: str | None, scene: str, after: tuple[str, ...],
+def recipe_file(name: str) -> str:
+    """The eval recipe of demo arm ``name``, in the run folder (:func:`write_eval_recipe` writes it)."""
+    return f"eval-{name}.yaml"
+
+
+def _eval_stage(cfg: DemoConfig, name: str, recipe: str | None, scene: str, after: tuple[str, ...],
                 perturb: str = "none", description: str = "", extra: list[str] | None = None,
                 cpus: int = 1) -> Stage:  # fmt: skip
-    """``gevrm eval`` of ``agent`` (a YAML in the run folder; None: the scripted expert) on ``cpus`` workers."""
-    policy = ["--policy", "expert"] if agent is None else ["--policy", "gevrm", "--checkpoint", agent]
+    """``gevrm eval`` of ``recipe`` (an eval recipe in the run folder; None: the scripted expert) on
+    ``cpus`` workers."""
+    policy = ["--policy", "expert"] if recipe is None else ["--recipe", recipe]
     workers = min(cpus, cfg.workers)
     return Stage(
         f"eval-{name}",
@@ -97,7 +103,7 @@ def _eval_stage(cfg: DemoConfig, name: str, agent: str | None, scene: str, after
         [f"eval/{name}/results.json"],
         description,
         after=after,
-        inputs=(agent,) if agent else (),
+        inputs=(recipe,) if recipe else (),
         cpus=workers,
         resumable=True,
     )  # fmt: skip
@@ -163,13 +169,13 @@ def plan(cfg: DemoConfig) -> list[Stage]:
             "goal videos for held-out scene-D episodes",
             after=("train-planner", "ingest-heldout"),
         ),
-        _eval_stage(cfg, "gevrm", "gevrm.yaml", cfg.eval_scene, ("train-policy", "train-planner"),
+        _eval_stage(cfg, "gevrm", recipe_file("gevrm"), cfg.eval_scene, ("train-policy", "train-planner"),
                     arms if cfg.tables else "none",
                     "GEVRM closed loop (planner goals)" + (", clean and under each perturbation" if cfg.tables else ""),
                     ["--video", "videos", "--video-count", "1"], cpus=both),
-        _eval_stage(cfg, "state", "state.yaml", cfg.eval_scene, ("train-policy-state",),
+        _eval_stage(cfg, "state", recipe_file("state"), cfg.eval_scene, ("train-policy-state",),
                     description="privileged-state behaviour cloning (robot_obs + scene_obs + task): is the loop sound?"),
-        _eval_stage(cfg, "oracle-goals", "oracle-goals.yaml", cfg.eval_scene, ("train-policy",),
+        _eval_stage(cfg, "oracle-goals", recipe_file("oracle-goals"), cfg.eval_scene, ("train-policy",),
                     description="the visual policy with the subtask's final expert frame as goal (its upper bound)"),
         _eval_stage(cfg, "expert", None, cfg.eval_scene, (), description="the scripted expert (upper bound)"),
         Stage("metrics", ["metrics", "goals.h5", "--metrics", "ssim,psnr", "--out", "metrics.json", "--force"],
@@ -184,7 +190,7 @@ def plan(cfg: DemoConfig) -> list[Stage]:
             ("gevrm", ("train-policy", "train-planner")),
         ):
             stages.append(
-                _eval_stage(cfg, f"{name}-{cfg.heldout_scene.lower()}", f"{name}.yaml", cfg.heldout_scene, after,
+                _eval_stage(cfg, f"{name}-{cfg.heldout_scene.lower()}", recipe_file(name), cfg.heldout_scene, after,
                             description=f"{name} on held-out scene {cfg.heldout_scene}", cpus=both)
             )  # fmt: skip
     return stages + (table_stages(cfg, r) if cfg.tables else [])
@@ -220,21 +226,21 @@ def goal_quality_stages(cfg: DemoConfig) -> list[Stage]:
     return stages
 
 
-def write_gevrm_yaml(run_dir: Path, name: str = "gevrm", policy: str = "policy", **settings: Any) -> Path:
-    """The closed-loop settings `gevrm eval --policy gevrm` reads (Algorithm 1, paper test hyperparameters).
+def write_eval_recipe(run_dir: Path, name: str = "gevrm", policy: str = "policy", **settings: Any) -> Path:
+    """The eval recipe `gevrm eval --recipe` reads for arm ``name``: a ``policy:`` block with the gevrm
+    policy run ``policy`` and its closed-loop settings (Algorithm 1, paper test hyperparameters), the
+    planner only under goals: planner.
 
     Rewritten only when its text changes, so an unchanged file keeps its stages' cache keys."""
     import yaml
 
-    p = run_dir / f"{name}.yaml"
-    body = {
-        "checkpoint": str(run_dir / policy / "checkpoints" / "last"),
-        "planner": str(run_dir / "planner" / "checkpoints" / "last"),
-        "goals": "planner",
-        **DEMO_AGENT,
-        **settings,
-    }
-    text = yaml.safe_dump(body, sort_keys=False)
+    p = run_dir / recipe_file(name)
+    settings = {"goals": "planner", **DEMO_AGENT, **settings}
+    block: dict[str, Any] = {"name": "gevrm", "checkpoint": str(run_dir / policy / "checkpoints" / "last"),
+                             "goals": settings.pop("goals")}  # fmt: skip
+    if block["goals"] == "planner":  # a planner under other goals is refused (GevrmPolicyConfig)
+        block["planner"] = str(run_dir / "planner" / "checkpoints" / "last")
+    text = yaml.safe_dump({"policy": {**block, **settings}}, sort_keys=False)
     if not p.exists() or p.read_text() != text:
         p.write_text(text)
     return p
@@ -259,7 +265,7 @@ DEMO_AGENT: dict[str, Any] = {
 # not the visual policy, whose arms execute each chunk's first action (bench/README.md §2.10).
 STATE_AGENT: dict[str, Any] = {"goals": "oracle", "ensemble": 0.1}  # no images: no goals are used
 
-# Policies of the paper's Table 2/3 on the embedded benchmark: (eval name, yaml settings, policy run).
+# Policies of the paper's Table 2/3 on the embedded benchmark: eval name: (policy settings, policy run).
 TABLE_POLICIES = {
     "gevrm": ({}, "policy"),
     "oracle-goals": ({"goals": "oracle"}, "policy"),
@@ -307,22 +313,19 @@ def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
         )  # fmt: skip
     for name, run_name, _ in ablations:
         after = (f"train-{run_name.replace('_', '-')}", "train-planner")
-        stages.append(_eval_stage(cfg, name, f"{name}.yaml", cfg.eval_scene, after, arms, cpus=both))
+        stages.append(_eval_stage(cfg, name, recipe_file(name), cfg.eval_scene, after, arms, cpus=both))
     sweep_arm = "none" if cfg.quick else SWEEP_ARM
     up = ("train-policy", "train-planner")
-    for steps in TABLE6_STEPS:
-        stages.append(
-            _eval_stage(cfg, f"steps-{steps}", f"steps-{steps}.yaml", cfg.eval_scene, up, sweep_arm)
-        )
-    for k in TABLE7_CHUNKS:
-        stages.append(_eval_stage(cfg, f"chunk-{k}", f"chunk-{k}.yaml", cfg.eval_scene, up, sweep_arm))
+    for name in [f"steps-{steps}" for steps in TABLE6_STEPS] + [f"chunk-{k}" for k in TABLE7_CHUNKS]:
+        stages.append(_eval_stage(cfg, name, recipe_file(name), cfg.eval_scene, up, sweep_arm))
     return stages
 
 
-def write_table_yamls(run_dir: Path) -> None:
+def write_table_recipes(run_dir: Path) -> None:
+    """The eval recipes of :func:`table_stages`: the Table 2/3 policies and the Table 6/7 sweeps."""
     for name, (settings, policy) in TABLE_POLICIES.items():
-        write_gevrm_yaml(run_dir, name, policy, **settings)
+        write_eval_recipe(run_dir, name, policy, **settings)
     for steps in TABLE6_STEPS:
-        write_gevrm_yaml(run_dir, f"steps-{steps}", planner_steps=steps)
+        write_eval_recipe(run_dir, f"steps-{steps}", planner_steps=steps)
     for k in TABLE7_CHUNKS:
-        write_gevrm_yaml(run_dir, f"chunk-{k}", action_chunk=k)
+        write_eval_recipe(run_dir, f"chunk-{k}", action_chunk=k)

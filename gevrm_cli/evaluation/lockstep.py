@@ -146,7 +146,7 @@ def run_units(cfg: Any, units: Sequence[tuple[str, int]], on_result: Callable[[d
 
     key = config_key(cfg)
     primary = load_policy(cfg.policy, cfg.checkpoint, cfg.device, cfg.action_chunk, cfg.policy_options)
-    ident = policy_identity(primary, cfg.policy, cfg.checkpoint)
+    ident = policy_identity(primary, cfg.policy, cfg.checkpoint, cfg.policy_options)
     k = max(1, min(cfg.envs_per_worker, len(units)))
     batcher = _Batcher(k)
     feed: Iterator[tuple[str, int]] = iter(list(units))

@@ -190,6 +190,18 @@ def load_policy(
     return _check_policy(cls(**kwargs), name)
 
 
+def agent_yaml_notice(checkpoint: str | None) -> str | None:
+    """The one-line deprecation notice for a gevrm agent YAML given as ``--checkpoint`` (None otherwise):
+    its fields belong in an eval recipe's ``policy:`` block or in ``--set policy.<field>=...``."""
+    if not checkpoint or Path(checkpoint).suffix not in (".yaml", ".yml"):
+        return None
+    return (
+        f"--checkpoint {checkpoint}: an agent YAML as --checkpoint is deprecated; move its fields under an "
+        "eval recipe's policy: block (name: gevrm, checkpoint: the policy folder, goals, planner, ...) and "
+        "run gevrm eval --recipe eval.yaml, or pass them as --set policy.<field>=..."
+    )
+
+
 def checkpoint_sha256(checkpoint: str | None) -> str | None:
     """SHA-256 of a checkpoint file, or of ``model.safetensors`` (else all files) in a checkpoint folder."""
     from gevrm_cli.utils import sha256_file
@@ -239,31 +251,38 @@ def _sha256_cached(file: Path) -> str:
     return _SHA_CACHE[key]
 
 
-def checkpoint_weights(checkpoint: str | None) -> dict[str, dict[str, str]] | None:
-    """The ``model.safetensors`` a checkpoint runs, each with its sha256: for a gevrm YAML the policy
-    (``checkpoint:``) and, with goals=planner, the planner it names (paths relative to the YAML as
-    policies.gevrm.factory.load_agent_config reads them); for a checkpoint folder its own weights. None when there are none."""
+def checkpoint_weights(
+    checkpoint: str | None, options: dict[str, Any] | None = None
+) -> dict[str, dict[str, str]] | None:
+    """The ``model.safetensors`` a checkpoint runs, each with its sha256: the policy (a checkpoint
+    folder, or a gevrm YAML's ``checkpoint:``) and, with goals=planner, the planner named by the YAML or
+    by ``options`` (gevrm's ``policy:`` settings, over the YAML's; paths relative to the YAML as
+    policies.gevrm.factory.load_agent_config reads them). None when there are none."""
     if not checkpoint:
         return None
     path = Path(checkpoint)
-    roles: dict[str, Path] = {}
-    if path.suffix in (".yaml", ".yml") and path.is_file():
+    is_yaml = path.suffix in (".yaml", ".yml") and path.is_file()
+    if is_yaml:
         import yaml
 
         body = yaml.safe_load(path.read_text()) or {}
         if not isinstance(body, dict):
             return None
-
-        def near(p: str) -> Path:
-            q = Path(p)
-            return path.parent / q if not q.is_absolute() and not q.exists() else q
-
-        if body.get("checkpoint"):
-            roles["policy"] = near(str(body["checkpoint"]))
-        if body.get("planner") and body.get("goals", "planner") == "planner":
-            roles["planner"] = near(str(body["planner"]))
     elif path.exists():
-        roles["policy"] = path
+        body = {"checkpoint": checkpoint, "goals": "oracle"}  # a folder runs oracle goals unless options say
+    else:
+        return None
+    body = {**body, **(options or {})}
+
+    def near(p: str) -> Path:
+        q = Path(p)
+        return path.parent / q if is_yaml and not q.is_absolute() and not q.exists() else q
+
+    roles: dict[str, Path] = {}
+    if body.get("checkpoint"):
+        roles["policy"] = near(str(body["checkpoint"]))
+    if body.get("planner") and body.get("goals", "planner") == "planner":
+        roles["planner"] = near(str(body["planner"]))
     out = {}
     for role, p in roles.items():
         file = _weights_file(p)
@@ -272,8 +291,11 @@ def checkpoint_weights(checkpoint: str | None) -> dict[str, dict[str, str]] | No
     return out or None
 
 
-def policy_identity(policy: Any, name: str, checkpoint: str | None) -> dict[str, Any]:
-    """What ran: the name, the class, the checkpoint path and its hash, plus the policy's own describe()."""
+def policy_identity(
+    policy: Any, name: str, checkpoint: str | None, options: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """What ran: the name, the class, the checkpoint path and its hash, plus the policy's own describe()
+    (``options``: gevrm's ``policy:`` settings, which may name the planner)."""
     ident: dict[str, Any] = {"name": name, "class": f"{type(policy).__module__}.{type(policy).__qualname__}"}
     describe = getattr(policy, "describe", None)
     if callable(describe):
@@ -281,7 +303,7 @@ def policy_identity(policy: Any, name: str, checkpoint: str | None) -> dict[str,
         ident["name"] = name
     ident["checkpoint"] = checkpoint
     ident["checkpoint_sha256"] = checkpoint_sha256(checkpoint)
-    ident["weights"] = checkpoint_weights(checkpoint)  # a YAML's hash alone misses retrained weights
+    ident["weights"] = checkpoint_weights(checkpoint, options)  # a YAML's hash alone misses retrained weights
     plan = algorithm1_record(policy)
     if plan is not None:
         ident["algorithm1"] = plan

@@ -212,7 +212,7 @@ def _meta(cfg: EvalConfig, chains: list[int], recs: list[dict[str, Any]]) -> dic
         "name": cfg.policy,
         "checkpoint": cfg.checkpoint,
         "checkpoint_sha256": checkpoint_sha256(cfg.checkpoint),
-        "weights": checkpoint_weights(cfg.checkpoint),
+        "weights": checkpoint_weights(cfg.checkpoint, cfg.policy_options),
     }
     return {
         **run_metadata(),

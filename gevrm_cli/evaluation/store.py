@@ -50,7 +50,7 @@ def weights_sha256(cfg: EvalConfig) -> dict[str, str] | None:
     """{role: sha256} of the weights the checkpoint runs (policy, planner): resume is keyed on them."""
     from gevrm_cli.evaluation.policy_loader import checkpoint_weights
 
-    w = checkpoint_weights(cfg.checkpoint)
+    w = checkpoint_weights(cfg.checkpoint, cfg.policy_options)
     return {role: v["sha256"] for role, v in w.items()} if w else None
 
 

@@ -131,7 +131,7 @@ class Worker:
                 cfg.policy, cfg.checkpoint, cfg.device, cfg.action_chunk, cfg.policy_options
             )
             # hashes the checkpoint: once per process
-            self.policy_id = policy_identity(self.policy, cfg.policy, cfg.checkpoint)
+            self.policy_id = policy_identity(self.policy, cfg.policy, cfg.checkpoint, cfg.policy_options)
         if self.env is None:
             self.env = make_env(cfg)
 

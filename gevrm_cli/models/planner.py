@@ -316,6 +316,7 @@ class Planner(nn.Module):
         generator: torch.Generator | Sequence[torch.Generator] | None = None,
         fps: float | None = None,
         on_step: Callable[[int, int], None] | None = None,
+        frames: Sequence[int] | None = None,
     ) -> torch.Tensor:
         """Predict a clip of ``num_frames`` frames that starts with ``cond_frames``.
 
@@ -329,9 +330,11 @@ class Planner(nn.Module):
                 clip (a list) makes clip i what a one-clip call with generator i gives, up to float
                 rounding of the batched networks (closed-loop planning for several envs at once).
             on_step: ``on_step(done, steps)`` after each sampler step (for a caller's progress bar).
+            frames: decode only these frames of the clip (the closed loop reads one of 17 with
+                goal_select=final); None: all of them.
 
         Returns:
-            (B, num_frames, H, W, 3) uint8 on the CPU.
+            (B, num_frames or len(frames), H, W, 3) uint8 on the CPU.
         """
         x = frames_to_pixels(cond_frames).to(self.device)
         b, _, tc, H, W = x.shape
@@ -361,5 +364,7 @@ class Planner(nn.Module):
         )  # fmt: skip
         # on CPU one clip at a time: 8 clips at once decoded 1.6x slower per clip (bench/README.md)
         if self.device.type == "cpu" and b > 1:
-            return torch.cat([pixels_to_frames(self.vae.decode(z[i : i + 1], num_frames)) for i in range(b)])
-        return pixels_to_frames(self.vae.decode(z, num_frames)).cpu()
+            return torch.cat(
+                [pixels_to_frames(self.vae.decode(z[i : i + 1], num_frames, frames)) for i in range(b)]
+            )
+        return pixels_to_frames(self.vae.decode(z, num_frames, frames)).cpu()

@@ -24,6 +24,7 @@ Frame arithmetic (docs/opensora.md §2.2): ``latent_frames(T) = 5·(T // 17) + c
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -376,8 +377,10 @@ class VideoAutoencoder(nn.Module):
         z = torch.cat(zs, dim=2)
         return (z - self.shift) / self.scale
 
-    def decode(self, z: torch.Tensor, num_frames: int) -> torch.Tensor:
-        """Normalised latents (B, 4, T_lat, h, w) -> pixels (B, 3, num_frames, H, W)."""
+    def decode(self, z: torch.Tensor, num_frames: int, frames: Sequence[int] | None = None) -> torch.Tensor:
+        """Normalised latents (B, 4, T_lat, h, w) -> pixels (B, 3, num_frames, H, W); with ``frames``
+        only those pixel frames (B, 3, len(frames), H, W): the 2D decoder runs per frame, so a caller
+        that reads one frame of a plan skips the rest."""
         expected = self.latent_frames(num_frames)
         if z.shape[2] != expected:
             raise ValueError(
@@ -390,7 +393,8 @@ class VideoAutoencoder(nn.Module):
             n = min(self.cfg.micro_frame_size, remaining)
             xs.append(self.temporal_vae.decode(z[:, :, i : i + mz], num_frames=n))
             remaining -= self.cfg.micro_frame_size
-        return self.spatial_vae.decode(torch.cat(xs, dim=2))
+        x = torch.cat(xs, dim=2)
+        return self.spatial_vae.decode(x if frames is None else x[:, :, list(frames)])
 
     def forward(
         self, x: torch.Tensor, generator: torch.Generator | None = None

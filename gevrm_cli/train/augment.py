@@ -9,6 +9,8 @@ import math
 import torch
 import torch.nn.functional as F
 
+from gevrm_cli.policies.gevrm.configuration import LOWDIM_DIMS, PolicyModelConfig
+
 
 @dataclasses.dataclass
 class AugmentConfig:
@@ -28,6 +30,9 @@ class AugmentConfig:
     """Saturation factor range."""
     hue: float = 0.1
     """Hue shift in [-h, h] (fraction of a full turn)."""
+    lowdim_noise: float = 0.0
+    """Gaussian noise on the lowdim inputs, in units of each input's dataset std (robomimic-style
+    observation noise; the task one-hot stays exact)."""
 
 
 def _gray(x: torch.Tensor) -> torch.Tensor:
@@ -86,3 +91,16 @@ def augment_pair(
 
 
 __all__ = ["AugmentConfig", "augment_pair"]
+
+
+def lowdim_noise_scale(cfg: PolicyModelConfig, lowdim: torch.Tensor) -> torch.Tensor:
+    """Per-dimension std of the lowdim vector (``cfg.lowdim_std``), 0 on the task one-hot: observation
+    noise must not change the task."""
+    std = torch.tensor(cfg.lowdim_std or [1.0] * lowdim.shape[-1], dtype=lowdim.dtype, device=lowdim.device)
+    at = 0
+    for key in cfg.lowdim:
+        width = LOWDIM_DIMS[key]
+        if key == "task":
+            std[at : at + width] = 0.0
+        at += width
+    return std

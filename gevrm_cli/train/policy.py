@@ -35,14 +35,16 @@ from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig
 from gevrm_cli.policies.gevrm.factory import build_policy_model
 from gevrm_cli.policies.gevrm.modeling import (
     GoalConditionedPolicy,
+    block_offsets,
     lowdim_vector,
     robot_delta,
     robot_features,
     scene_features,
 )
 from gevrm_cli.progress import Progress
-from gevrm_cli.train.augment import AugmentConfig, augment_pair
+from gevrm_cli.train.augment import AugmentConfig, augment_pair, lowdim_noise_scale
 from gevrm_cli.train.config import TrainConfig, TrainResult
+from gevrm_cli.train.goal_recon import GoalReconConfig, goal_rows, reconstruct_goals
 from gevrm_cli.train.policy_val import action_error, heldout_batch
 from gevrm_cli.train.trainer import train
 
@@ -67,6 +69,9 @@ class PolicyDataConfig:
     """Train on the first N episodes only (learning curves against the number of demonstrations)."""
     augment: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
     """Training augmentations."""
+    goal_recon: GoalReconConfig = dataclasses.field(default_factory=GoalReconConfig)
+    """Replace a fraction of the goals by the planner VAE's reconstruction (train/goal_recon.py):
+    what planner goals look like in the closed loop. Needs goal.mode=last."""
 
 
 @dataclasses.dataclass
@@ -137,17 +142,25 @@ class PolicyDataset(torch.utils.data.Dataset):
                 raise DatasetFormatError(path, f"no action key {cfg.action_key!r} (has: {', '.join(f.keys)})")
             self.stats = f.stats.get(cfg.action_key, {})
             for key in lowdim:
-                src = LOWDIM_SOURCE.get(key)
-                if src is not None and src not in f.keys:
-                    raise DatasetFormatError(
-                        path, f"lowdim input {key} needs per-frame {src!r} (has: {', '.join(f.keys)})"
-                    )
+                for src in LOWDIM_SOURCE.get(key, ()):
+                    if src not in f.keys:
+                        raise DatasetFormatError(
+                            path, f"lowdim input {key} needs per-frame {src!r} (has: {', '.join(f.keys)})"
+                        )
         if "task" in lowdim and not cfg.lang_only:
             raise ConfigError("model.lowdim", "task", "the task input needs dataset.lang_only=true")
         self.path, self.cfg, self.horizon, self.resample_goals = Path(path), cfg, horizon, resample_goals
         self.lowdim, self.images = list(lowdim), images
         self._actions: np.ndarray | None = None
         self._low: dict[str, np.ndarray] | None = None
+        self._recon: np.ndarray | None = None  # (N, 3, S, S) uint8 reconstructed goals
+        self._recon_of: dict[int, int] = {}  # goal row -> index into _recon
+        self._recon_prob = 0.0
+
+    def use_reconstructed_goals(self, rows: np.ndarray, frames: np.ndarray, prob: float) -> None:
+        """Show ``frames[i]`` instead of goal row ``rows[i]`` with probability ``prob`` per sample."""
+        self._recon, self._recon_prob = frames, float(prob)
+        self._recon_of = {int(r): k for k, r in enumerate(rows)}
 
     def __len__(self) -> int:
         return len(self.windows)
@@ -160,7 +173,7 @@ class PolicyDataset(torch.utils.data.Dataset):
 
     def _lowdim_arrays(self) -> dict[str, np.ndarray]:
         if self._low is None:
-            keys = {LOWDIM_SOURCE[k] for k in self.lowdim if k in LOWDIM_SOURCE}
+            keys = {src for k in self.lowdim for src in LOWDIM_SOURCE.get(k, ())}
             with GevrmFile(self.path) as f:
                 self._low = {k: np.asarray(f.read(k), dtype=np.float32) for k in keys}
         return self._low
@@ -202,6 +215,8 @@ class PolicyDataset(torch.utils.data.Dataset):
                 x[self._starts(len(x))] = 0.0
             elif key == "robot_obs":
                 x = robot_features(low["robot_obs"])
+            elif key == "block_offsets":
+                x = block_offsets(low["robot_obs"], low["scene_obs"])
             else:
                 x = scene_features(low["scene_obs"])
             means += x.mean(0).tolist()
@@ -225,9 +240,14 @@ class PolicyDataset(torch.utils.data.Dataset):
         idx = np.minimum(np.arange(row, row + self.horizon), end - 1)
         cam = self.cfg.camera
         none = torch.zeros(0, dtype=torch.uint8)
+        goal = w[f"goal.{cam}"] if self.images else none  # uint8 (3, S, S)
+        k = self._recon_of.get(row + int(w["goal_offset"]))
+        # torch's generator (seeded and restored by the trainer) decides, so resume is exact
+        if self._recon is not None and k is not None and float(torch.rand(())) < self._recon_prob:
+            goal = torch.from_numpy(self._recon[k])
         out = {
             "obs": w[cam][0] if self.images else none,  # uint8 (3, S, S)
-            "goal": w[f"goal.{cam}"] if self.images else none,  # uint8 (3, S, S)
+            "goal": goal,
             "actions": torch.from_numpy(self._all_actions()[idx]),  # (H, A)
             "episode": ep,
             "row": row,
@@ -240,8 +260,13 @@ class PolicyDataset(torch.utils.data.Dataset):
         return out
 
 
-LOWDIM_SOURCE = {"robot_obs": "robot_obs", "robot_delta": "robot_obs", "scene_obs": "scene_obs"}
-"""The per-frame dataset key each lowdim input is computed from (task comes from the language window)."""
+LOWDIM_SOURCE = {
+    "robot_obs": ("robot_obs",),
+    "robot_delta": ("robot_obs",),
+    "scene_obs": ("scene_obs",),
+    "block_offsets": ("robot_obs", "scene_obs"),
+}
+"""The per-frame dataset keys each lowdim input is computed from (task comes from the language window)."""
 
 
 def make_loss(aug: AugmentConfig):
@@ -253,6 +278,10 @@ def make_loss(aug: AugmentConfig):
             if aug.enabled:
                 obs, goal = augment_pair(obs, goal, aug)
         lowdim = batch.get("lowdim")
+        if lowdim is not None and aug.enabled and aug.lowdim_noise > 0:
+            lowdim = lowdim + aug.lowdim_noise * torch.randn_like(lowdim) * lowdim_noise_scale(
+                getattr(model, "module", model).config, lowdim
+            )
         loss, info = model(obs, goal, batch["actions"].float(), lowdim=lowdim)  # forward = J (DDP hooks run)
         return loss, {k: float(v) for k, v in info.items()}
 
@@ -366,6 +395,13 @@ def train_policy(cfg: PolicyTrainConfig, progress: Progress | None = None) -> Tr
         raise ConfigError("val_samples", cfg.val_samples, "must be >= 1 with --val-data")
     torch.manual_seed(cfg.train.seed)  # model init is part of the run's seed
     data = _dataset(cfg, cfg.data, cfg.dataset)
+    recon = cfg.dataset.goal_recon
+    if recon.vae and recon.prob > 0 and cfg.model.uses_images:
+        rows, firsts = goal_rows(data.windows, recon.vae)
+        frames = reconstruct_goals(
+            cfg.data, cfg.dataset.camera, rows, firsts, cfg.model.image_size, recon, progress
+        )
+        data.use_reconstructed_goals(rows, frames, recon.prob)
     with GevrmFile(cfg.data) as f:
         action_space = dict(f.attrs.get("action_space") or {})
         source_format = f.attrs.get("source_format")

@@ -15,6 +15,7 @@ import dataclasses
 import logging
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -48,6 +49,12 @@ class VAELossConfig:
     directly). Gives a from-scratch spatial VAE a direct gradient path: without it the randomly
     initialised temporal VAE sits between encoder and decoder and the decoder learns to ignore its
     latents (outputs the mean frame). Open-Sora instead starts from a pretrained 2D VAE."""
+    foreground_weight: float = 0.0
+    """Extra L1 weight on pixels that differ from the dataset's median frame by more than
+    ``foreground_threshold`` (blocks, arm, drawer: a few percent of a frame, which a small VAE
+    otherwise leaves out). 0 = plain L1."""
+    foreground_threshold: float = 0.1
+    """Largest channel difference from the median frame (pixels in [-1, 1]) that still counts as background."""
     sample_posterior: bool = True
     """Decode posterior samples (Open-Sora) or the posterior means (a deterministic autoencoder that
     learns faster from scratch; the KL term still shapes the variances)."""
@@ -125,17 +132,34 @@ def _lpips(weights: str) -> torch.nn.Module:
     return model.eval()
 
 
-def make_loss(cfg: VAELossConfig, perceptual: torch.nn.Module | None = None):
-    """loss_fn(model, batch) for the Trainer."""
+def median_frame(clips: VideoClips, samples: int = 64) -> torch.Tensor:
+    """(3, H, W) per-pixel median of the frames of ``samples`` clips spread over the dataset."""
+    idx = np.linspace(0, len(clips) - 1, min(samples, len(clips))).round().astype(int)
+    frames = torch.cat([clips[int(i)]["video"].float().permute(1, 0, 2, 3) for i in idx])  # (N, 3, H, W)
+    return frames.median(dim=0).values
+
+
+def make_loss(
+    cfg: VAELossConfig, perceptual: torch.nn.Module | None = None, median: torch.Tensor | None = None
+):
+    """loss_fn(model, batch) for the Trainer; ``median`` (3, H, W) enables the foreground weight."""
+
+    def l1(rec: torch.Tensor, x: torch.Tensor, w: torch.Tensor | None) -> torch.Tensor:
+        err = (rec.float() - x.float()).abs()
+        return err.mean() if w is None else (err * w).mean() / w.mean()
 
     def loss_fn(model: torch.nn.Module, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         x = batch["video"]
+        w = None
+        if median is not None and cfg.foreground_weight > 0:  # x: (B, 3, T, H, W)
+            fg = (x.float() - median.to(x.device)[None, :, None]).abs().amax(1, keepdim=True)
+            w = 1.0 + cfg.foreground_weight * (fg > cfg.foreground_threshold).float()
         out = model(x, sample=cfg.sample_posterior, spatial=cfg.spatial_weight > 0)
-        rec = F.l1_loss(out["recon"].float(), x.float())
+        rec = l1(out["recon"], x, w)
         loss = rec + cfg.kl_weight * out["kl"]
         info = {"l1": float(rec.detach()), "kl": float(out["kl"].detach())}
         if cfg.spatial_weight > 0:
-            rec2d = F.l1_loss(out["recon_spatial"].float(), x.float())
+            rec2d = l1(out["recon_spatial"], x, w)
             loss = loss + cfg.spatial_weight * rec2d
             info["l1_spatial"] = float(rec2d.detach())
         if cfg.latent_weight > 0:
@@ -193,10 +217,11 @@ def train_vae(cfg: VAETrainConfig, progress: Progress | None = None) -> TrainRes
     vae, model_cfg = build_vae(cfg)
     clips = VideoClips(cfg.data, cfg.clips)
     perceptual = _lpips(cfg.loss.lpips_weights) if cfg.loss.perceptual_weight > 0 else None
+    median = median_frame(clips) if cfg.loss.foreground_weight > 0 else None
     stage = {**to_dict(dataclasses.replace(cfg, model=model_cfg)), "kind": "vae"}
     return train(
         vae,
-        make_loss(cfg.loss, perceptual),
+        make_loss(cfg.loss, perceptual, median),
         clips,
         cfg.train,
         config=stage,

@@ -12,7 +12,7 @@
 # into runs/calvin/planner/text_cache.safetensors before step 1; the other ranks, --resume and
 # `gevrm eval` read that file and never load T5 (planner.text.device / dtype say where it would run).
 # Condition frames: Open-Sora's condition_frame_length counts LATENT frames; we read the paper's "5"
-# as 5 pixel frames = 2 latents (masks.condition_latents below; gevrm.yaml condition_frames: 5).
+# as 5 pixel frames = 2 latents (masks.condition_latents below; eval.yaml policy.condition_frames: 5).
 # Start from the released Open-Sora v1.2 weights (as GEVRM does), loaded strictly; the run's config.json
 # ("pretrained") and log say what was loaded, with each file's sha256:
 #   --set model.stdit_init=/weights/OpenSora-STDiT-v3 --set model.vae_init=/weights/OpenSora-VAE-v1.2  (instead of --vae)

@@ -36,6 +36,48 @@ def test_demo_budgets_and_the_paper_sweeps_on_the_noise_arm() -> None:
         DemoConfig(budget="huge")
 
 
+def test_demo_evals_run_eval_recipes_with_a_policy_block(tmp_path: Path) -> None:
+    """Every gevrm eval stage is `gevrm eval --recipe R` (no agent YAML as --checkpoint); R's `policy:`
+    block names the planner only for planner goals and is rewritten only when its text changes."""
+    import os
+
+    from gevrm_cli.config import load_config
+    from gevrm_cli.demo import DemoConfig, plan
+    from gevrm_cli.demo.plan import STATE_AGENT, write_eval_recipe, write_table_recipes
+    from gevrm_cli.evaluation.config import EvalConfig, policy_block
+    from gevrm_cli.policies.gevrm.factory import load_agent_config
+
+    run_dir = tmp_path.resolve()
+    write_eval_recipe(run_dir)
+    write_eval_recipe(run_dir, "oracle-goals", goals="oracle")
+    write_eval_recipe(run_dir, "state", "policy_state", **STATE_AGENT)
+    write_table_recipes(run_dir)
+    evals = [s for s in plan(DemoConfig(out=run_dir, budget="long", tables=True)) if s.argv[0] == "eval"]
+    assert len(evals) > 10
+    for stage in evals:
+        if "--policy" in stage.argv:
+            assert stage.name == "eval-expert" and stage.argv[stage.argv.index("--policy") + 1] == "expert"
+            continue
+        assert "--checkpoint" not in stage.argv, stage.argv
+        recipe = stage.argv[stage.argv.index("--recipe") + 1]
+        assert stage.inputs == (recipe,)  # its bytes are in the stage's cache key
+        cfg = load_config(EvalConfig, run_dir / recipe, normalize=policy_block, device="cpu")
+        agent = load_agent_config(cfg.checkpoint, overrides=cfg.policy_options)  # valid as eval reads it
+        assert cfg.policy == "gevrm" and ("planner" in cfg.policy_options) == (agent.goals == "planner")
+    oracle = load_config(EvalConfig, run_dir / "eval-oracle-goals.yaml", normalize=policy_block, device="cpu")
+    assert oracle.policy_options["goals"] == "oracle" and "planner" not in oracle.policy_options
+    steps = load_config(EvalConfig, run_dir / "eval-steps-10.yaml", normalize=policy_block, device="cpu")
+    assert steps.policy_options["planner_steps"] == 10
+    assert steps.checkpoint == str(run_dir / "policy" / "checkpoints" / "last")
+
+    path = run_dir / "eval-gevrm.yaml"
+    os.utime(path, ns=(1, 1))
+    write_eval_recipe(run_dir)  # same text: the file (and so the stage's cache key) is untouched
+    assert path.stat().st_mtime_ns == 1
+    write_eval_recipe(run_dir, replan_every=10)
+    assert path.stat().st_mtime_ns != 1 and "replan_every: 10" in path.read_text()
+
+
 @pytest.mark.slow
 def test_quick_demo_artifacts_and_reuse(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "demo"

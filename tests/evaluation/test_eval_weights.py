@@ -59,9 +59,7 @@ def test_records_of_other_weights_are_never_reused(tmp_path: Path) -> None:
 
     _save(tmp_path / "policy", 0.0)
     yaml = tmp_path / "oracle.yaml"
-    yaml.write_text(
-        "checkpoint: policy\nplanner: planner\ngoals: oracle\n"
-    )  # no planner runs: not keyed on it
+    yaml.write_text("checkpoint: policy\ngoals: oracle\n")  # no planner runs: not keyed on one beside it
     before = config_key(_cfg(tmp_path / "e", yaml))
     _save(tmp_path / "planner", 5.0)
     assert config_key(_cfg(tmp_path / "e", yaml)) == before

@@ -71,14 +71,17 @@ class FakePlanner:
     def __init__(self) -> None:
         self.calls: list[tuple[np.ndarray, list[str], int]] = []
 
-    def generate(self, cond_frames, instructions, num_frames, steps=None, cfg_scale=None, generator=None):
+    def generate(
+        self, cond_frames, instructions, num_frames, steps=None, cfg_scale=None, generator=None, frames=None
+    ):
         cond = np.asarray(cond_frames)
         self.calls.append((cond.copy(), list(instructions), num_frames))
+        self.frames = frames
         b, _, h, w, _ = cond.shape
         clip = np.zeros((b, num_frames, h, w, 3), np.uint8)
         for j in range(num_frames):
             clip[:, j] = 4 * j
-        return torch.from_numpy(clip)
+        return torch.from_numpy(clip if frames is None else clip[:, list(frames)])
 
 
 def planned(model, cfg: GevrmPolicyConfig, planner) -> GevrmPolicy:
@@ -147,6 +150,23 @@ def test_goal_select_picks_the_documented_frame_of_each_plan(select, expected):
     assert [_goal_index(m, 5) for m in model.goal_means] == expected
     assert pol.n_plans == 2 and pol.n_clamped == 0
     assert pol.describe()["goal_select"] == select
+    assert planner.frames == ([16] if select == "final" else None)  # final decodes only the frame it reads
+
+
+@pytest.mark.parametrize("select", ["final", "next"])
+def test_goal_residual_adds_the_plans_change_to_the_real_current_frame(select):
+    # FakePlanner decodes frame j as 4·j: the current frame (index 4) as 16, the plan's last as 64
+    model, planner = ScriptedModel(tiny_model_config(horizon=1)), FakePlanner()
+    cfg = GevrmPolicyConfig(
+        replan_every=4, goal_select=select, condition_frames=5, goal_frames=17, goal_residual=True
+    )
+    pol = planned(model, cfg, planner)
+    pol.step(_obs(10), "a")
+    assert planner.frames == ([4, 16] if select == "final" else None)
+    step = 16 if select == "final" else 5  # the goal frame's index in the clip
+    assert round(model.goal_means[0] * 255) == 10 + 4 * step - 16
+    with pytest.raises(ValueError, match="goal_residual"):
+        GevrmPolicyConfig(goals="oracle", goal_residual=True)
 
 
 def test_goal_select_is_validated():

@@ -36,6 +36,17 @@ def test_generate_shapes_dtype_and_seed(planner: Planner) -> None:
     assert floats.shape == (1, 5, 32, 32, 3)
 
 
+def test_generate_decodes_only_the_requested_frames(planner: Planner) -> None:
+    obs = np.random.default_rng(2).integers(0, 256, (2, 1, 32, 32, 3), dtype=np.uint8)
+    kw = dict(num_frames=5, steps=2, cfg_scale=3.0)
+    full = planner.generate(obs, ["a", "b"], generator=torch.Generator().manual_seed(0), **kw)
+    last = planner.generate(obs, ["a", "b"], generator=torch.Generator().manual_seed(0), frames=[4], **kw)
+    some = planner.generate(obs, ["a", "b"], generator=torch.Generator().manual_seed(0), frames=[1, 3], **kw)
+    assert last.shape == (2, 1, 32, 32, 3) and some.shape == (2, 2, 32, 32, 3)
+    assert (last.int() - full[:, 4:].int()).abs().max() <= 1  # per-frame 2D decode: same pixels
+    assert (some.int() - full[:, [1, 3]].int()).abs().max() <= 1
+
+
 def test_one_generator_per_clip_gives_each_clip_its_one_clip_result(planner: Planner) -> None:
     """Batched closed-loop planning: clip i of a batch with generators g_0..g_B equals a one-clip call
     with g_i (same noise draws; only float rounding of the batched networks differs)."""

@@ -52,10 +52,13 @@ def test_check_planner_condition_units_and_refusal() -> None:
 
 def test_paper_recipe_plans_51_frames_and_validates() -> None:
     from gevrm_cli.config import load_config
-    from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig
+    from gevrm_cli.evaluation.config import EvalConfig, policy_block
+    from gevrm_cli.policies.gevrm.factory import load_agent_config
     from gevrm_cli.train.planner import PlannerTrainConfig
 
-    c = load_config(GevrmPolicyConfig, "recipes/calvin_abc_d/gevrm.yaml")
+    e = load_config(EvalConfig, "recipes/calvin_abc_d/eval.yaml", normalize=policy_block, device="cpu")
+    c = load_agent_config(e.checkpoint, overrides=e.policy_options)  # what each eval worker runs
+    assert (e.policy, c.goals, c.planner) == ("gevrm", "planner", "runs/calvin/planner/checkpoints/last")
     assert (c.goal_frames, c.condition_frames, c.replan_every) == (51, 5, 20)
     validate_algorithm1(c.goal_frames, c.condition_frames, c.replan_every, c.goal_offset)
     p = load_config(PlannerTrainConfig, "recipes/calvin_abc_d/planner.yaml", data="x.h5")

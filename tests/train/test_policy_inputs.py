@@ -96,6 +96,21 @@ def test_lowdim_vectors_follow_the_documented_layout(state_h5: Path) -> None:
     assert len(mean) == len(std) == 92 and all(s > 0 for s in std) and mean[58:] == [0.0] * 34
 
 
+def test_block_offsets_are_each_block_minus_the_tcp(state_h5: Path) -> None:
+    ds = PolicyDataset(
+        state_h5, PolicyDataConfig(lang_only=True), 4, 16, lowdim=["block_offsets"], images=False
+    )
+    from gevrm_cli.data.reader import GevrmFile
+
+    with GevrmFile(state_h5) as f:
+        robot, scene = f.read("robot_obs"), f.read("scene_obs")
+    v = ds.lowdim_vector(3, 0, "open_drawer")
+    want = np.r_[scene[3, 6:9] - robot[3, :3], scene[3, 12:15] - robot[3, :3], scene[3, 18:21] - robot[3, :3]]
+    np.testing.assert_allclose(v, want, atol=1e-6)
+    mean, std = ds.lowdim_stats()
+    assert len(mean) == 9 and all(s > 0 for s in std)
+
+
 def test_euler_angles_are_continuous_across_plus_minus_pi() -> None:
     a, b = np.zeros(15), np.zeros(15)
     a[3], b[3] = np.pi - 0.005, -np.pi + 0.005  # one pose, two raw values 2π apart
@@ -215,8 +230,10 @@ def test_state_baseline_learns_the_task_to_action_map_and_runs_closed_loop(
         assert a[6] == TASK_ACTION[task][6]
 
 
-def test_the_agent_builds_the_lowdim_vector_training_saw(state_h5: Path) -> None:
-    keys = ["robot_obs", "robot_delta", "scene_obs", "task"]
+@pytest.mark.parametrize(
+    "keys", [["robot_obs", "robot_delta", "scene_obs", "task"], ["robot_obs", "block_offsets", "task"]]
+)
+def test_the_agent_builds_the_lowdim_vector_training_saw(state_h5: Path, keys: list[str]) -> None:
     ds = PolicyDataset(state_h5, PolicyDataConfig(lang_only=True), 4, 16, lowdim=keys, images=False)
     from gevrm_cli.data.reader import GevrmFile
 

@@ -246,3 +246,32 @@ def test_training_does_not_depend_on_the_number_of_loader_workers(tiny_h5, tmp_p
     # trainer's RNG instead, and differs).
     a, b = train(1), train(2)
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_lowdim_noise_perturbs_state_inputs_but_not_the_task_one_hot() -> None:
+    from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig, ScoreNetConfig
+    from gevrm_cli.policies.gevrm.factory import build_policy_model
+    from gevrm_cli.train.augment import AugmentConfig
+    from gevrm_cli.train.policy import make_loss
+
+    keys = ["robot_obs", "task"]
+    cfg = PolicyModelConfig(
+        kind="state", lowdim=keys, lowdim_mean=[0.0] * 52, lowdim_std=[2.0] * 18 + [1.0] * 34,
+        score=ScoreNetConfig(hidden_dim=8, num_blocks=1),
+    )  # fmt: skip
+    model = build_policy_model(cfg)
+    seen = []
+    real_forward = model.forward
+    model.forward = lambda obs, goal, actions, lowdim=None: (
+        seen.append(lowdim),
+        real_forward(obs, goal, actions, lowdim=lowdim),
+    )[1]  # type: ignore[method-assign]
+    low = torch.zeros(256, 52)
+    low[:, 18 + 3] = 1.0
+    batch = {"obs": torch.zeros(0), "goal": torch.zeros(0), "actions": torch.zeros(256, 4, 7), "lowdim": low}
+    make_loss(AugmentConfig(enabled=True, lowdim_noise=0.5))(model, batch)
+    noisy = seen[-1]
+    assert float(noisy[:, :18].std()) == pytest.approx(0.5 * 2.0, rel=0.1)  # in units of each input's std
+    assert torch.equal(noisy[:, 18:], low[:, 18:])
+    make_loss(AugmentConfig(enabled=True))(model, batch)
+    assert torch.equal(seen[-1], low)

@@ -21,16 +21,7 @@ SMALL = [
 
 def test_train_vae_then_planner_cli(tiny_h5: Path, tmp_path: Path, capsys) -> None:
     vae = tmp_path / "vae"
-    base = [
-        "train",
-        "vae",
-        "--recipe",
-        "recipes/minicalvin/vae.yaml",
-        "--data",
-        str(tiny_h5),
-        "--out",
-        str(vae),
-    ]
+    base = ["train", "vae", str(tiny_h5), "--recipe", "recipes/minicalvin/vae.yaml", "--out", str(vae)]
     assert run([*base, *SMALL, "--steps", "2", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["steps"] == 2 and summary["checkpoint"].endswith("00000002")
@@ -39,6 +30,7 @@ def test_train_vae_then_planner_cli(tiny_h5: Path, tmp_path: Path, capsys) -> No
     assert "--resume" in capsys.readouterr().err
 
     planner = tmp_path / "planner"
+    # DATA positional above, the older --data spelling (a hidden alias) here: both train
     pbase = ["train", "planner", "--recipe", "recipes/minicalvin/planner.yaml", "--data", str(tiny_h5)]
     pbase += ["--vae", str(vae), "--out", str(planner), *SMALL]
     pbase += ["--set", "planner.masks.condition_latents=[1]"]  # 5-frame clips are 2 latents: condition 1

@@ -78,3 +78,31 @@ def test_recipe_adds_the_per_frame_loss(tiny_h5: Path) -> None:
     expected = info["l1"] + cfg.loss.spatial_weight * info["l1_spatial"]
     expected += cfg.loss.kl_weight * info["kl"] + cfg.loss.latent_weight * info["latent_mse"]
     assert abs(float(loss) - expected) < 1e-5
+
+
+class _Copy(torch.nn.Module):
+    """A 'VAE' whose reconstruction is a fixed tensor: the loss alone is under test."""
+
+    def __init__(self, rec: torch.Tensor) -> None:
+        super().__init__()
+        self.rec = rec
+
+    def forward(self, x: torch.Tensor, sample: bool = True, spatial: bool = False) -> dict:
+        return {"recon": self.rec, "recon_spatial": self.rec, "kl": torch.tensor(0.0)}
+
+
+def test_foreground_weight_counts_pixels_away_from_the_median_frame_more(tiny_h5: Path) -> None:
+    from gevrm_cli.train.vae import VAELossConfig, make_loss, median_frame
+
+    x = -torch.ones(1, 3, 2, 8, 8)
+    x[..., :2, :2] = 1.0  # a 2x2 "block" on a background equal to the median frame
+    rec = -torch.ones_like(x)  # the block left out: error 2 on 4 of 64 pixels
+    median = -torch.ones(3, 8, 8)
+    plain = make_loss(VAELossConfig(), median=median)(_Copy(rec), {"video": x})[0]
+    weighted = make_loss(VAELossConfig(foreground_weight=10.0), median=median)(_Copy(rec), {"video": x})[0]
+    assert float(plain) == pytest.approx(2 * 4 / 64)
+    assert float(weighted) == pytest.approx(2 * 11 * 4 / (60 + 11 * 4))  # weighted mean of |error|
+
+    clips = VideoClips(tiny_h5, ClipsConfig(frames=3, size=16, stride=5, frame_interval=1, source="episodes"))
+    m = median_frame(clips, samples=8)
+    assert m.shape == (3, 16, 16) and float(m.min()) >= -1 and float(m.max()) <= 1

@@ -65,18 +65,7 @@ def test_cli_two_views_side_by_side(tmp_path: Path) -> None:
     sa = write_embeddings(tmp_path / "sa.npz", gap=8.0)
     nosa = write_embeddings(tmp_path / "nosa.h5", gap=0.0, goal_key="z_goal")  # h5 and the z_goal alias
     rrd = tmp_path / "tsne.rrd"
-    args = [
-        "viz",
-        "tsne",
-        "--embeddings",
-        str(sa),
-        "--embeddings",
-        str(nosa),
-        "--label",
-        "SA",
-        "--label",
-        "no-SA",
-    ]
+    args = ["viz", "tsne", str(sa), str(nosa), "--label", "SA", "--label", "no-SA"]
     assert (
         run([*args, "--iters", "300", "--perplexity", "10", "--save", str(rrd), "--png", str(tmp_path)]) == 0
     )
@@ -94,6 +83,23 @@ def test_cli_two_views_side_by_side(tmp_path: Path) -> None:
     assert summary["SA/method"] == "exact"  # auto, 120 points (current + goal)
     assert summary["SA/current_knn_task_acc"] >= 0.95 > summary["no-SA/current_knn_task_acc"]
     assert Path(summary["png"]).stat().st_size > 1000
+
+
+def test_cli_embeddings_positional_or_old_option(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """EMBEDDINGS... is positional; the older --embeddings (hidden) gives the same views; both is an error."""
+    a, b = write_embeddings(tmp_path / "a.npz", gap=8.0), write_embeddings(tmp_path / "b.npz", gap=0.0)
+    base = ["viz", "tsne", "--iters", "60", "--perplexity", "10"]
+    views = []
+    for i, spelling in enumerate(([str(a), str(b)], ["--embeddings", str(a), "--embeddings", str(b)])):
+        rrd = tmp_path / f"t{i}.rrd"
+        assert run([*base, *spelling, "--save", str(rrd), "--json"]) == 0
+        summary = json.loads(rrd.with_suffix(".json").read_text())
+        views.append({k: v for k, v in summary.items() if k.startswith(("a/", "b/", "tasks"))})
+    assert views[0] == views[1] and "a/method" in views[0] and "b/method" in views[0]
+    capsys.readouterr()
+    assert run([*base, str(a), "--embeddings", str(b), "--save", str(tmp_path / "x.rrd")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--embeddings" in err and "give it once" in err
 
 
 def test_cli_method_choice(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -39,6 +39,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
+from gevrm_cli.policies.gevrm.algorithm1 import parse_goal_select
 from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig
 from gevrm_cli.policies.gevrm.modeling import GoalConditionedPolicy, lowdim_vector, preprocess_images
 
@@ -57,6 +58,7 @@ class GoalPlanner(Protocol):
         steps: int | None = None,
         cfg_scale: float | None = None,
         generator: torch.Generator | Sequence[torch.Generator] | None = None,
+        frames: Sequence[int] | None = None,
     ) -> torch.Tensor: ...
 
 
@@ -149,16 +151,30 @@ class PlannerGoals:
         generator: torch.Generator | list[torch.Generator],
     ) -> list[torch.Tensor]:
         c = self.config
-        clip = self.planner.generate(
-            torch.cat(conds),
-            instructions,
-            c.goal_frames,
-            steps=c.planner_steps,
-            cfg_scale=c.cfg_scale,
-            generator=generator,
+        # goal_select=final reads only the plan's last frame: decode that one (a 1-frame plan), and with
+        # goal_residual the current frame's decoding before it
+        final = parse_goal_select(c.goal_select)[0] == "final"
+        now = c.condition_frames - 1
+        frames = ([now] if c.goal_residual else []) + [c.goal_frames - 1] if final else None
+        clip = torch.as_tensor(
+            self.planner.generate(
+                torch.cat(conds),
+                instructions,
+                c.goal_frames,
+                steps=c.planner_steps,
+                cfg_scale=c.cfg_scale,
+                generator=generator,
+                frames=frames,
+            )
         )
-        clip = torch.as_tensor(clip)[:, c.condition_frames :]  # (B, M, H, W, 3): generated future only
-        return [clip[b] for b in range(clip.shape[0])]
+        decoded_now = clip[:, 0] if final else clip[:, now]
+        # (B, M, H, W, 3): the generated future only (M = 1 with goal_select=final)
+        future = clip[:, -1:] if final else clip[:, c.condition_frames :]
+        if c.goal_residual:
+            current = torch.cat(conds)[:, -1]  # (B, H, W, 3) uint8, the real current frame
+            change = future.int() - decoded_now.int()[:, None]
+            future = (current.int()[:, None] + change).clamp(0, 255).to(torch.uint8)
+        return [future[b] for b in range(future.shape[0])]
 
     def _generator(self, agent_gen: torch.Generator) -> torch.Generator:
         """A generator on the planner's device, seeded from the agent's (one draw per plan)."""
@@ -259,6 +275,7 @@ class GevrmPolicy:
             "planner": c.planner,
             "replan_every": c.replan_every,
             "goal_select": c.goal_select,
+            "goal_residual": c.goal_residual,
             "goal_frames": c.goal_frames,
             "condition_frames": c.condition_frames,
             "condition_unit": "pixel frames",
@@ -356,7 +373,9 @@ class GevrmPolicy:
             keys,
             robot,
             prev,
-            np.asarray(obs["scene_obs"], dtype=np.float64) if "scene_obs" in keys else None,
+            np.asarray(obs["scene_obs"], dtype=np.float64)
+            if {"scene_obs", "block_offsets"} & set(keys)
+            else None,
             self.task_vector(instruction) if "task" in keys else None,  # type: ignore[misc]
         )
         return torch.from_numpy(vec)[None].to(self.device)

@@ -117,8 +117,8 @@ class PolicyModelConfig:
     robot_obs (15-d proprioception, its Euler angles as sin/cos: 18 inputs), robot_delta
     (robot_obs[t] - robot_obs[t-1], first 7 dims: the arm's last move, which exposes the unobserved
     target-pose lag of relative control; zero on the first frame of a subtask), and the privileged
-    scene_obs (24-d, block angles as sin/cos: 33 inputs) and task (one-hot over the 34 CALVIN tasks,
-    from the instruction)."""
+    scene_obs (24-d, block angles as sin/cos: 33 inputs), block_offsets (each block's position minus
+    the TCP's: 9 inputs, privileged) and task (one-hot over the 34 CALVIN tasks, from the instruction)."""
     lowdim_mean: list[float] | None = None
     """Per-dimension mean of the concatenated lowdim vector (training fills it from the dataset)."""
     lowdim_std: list[float] | None = None
@@ -177,7 +177,7 @@ class PolicyModelConfig:
             )
 
 
-LOWDIM_DIMS = {"robot_obs": 18, "robot_delta": 7, "scene_obs": 33, "task": 34}
+LOWDIM_DIMS = {"robot_obs": 18, "robot_delta": 7, "scene_obs": 33, "block_offsets": 9, "task": 34}
 """Size of each lowdim input as the network sees it (CALVIN layouts, docs/calvin.md §1.3, with every Euler
 angle as sin/cos: robot_obs 15 → 18, scene_obs 24 → 33; 34 tasks)."""
 
@@ -221,6 +221,10 @@ class GevrmPolicyConfig:
     """Local step l tracks generated frame l + goal_offset (Algorithm 1: 0), for goal_select=next."""
     goal_select: str = "next"
     """Which frame of a plan is the goal: next | hold | final | offset:k (see ``agent``'s docstring)."""
+    goal_residual: bool = False
+    """Planner goals as the current frame plus the plan's change from it: x_t + (x̂_goal − x̂_t), both
+    decoded by the planner's VAE, so what the VAE cannot draw (small objects) comes from the camera,
+    and only what the plan moves comes from the VAE."""
     ensemble: float | None = None
     """Temporal ensembling weight m (ACT: 0.01; weights exp(-m·i), i = 0 the oldest prediction);
     None executes ``action_chunk`` actions of each chunk open loop. Needs action_chunk = 1."""
@@ -263,6 +267,15 @@ class GevrmPolicyConfig:
         parse_goal_select(self.goal_select)
         if self.ensemble is not None and (self.ensemble < 0 or self.action_chunk != 1):
             raise ValueError(f"ensemble={self.ensemble}: needs ensemble >= 0 and action_chunk=1")
+        if self.goals != "planner":  # no planner runs: a planner setting here would be silently ignored
+            planner_only = ("planner", "t5_path", "text_cache", "text_device", "text_dtype", "planner_steps",
+                            "cfg_scale", "goal_residual")  # fmt: skip
+            given = [k for k in planner_only if getattr(self, k) != self.__dataclass_fields__[k].default]
+            if given:
+                raise ValueError(
+                    f"planner settings under goals: {self.goals} ({', '.join(given)}): they apply only to "
+                    "goals: planner; drop them or set goals: planner"
+                )
         if self.goals == "planner":  # Algorithm 1 must never run past its plan (a clamped goal)
             validate_algorithm1(self.goal_frames, self.condition_frames, self.replan_every, self.goal_offset,
                                 self.goal_select, self.plan_stride or 1)  # fmt: skip

@@ -129,18 +129,25 @@ def load_agent_config(
     """The closed-loop settings for ``checkpoint``: a YAML of :class:`GevrmPolicyConfig` fields
     (``checkpoint:``, ``planner:``, ``goals:``, ``replan_every:``…), or a policy checkpoint folder,
     which then runs with oracle goals; ``overrides`` (same fields, e.g. ``{"replan_every": 10}``) go
-    over either. Relative paths in a YAML may be relative to the YAML file."""
+    over either. Relative paths in a YAML may be relative to the YAML file. `gevrm eval` takes the
+    YAML form deprecated: its fields belong in an eval recipe's ``policy:`` block (the overrides)."""
     if not checkpoint:
         raise ConfigError(
             "--checkpoint", checkpoint, "the gevrm policy needs a policy checkpoint or a gevrm YAML"
         )
     path = Path(checkpoint)
-    if path.suffix not in (".yaml", ".yml"):
-        base = to_dict(GevrmPolicyConfig(checkpoint=str(path), goals="oracle"))
-        return from_dict(GevrmPolicyConfig, {**base, **(overrides or {}), "device": device})
-    cfg = load_config(GevrmPolicyConfig, path, device=device)
-    if overrides:
-        cfg = from_dict(GevrmPolicyConfig, {**to_dict(cfg), **overrides})
+    try:
+        if path.suffix not in (".yaml", ".yml"):
+            base = to_dict(GevrmPolicyConfig(checkpoint=str(path), goals="oracle"))
+            return from_dict(GevrmPolicyConfig, {**base, **(overrides or {}), "device": device})
+        cfg = load_config(GevrmPolicyConfig, path, device=device)
+        if overrides:
+            cfg = from_dict(GevrmPolicyConfig, {**to_dict(cfg), **overrides})
+    except ConfigError as e:
+        if e.field != GevrmPolicyConfig.__name__:
+            raise
+        # a check across fields (__post_init__): name the settings' source, not every field's value
+        raise ConfigError("policy", checkpoint, e.problem) from None
 
     def near_yaml(p: str | None) -> str | None:
         return str(path.parent / p) if p and not Path(p).is_absolute() and not Path(p).exists() else p

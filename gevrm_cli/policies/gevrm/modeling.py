@@ -47,6 +47,8 @@ ROBOT_EULER = (slice(3, 6),)
 3:6, gripper width 6, 7 joint angles, gripper action 14)."""
 SCENE_EULER = (slice(9, 12), slice(15, 18), slice(21, 24))
 """Euler angles in scene_obs (the red, blue and pink blocks' orientation)."""
+BLOCK_POSITIONS = (slice(6, 9), slice(12, 15), slice(18, 21))
+"""Positions in scene_obs of the red, blue and pink blocks (docs/calvin.md §1.4)."""
 
 
 def _sincos(x: np.ndarray, angles: tuple[slice, ...]) -> np.ndarray:
@@ -71,6 +73,14 @@ def scene_features(scene_obs: np.ndarray) -> np.ndarray:
     return _sincos(scene_obs, SCENE_EULER)
 
 
+def block_offsets(robot_obs: np.ndarray, scene_obs: np.ndarray) -> np.ndarray:
+    """(..., 9): each block's position minus the TCP's (red, blue, pink): where to reach is then a
+    difference the network need not learn to take between two distant input dimensions."""
+    tcp = np.asarray(robot_obs, dtype=np.float64)[..., 0:3]
+    scene = np.asarray(scene_obs, dtype=np.float64)
+    return np.concatenate([scene[..., sl] - tcp for sl in BLOCK_POSITIONS], axis=-1).astype(np.float32)
+
+
 def lowdim_vector(
     keys: Sequence[str],
     robot_obs: np.ndarray | None,
@@ -89,6 +99,8 @@ def lowdim_vector(
             parts.append(robot_delta(robot_obs, prev_robot))  # type: ignore[arg-type]
         elif key == "scene_obs":
             parts.append(scene_features(scene_obs))  # type: ignore[arg-type]
+        elif key == "block_offsets":
+            parts.append(block_offsets(robot_obs, scene_obs))  # type: ignore[arg-type]
         elif key == "task":
             parts.append(np.asarray(task, dtype=np.float32))
         else:

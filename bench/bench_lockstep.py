@@ -36,7 +36,7 @@ def small_gevrm():
     from gevrm_cli.models.resnet import ResNetConfig
     from gevrm_cli.policies.gevrm.agent import GevrmPolicy, PlannerGoals
     from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig, PolicyModelConfig
-    from gevrm_cli.policies.gevrm.diffusion import DiffusionPolicy
+    from gevrm_cli.policies.gevrm.modeling import DiffusionPolicy
 
     torch.manual_seed(0)
     model = DiffusionPolicy(

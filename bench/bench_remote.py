@@ -30,7 +30,7 @@ class SmallDiffusion:
         from gevrm_cli.models.alignment import AlignmentConfig
         from gevrm_cli.models.resnet import ResNetConfig
         from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig
-        from gevrm_cli.policies.gevrm.diffusion import DiffusionPolicy
+        from gevrm_cli.policies.gevrm.modeling import DiffusionPolicy
 
         torch.manual_seed(0)
         cfg = PolicyModelConfig(
@@ -49,7 +49,7 @@ class SmallDiffusion:
         pass
 
     def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
-        from gevrm_cli.policies.gevrm.modeling import preprocess_images
+        from gevrm_cli.policies.gevrm.networks import preprocess_images
 
         x = preprocess_images(torch.from_numpy(obs["rgb_obs"]["rgb_static"])[None], 64)
         chunk = self.model.sample(x, self.goal, generator=self.gen)

@@ -38,12 +38,15 @@ class OracleGoals:
         self.frames: list[np.ndarray] | None = None
         self.small: np.ndarray | None = None
         self.progress = 0
+        self._vae: Any = None  # config.oracle_vae's VAE, loaded on first use and shared by forks
 
     def reset(self) -> None:
         self.frames, self.small, self.progress = None, None, 0
 
     def fork(self) -> OracleGoals:
-        return OracleGoals(self.config)
+        other = OracleGoals(self.config)
+        other._vae = self._vae
+        return other
 
     def record(self, frames: list[np.ndarray]) -> None:
         """Use ``frames`` (the rollout, start frame first) as this subtask's demonstration."""
@@ -82,11 +85,46 @@ class OracleGoals:
         d = ((self.small[self.progress :] - small_frame(history[-1])) ** 2).mean(axis=(1, 2, 3))
         self.progress += int(np.argmin(d))
         last = len(self.frames) - 1
-        if parse_goal_select(c.goal_select)[0] == "final":
+        final = parse_goal_select(c.goal_select)[0] == "final"
+        if final:
             idx = [last] * n_future
         else:
             idx = [min(self.progress + 1 + m, last) for m in range(n_future)]
+        if c.oracle_vae:
+            return self._through_vae(history, last if final else None, idx)
         return torch.from_numpy(np.stack([self.frames[i] for i in idx]))  # (M, H, W, 3)
+
+    @torch.no_grad()
+    def _through_vae(self, history: Sequence[np.ndarray], final: int | None, idx: list[int]) -> torch.Tensor:
+        """The plan's frames as ``oracle_vae`` decodes them: one clip of the last condition frames and
+        the goal frames (with goal_select=final, frames ``oracle_vae_interval`` apart ending on the
+        final one, as the planner's clip would), encoded and decoded; with ``goal_residual`` each goal
+        is x_t + (x̂_goal − x̂_t)."""
+        from gevrm_cli.models.planner import frames_to_pixels, pixels_to_frames
+        from gevrm_cli.policies.gevrm.factory import load_video_vae
+
+        c, frames = self.config, self.frames
+        assert frames is not None
+        if self._vae is None:
+            self._vae = load_video_vae(str(c.oracle_vae), device=c.device)
+        hist = list(history)[-c.condition_frames :]
+        cond = [hist[0]] * (c.condition_frames - len(hist)) + hist
+        n_future = c.goal_frames - c.condition_frames
+        if final is not None:
+            step = c.oracle_vae_interval
+            future = [max(self.progress, final - step * (n_future - 1 - m)) for m in range(n_future)]
+        else:
+            future = idx
+        clip = torch.from_numpy(np.stack(cond + [frames[i] for i in future]))[None]  # (1, T, H, W, 3)
+        x = frames_to_pixels(clip).to(c.device)
+        rec = pixels_to_frames(self._vae.decode(self._vae.encode(x, sample=False), x.shape[2]))[0].cpu()
+        goals = rec[c.condition_frames :]
+        if final is not None:
+            goals = goals[-1:].expand(n_future, -1, -1, -1)
+        if c.goal_residual:
+            now = torch.from_numpy(np.asarray(hist[-1])).int()
+            goals = (now + goals.int() - rec[c.condition_frames - 1].int()).clamp(0, 255).to(torch.uint8)
+        return goals.contiguous()  # (M, H, W, 3) uint8
 
 
 __all__ = ["OracleGoals", "small_frame"]

@@ -18,13 +18,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gevrm_cli import checkpoint as ckpt
-from gevrm_cli.config import from_dict
 from gevrm_cli.data.loader import WindowDataset
 from gevrm_cli.data.reader import GevrmFile
 from gevrm_cli.errors import ConfigError
 from gevrm_cli.models.planner import frames_to_pixels, pixels_to_frames
-from gevrm_cli.models.vae3d import VideoAutoencoder, VideoVAEConfig
+from gevrm_cli.policies.gevrm.factory import load_video_vae
 from gevrm_cli.progress import Progress, ensure
 
 
@@ -72,26 +70,6 @@ def goal_rows(windows: WindowDataset, vae: str | None = None) -> tuple[np.ndarra
     return rows, np.array([found[int(r)] for r in rows], dtype=np.int64)
 
 
-def load_video_vae(path: str | Path, device: str | torch.device = "cpu") -> VideoAutoencoder:
-    """The VAE of a `gevrm train vae` checkpoint, or the (frozen) VAE inside a planner checkpoint."""
-    state, stored = ckpt.load_weights(path, ema=True)
-    kind = stored.get("kind")
-    if kind == "vae":
-        vae = VideoAutoencoder(from_dict(VideoVAEConfig, stored["model"], prefix="vae.model."))
-        vae.load_state_dict(state)
-    elif kind == "planner":
-        from gevrm_cli.policies.gevrm.factory import load_planner
-
-        vae = load_planner(path).vae
-    else:
-        raise ConfigError(
-            "dataset.goal_recon.vae",
-            str(path),
-            f"is a {kind or 'non-gevrm'} checkpoint, not a VAE or planner",
-        )
-    return vae.to(device).eval()
-
-
 def clip_rows(goal: int, first: int, frames: int, interval: int) -> np.ndarray:
     """Rows of the clip ending on ``goal``: ``frames`` rows ``interval`` apart, the earliest ones
     clamped to ``first`` (the closed loop pads a short history with its first frame)."""
@@ -133,4 +111,4 @@ def reconstruct_goals(
     return out
 
 
-__all__ = ["GoalReconConfig", "clip_rows", "goal_rows", "load_video_vae", "reconstruct_goals"]
+__all__ = ["GoalReconConfig", "clip_rows", "goal_rows", "reconstruct_goals"]

@@ -33,7 +33,7 @@ from gevrm_cli.instructions import task_one_hot
 from gevrm_cli.models.resnet import load_torchvision_file
 from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig
 from gevrm_cli.policies.gevrm.factory import build_policy_model
-from gevrm_cli.policies.gevrm.modeling import (
+from gevrm_cli.policies.gevrm.networks import (
     GoalConditionedPolicy,
     block_offsets,
     lowdim_vector,

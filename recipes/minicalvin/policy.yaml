@@ -42,6 +42,9 @@ dataset:
   goal: {mode: last}
   lang_only: true
   augment: {enabled: true}
+  # with --set dataset.goal_recon.vae=VAE, half the goals are that VAE's decoding, as planner goals look in
+  # the closed loop (off by default: it halved oracle-goal success in a demo-length run, bench/README.md §2.13)
+  goal_recon: {prob: 0.5, frames: 17, interval: 4}
 train:
   steps: 4000  # 2000 steps: 17/50 first subtasks with oracle goals, 4000: 28/50 (README "What the policies need")
   batch_size: 32

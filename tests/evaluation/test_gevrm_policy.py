@@ -14,7 +14,7 @@ from gevrm_cli.models.alignment import AlignmentConfig
 from gevrm_cli.models.resnet import ResNetConfig
 from gevrm_cli.policies.gevrm.agent import GevrmPolicy, PlannerGoals
 from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig, PolicyModelConfig, ScoreNetConfig
-from gevrm_cli.policies.gevrm.diffusion import DiffusionPolicy
+from gevrm_cli.policies.gevrm.modeling import DiffusionPolicy
 
 CONDITION = {
     "led": 0,

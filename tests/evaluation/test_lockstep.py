@@ -18,7 +18,7 @@ from gevrm_cli.evaluation.runner import EvalConfig, run_eval
 from gevrm_cli.models.planner import Planner, PlannerConfig
 from gevrm_cli.policies.gevrm.agent import GevrmPolicy, PlannerGoals
 from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig
-from gevrm_cli.policies.gevrm.diffusion import DiffusionPolicy
+from gevrm_cli.policies.gevrm.modeling import DiffusionPolicy
 
 FAKE_ENV = "evaluation.evalfakes:make_env"
 YAW_ENV = "evaluation.test_lockstep:yaw_fake_env"

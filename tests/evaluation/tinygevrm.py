@@ -7,7 +7,7 @@ import torch
 
 from gevrm_cli.policies.gevrm.agent import GevrmPolicy, PlannerGoals
 from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig
-from gevrm_cli.policies.gevrm.diffusion import DiffusionPolicy
+from gevrm_cli.policies.gevrm.modeling import DiffusionPolicy
 
 
 def make() -> GevrmPolicy:

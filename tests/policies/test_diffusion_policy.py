@@ -12,9 +12,9 @@ from safetensors.torch import load_file, save_file
 from gevrm_cli.config import from_dict, to_dict
 from gevrm_cli.models.resnet import ResNetConfig
 from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig, ScoreNetConfig
-from gevrm_cli.policies.gevrm.diffusion import DiffusionPolicy, ScoreNetwork, cosine_beta_schedule
 from gevrm_cli.policies.gevrm.factory import build_policy_model
-from gevrm_cli.policies.gevrm.modeling import preprocess_images
+from gevrm_cli.policies.gevrm.modeling import DiffusionPolicy, ScoreNetwork, cosine_beta_schedule
+from gevrm_cli.policies.gevrm.networks import preprocess_images
 
 
 def test_cosine_schedule_matches_the_formula():

@@ -16,8 +16,8 @@ from gevrm_cli.config import to_dict
 from gevrm_cli.errors import ConfigError
 from gevrm_cli.models.planner import Planner, PlannerConfig
 from gevrm_cli.policies.gevrm.configuration import ScoreNetConfig
-from gevrm_cli.policies.gevrm.diffusion import DiffusionPolicy
 from gevrm_cli.policies.gevrm.factory import load_agent, load_planner
+from gevrm_cli.policies.gevrm.modeling import DiffusionPolicy
 from gevrm_cli.utils import enable_tf32, inference_dtype
 
 # The tolerances, with >= 2x margin over what 3-8 seeds of these untrained tiny networks measured:

@@ -10,7 +10,7 @@ from policy_helpers import tiny_data
 from gevrm_cli.config import from_dict, to_dict
 from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig
 from gevrm_cli.policies.gevrm.factory import build_policy_model
-from gevrm_cli.policies.gevrm.modeling import MLPPolicy
+from gevrm_cli.policies.gevrm.networks import MLPPolicy
 
 
 def tiny_config(**kw) -> PolicyModelConfig:

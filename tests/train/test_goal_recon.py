@@ -75,3 +75,38 @@ def test_goal_recon_refuses_goals_that_do_not_repeat_and_non_vae_checkpoints(
         GoalReconConfig(vae="x", prob=1.5)
     with pytest.raises(Exception, match=str(tmp_path / "missing")):
         load_video_vae(tmp_path / "missing")
+
+
+@pytest.mark.parametrize("residual", [False, True])
+def test_oracle_goals_through_a_vae_are_its_decoding_of_the_clip_ending_on_the_goal(
+    tiny_h5: Path, tiny_vae: Path, residual: bool
+) -> None:
+    from gevrm_cli.evaluation.oracle_goals import OracleGoals
+    from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig
+
+    cfg = GevrmPolicyConfig(
+        goals="oracle", goal_select="final", condition_frames=1, goal_frames=9, replan_every=4,
+        oracle_vae=str(tiny_vae), oracle_vae_interval=3, goal_residual=residual,
+    )  # fmt: skip
+    with GevrmFile(tiny_h5) as f:
+        ds = f.open_camera("rgb_static")
+        frames = [f.read_chw(ds, r, r + 1, 1, (32, 32))[0].transpose(1, 2, 0).copy() for r in range(30)]
+    src = OracleGoals(cfg)
+    src.record(frames)
+    plan = src.plan([frames[0]], "a", torch.Generator())
+    assert plan.shape == (8, 32, 32, 3) and plan.dtype == torch.uint8
+    # the clip: the current frame, then 8 frames 3 steps apart ending on the final one (29)
+    rows = [0] + [max(0, 29 - 3 * (7 - m)) for m in range(8)]
+    vae = load_video_vae(tiny_vae)
+    with torch.no_grad():
+        x = frames_to_pixels(torch.from_numpy(np.stack([frames[r] for r in rows]))[None])
+        rec = pixels_to_frames(vae.decode(vae.encode(x, sample=False), 9))[0]
+    want = rec[-1]
+    if residual:
+        want = (
+            (torch.from_numpy(frames[0]).int() + rec[-1].int() - rec[0].int()).clamp(0, 255).to(torch.uint8)
+        )
+    assert torch.equal(plan[0], want) and torch.equal(plan[-1], want)
+    assert src.fork()._vae is src._vae  # forks share the loaded VAE
+    with pytest.raises(ValueError, match="oracle_vae"):
+        GevrmPolicyConfig(goals="planner", oracle_vae=str(tiny_vae), goal_frames=51)

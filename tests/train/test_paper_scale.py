@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from gevrm_cli.cli.train import _apply_train, _say_batch
+from gevrm_cli.cli.train import _load, _say_batch
 from gevrm_cli.config import load_config
 from gevrm_cli.errors import ConfigError
 from gevrm_cli.train.config import TrainConfig
@@ -47,16 +47,19 @@ def test_global_batch_size_is_split_over_processes_or_refused_in_one_line() -> N
 def test_the_documented_8_gpu_policy_command_gives_the_papers_256(
     capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
-    cfg = load_config(PolicyTrainConfig, PAPER / "policy.yaml", data="calvin_abc.h5")
+    def load() -> PolicyTrainConfig:  # what `gevrm train policy calvin_abc.h5 --recipe ... --out tmp` loads
+        return _load(PolicyTrainConfig, "policy", PAPER / "policy.yaml", None, {"out": str(tmp_path)},
+                     data=Path("calvin_abc.h5"))  # fmt: skip
+
     monkeypatch.setenv("WORLD_SIZE", "8")  # torchrun --nproc_per_node 8, as the recipe's header says
     monkeypatch.setenv("RANK", "0")
-    cfg = _apply_train(cfg, {}, tmp_path, resume=False, overwrite=False)
+    cfg = load()
     assert cfg.train.per_process(8).batch_size == 32
     _say_batch(cfg.train)
     assert "32 per process x 8 process(es) x grad_accum 1 = 256 samples" in capsys.readouterr().err
     monkeypatch.setenv("WORLD_SIZE", "6")
     with pytest.raises(ConfigError, match="not divisible by 6 processes"):
-        _apply_train(cfg, {}, tmp_path, resume=False, overwrite=False)
+        load()
 
 
 def test_the_trainer_steps_on_the_derived_batch_and_records_it(tmp_path: Path) -> None:

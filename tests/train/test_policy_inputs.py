@@ -21,7 +21,7 @@ from gevrm_cli.instructions import (
 from gevrm_cli.policies.gevrm.agent import GevrmPolicy
 from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig, PolicyModelConfig, ScoreNetConfig
 from gevrm_cli.policies.gevrm.factory import build_policy_model, load_policy_model
-from gevrm_cli.policies.gevrm.modeling import robot_delta, robot_features, scene_features
+from gevrm_cli.policies.gevrm.networks import robot_delta, robot_features, scene_features
 from gevrm_cli.task_table import TASK_NAMES
 from gevrm_cli.train.policy import PolicyDataConfig, PolicyDataset, PolicyTrainConfig, train_policy
 from tests.train.conftest import one_thread

@@ -41,7 +41,7 @@ import torch
 
 from gevrm_cli.policies.gevrm.algorithm1 import parse_goal_select
 from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig
-from gevrm_cli.policies.gevrm.modeling import GoalConditionedPolicy, lowdim_vector, preprocess_images
+from gevrm_cli.policies.gevrm.networks import GoalConditionedPolicy, lowdim_vector, preprocess_images
 
 
 class GoalPlanner(Protocol):

@@ -222,9 +222,9 @@ class GevrmPolicyConfig:
     goal_select: str = "next"
     """Which frame of a plan is the goal: next | hold | final | offset:k (see ``agent``'s docstring)."""
     goal_residual: bool = False
-    """Planner goals as the current frame plus the plan's change from it: x_t + (x̂_goal − x̂_t), both
-    decoded by the planner's VAE, so what the VAE cannot draw (small objects) comes from the camera,
-    and only what the plan moves comes from the VAE."""
+    """Goals as the current frame plus the plan's change from it: x_t + (x̂_goal − x̂_t), both decoded
+    by the planner's VAE (or ``oracle_vae``), so what the VAE cannot draw (small objects) comes from
+    the camera, and only what the plan moves comes from the VAE."""
     ensemble: float | None = None
     """Temporal ensembling weight m (ACT: 0.01; weights exp(-m·i), i = 0 the oldest prediction);
     None executes ``action_chunk`` actions of each chunk open loop. Needs action_chunk = 1."""
@@ -236,6 +236,12 @@ class GevrmPolicyConfig:
     """Actions executed open loop per policy query (1–4, at most the model's horizon)."""
     oracle_max_steps: int = 360
     """Longest expert rollout recorded for goals=oracle (CALVIN EP_LEN)."""
+    oracle_vae: str | None = None
+    """goals=oracle only: show the oracle's goal frames as this VAE (a `gevrm train vae` or planner
+    checkpoint) decodes them, in a goal_frames clip at ``oracle_vae_interval`` steps: the closed-loop
+    ceiling of goals drawn by that VAE, which tells the VAE's share of a planner's failure apart."""
+    oracle_vae_interval: int = 4
+    """Control steps between the frames of the clip ``oracle_vae`` decodes (the planner's spacing)."""
     seed: int = 0
     """Seed of the planner and policy samplers (reset per chain by seed())."""
     device: str = "cpu"
@@ -267,15 +273,23 @@ class GevrmPolicyConfig:
         parse_goal_select(self.goal_select)
         if self.ensemble is not None and (self.ensemble < 0 or self.action_chunk != 1):
             raise ValueError(f"ensemble={self.ensemble}: needs ensemble >= 0 and action_chunk=1")
+        if self.oracle_vae is not None and self.goals != "oracle":
+            raise ValueError(f"oracle_vae under goals: {self.goals}: it applies only to goals: oracle")
+        if self.oracle_vae_interval < 1:
+            raise ValueError(f"oracle_vae_interval={self.oracle_vae_interval}: must be >= 1")
         if self.goals != "planner":  # no planner runs: a planner setting here would be silently ignored
             planner_only = ("planner", "t5_path", "text_cache", "text_device", "text_dtype", "planner_steps",
-                            "cfg_scale", "goal_residual")  # fmt: skip
+                            "cfg_scale")  # fmt: skip
             given = [k for k in planner_only if getattr(self, k) != self.__dataclass_fields__[k].default]
             if given:
                 raise ValueError(
                     f"planner settings under goals: {self.goals} ({', '.join(given)}): they apply only to "
                     "goals: planner; drop them or set goals: planner"
                 )
+        if self.goal_residual and self.goals == "oracle" and self.oracle_vae is None:
+            raise ValueError(
+                "goal_residual under goals: oracle needs oracle_vae (real frames have no VAE error)"
+            )
         if self.goals == "planner":  # Algorithm 1 must never run past its plan (a clamped goal)
             validate_algorithm1(self.goal_frames, self.condition_frames, self.replan_every, self.goal_offset,
                                 self.goal_select, self.plan_stride or 1)  # fmt: skip

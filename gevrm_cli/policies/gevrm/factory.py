@@ -26,10 +26,11 @@ from gevrm_cli.config import from_dict, load_config, to_dict
 from gevrm_cli.errors import ConfigError
 from gevrm_cli.models.planner import Planner, PlannerConfig
 from gevrm_cli.models.text import TEXT_CACHE_FILE, TextEncoder
+from gevrm_cli.models.vae3d import VideoAutoencoder, VideoVAEConfig
 from gevrm_cli.policies.gevrm.agent import GevrmPolicy, GoalSource, PlannerGoals
 from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig, PolicyModelConfig
-from gevrm_cli.policies.gevrm.diffusion import DiffusionPolicy
-from gevrm_cli.policies.gevrm.modeling import GoalConditionedPolicy, MLPPolicy
+from gevrm_cli.policies.gevrm.modeling import DiffusionPolicy
+from gevrm_cli.policies.gevrm.networks import GoalConditionedPolicy, MLPPolicy
 from gevrm_cli.utils import enable_tf32, inference_dtype, resolve_device
 
 # the state baselines have no image encoders: state is the MLP regressor, state_diffusion the DDPM head
@@ -102,6 +103,24 @@ def load_planner(
     planner.inference_dtype = inference_dtype(precision, dev)
     enable_tf32(dev)
     return planner.to(dev).eval()
+
+
+def load_video_vae(path: str | Path, device: str | torch.device = "cpu") -> VideoAutoencoder:
+    """The VAE of a `gevrm train vae` checkpoint, or the (frozen) VAE inside a planner checkpoint."""
+    state, stored = ckpt.load_weights(path, ema=True)
+    kind = stored.get("kind")
+    if kind == "vae":
+        vae = VideoAutoencoder(from_dict(VideoVAEConfig, stored["model"], prefix="vae.model."))
+        vae.load_state_dict(state)
+    elif kind == "planner":
+        vae = load_planner(path).vae
+    else:
+        raise ConfigError(
+            "vae",
+            str(path),
+            f"is a {kind or 'non-gevrm'} checkpoint, not a VAE or planner",
+        )
+    return vae.to(device).eval()
 
 
 def run_text_cache(path: str | Path) -> str | None:
@@ -204,6 +223,7 @@ __all__ = [
     "load_agent_config",
     "load_planner",
     "load_policy_model",
+    "load_video_vae",
     "planner_clips",
     "run_text_cache",
 ]

@@ -94,13 +94,12 @@ class OracleGoals:
             return self._through_vae(history, last if final else None, idx)
         return torch.from_numpy(np.stack([self.frames[i] for i in idx]))  # (M, H, W, 3)
 
-    @torch.no_grad()
     def _through_vae(self, history: Sequence[np.ndarray], final: int | None, idx: list[int]) -> torch.Tensor:
         """The plan's frames as ``oracle_vae`` decodes them: one clip of the last condition frames and
         the goal frames (with goal_select=final, frames ``oracle_vae_interval`` apart ending on the
         final one, as the planner's clip would), encoded and decoded; with ``goal_residual`` each goal
         is x_t + (x̂_goal − x̂_t)."""
-        from gevrm_cli.models.planner import frames_to_pixels, pixels_to_frames
+        from gevrm_cli.models.planner import clip_rows, vae_roundtrip
         from gevrm_cli.policies.gevrm.factory import load_video_vae
 
         c, frames = self.config, self.frames
@@ -110,14 +109,9 @@ class OracleGoals:
         hist = list(history)[-c.condition_frames :]
         cond = [hist[0]] * (c.condition_frames - len(hist)) + hist
         n_future = c.goal_frames - c.condition_frames
-        if final is not None:
-            step = c.oracle_vae_interval
-            future = [max(self.progress, final - step * (n_future - 1 - m)) for m in range(n_future)]
-        else:
-            future = idx
+        future = idx if final is None else clip_rows(final, self.progress, n_future, c.oracle_vae_interval)
         clip = torch.from_numpy(np.stack(cond + [frames[i] for i in future]))[None]  # (1, T, H, W, 3)
-        x = frames_to_pixels(clip).to(c.device)
-        rec = pixels_to_frames(self._vae.decode(self._vae.encode(x, sample=False), x.shape[2]))[0].cpu()
+        rec = vae_roundtrip(self._vae, clip)[0]
         goals = rec[c.condition_frames :]
         if final is not None:
             goals = goals[-1:].expand(n_future, -1, -1, -1)

@@ -255,8 +255,8 @@ def checkpoint_weights(
     checkpoint: str | None, options: dict[str, Any] | None = None
 ) -> dict[str, dict[str, str]] | None:
     """The ``model.safetensors`` a checkpoint runs, each with its sha256: the policy (a checkpoint
-    folder, or a gevrm YAML's ``checkpoint:``) and, with goals=planner, the planner named by the YAML or
-    by ``options`` (gevrm's ``policy:`` settings, over the YAML's; paths relative to the YAML as
+    folder, or a gevrm YAML's ``checkpoint:``) and, with goals=planner, the planner (with goals=oracle,
+    the ``oracle_vae``) named by the YAML or by ``options`` (gevrm's ``policy:`` settings, over the YAML's; paths relative to the YAML as
     policies.gevrm.factory.load_agent_config reads them). None when there are none."""
     if not checkpoint:
         return None
@@ -283,6 +283,8 @@ def checkpoint_weights(
         roles["policy"] = near(str(body["checkpoint"]))
     if body.get("planner") and body.get("goals", "planner") == "planner":
         roles["planner"] = near(str(body["planner"]))
+    if body.get("oracle_vae") and body.get("goals") == "oracle":  # its decoding is what the policy sees
+        roles["oracle_vae"] = near(str(body["oracle_vae"]))
     out = {}
     for role, p in roles.items():
         file = _weights_file(p)

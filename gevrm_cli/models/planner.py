@@ -214,6 +214,20 @@ def pixels_to_frames(x: torch.Tensor) -> torch.Tensor:
     return x.permute(0, 2, 3, 4, 1).contiguous()
 
 
+@torch.no_grad()
+def vae_roundtrip(vae: VideoAutoencoder, frames: torch.Tensor | np.ndarray) -> torch.Tensor:
+    """(B, T, H, W, 3) frames → ``vae``'s encode → decode of the clip (posterior mode), uint8 on the CPU."""
+    x = frames_to_pixels(frames).to(next(vae.parameters()).device)
+    return pixels_to_frames(vae.decode(vae.encode(x, sample=False), x.shape[2])).cpu()
+
+
+def clip_rows(last: int, first: int, frames: int, interval: int) -> np.ndarray:
+    """Rows of the clip ending on ``last`` that a planner's output spans: ``frames`` rows ``interval``
+    apart, the earliest clamped to ``first`` (the closed loop pads a short history with its first frame)."""
+    rows = last - interval * np.arange(frames - 1, -1, -1)
+    return np.maximum(rows, first)
+
+
 def under_inference_autocast(fn: Callable[..., Any]) -> Callable[..., Any]:
     """Run a sampling method under ``self.inference_dtype`` autocast (None: fp32, the default)."""
 
@@ -271,9 +285,7 @@ class Planner(nn.Module):
     def reconstruct(self, frames: torch.Tensor | np.ndarray) -> torch.Tensor:
         """(B, T, H, W, 3) uint8 → the VAE's encode → decode of the same clip (posterior mode): the
         best any plan can look through this VAE, which separates its error from the planner's."""
-        x = frames_to_pixels(frames).to(self.device)
-        z = self.vae.encode(x, sample=False)
-        return pixels_to_frames(self.vae.decode(z, x.shape[2])).cpu()
+        return vae_roundtrip(self.vae, frames)
 
     def _fps(self, b: int, fps: float | None) -> torch.Tensor:
         return torch.full((b,), float(fps if fps is not None else self.cfg.fps), device=self.device)

@@ -21,7 +21,7 @@ import torch
 from gevrm_cli.data.loader import WindowDataset
 from gevrm_cli.data.reader import GevrmFile
 from gevrm_cli.errors import ConfigError
-from gevrm_cli.models.planner import frames_to_pixels, pixels_to_frames
+from gevrm_cli.models.planner import clip_rows, vae_roundtrip
 from gevrm_cli.policies.gevrm.factory import load_video_vae
 from gevrm_cli.progress import Progress, ensure
 
@@ -70,14 +70,6 @@ def goal_rows(windows: WindowDataset, vae: str | None = None) -> tuple[np.ndarra
     return rows, np.array([found[int(r)] for r in rows], dtype=np.int64)
 
 
-def clip_rows(goal: int, first: int, frames: int, interval: int) -> np.ndarray:
-    """Rows of the clip ending on ``goal``: ``frames`` rows ``interval`` apart, the earliest ones
-    clamped to ``first`` (the closed loop pads a short history with its first frame)."""
-    rows = goal - interval * np.arange(frames - 1, -1, -1)
-    return np.maximum(rows, first)
-
-
-@torch.no_grad()
 def reconstruct_goals(
     path: str | Path,
     camera: str,
@@ -104,11 +96,10 @@ def reconstruct_goals(
                 a = int(rows[0])
                 chw = f.read_chw(ds, a, int(g) + 1, 1, (size, size))  # (T, 3, S, S)
                 clips.append(chw[rows - a].transpose(0, 2, 3, 1))  # (frames, S, S, 3)
-            x = frames_to_pixels(torch.from_numpy(np.stack(clips)))
-            rec = pixels_to_frames(vae.decode(vae.encode(x, sample=False), cfg.frames))  # (B, T, S, S, 3)
+            rec = vae_roundtrip(vae, torch.from_numpy(np.stack(clips)))  # (B, T, S, S, 3)
             out[lo : lo + len(clips)] = rec[:, -1].permute(0, 3, 1, 2).numpy()
             progress.advance(len(clips))
     return out
 
 
-__all__ = ["GoalReconConfig", "clip_rows", "goal_rows", "reconstruct_goals"]
+__all__ = ["GoalReconConfig", "goal_rows", "reconstruct_goals"]

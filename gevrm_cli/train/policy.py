@@ -13,6 +13,8 @@ common trainer (checkpoints, resume, torchrun DDP).
     model = load_policy_model(result.checkpoint)   # gevrm_cli.policies.gevrm.factory
 """
 
+# size: the policy stage in one place: its recipe, its samples (goals, lowdim inputs) and the loss read each other's fields
+
 from __future__ import annotations
 
 import dataclasses
@@ -393,10 +395,20 @@ def train_policy(cfg: PolicyTrainConfig, progress: Progress | None = None) -> Tr
         raise ConfigError("--data", cfg.data, "a gevrm HDF5 dataset is required")
     if cfg.val_data and cfg.val_samples < 1:
         raise ConfigError("val_samples", cfg.val_samples, "must be >= 1 with --val-data")
+    recon, aug = cfg.dataset.goal_recon, cfg.dataset.augment
+    if recon.vae and not cfg.model.uses_images:  # a setting that would change nothing is refused
+        raise ConfigError(
+            "dataset.goal_recon.vae", recon.vae, f"model.kind={cfg.model.kind} sees no goal images"
+        )
+    if aug.lowdim_noise > 0 and not (aug.enabled and cfg.model.lowdim):
+        raise ConfigError(
+            "dataset.augment.lowdim_noise",
+            aug.lowdim_noise,
+            "needs dataset.augment.enabled=true and model.lowdim inputs",
+        )
     torch.manual_seed(cfg.train.seed)  # model init is part of the run's seed
     data = _dataset(cfg, cfg.data, cfg.dataset)
-    recon = cfg.dataset.goal_recon
-    if recon.vae and recon.prob > 0 and cfg.model.uses_images:
+    if recon.vae and recon.prob > 0:
         rows, firsts = goal_rows(data.windows, recon.vae)
         frames = reconstruct_goals(
             cfg.data, cfg.dataset.camera, rows, firsts, cfg.model.image_size, recon, progress

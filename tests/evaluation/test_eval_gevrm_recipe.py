@@ -147,3 +147,15 @@ def test_a_policy_block_planner_is_keyed_and_recorded(tmp_path: Path) -> None:
     assert config_key(cfg) != before
     oracle = EvalConfig(policy="gevrm", checkpoint=str(folder), device="cpu", out=tmp_path)
     assert set(checkpoint_weights(oracle.checkpoint, oracle.policy_options) or {}) == {"policy"}
+    # goals through a VAE: its weights decide what the policy sees, so they are keyed too
+    seen = {"goals": "oracle", "oracle_vae": str(path)}
+    through = EvalConfig(
+        policy="gevrm", checkpoint=str(folder), policy_options=seen, device="cpu", out=tmp_path
+    )
+    assert set(checkpoint_weights(through.checkpoint, through.policy_options) or {}) == {
+        "policy",
+        "oracle_vae",
+    }
+    before = config_key(through)
+    planner(2)
+    assert config_key(through) != before

@@ -11,14 +11,9 @@ import torch
 from gevrm_cli.data.loader import GoalSpec
 from gevrm_cli.data.reader import GevrmFile
 from gevrm_cli.errors import ConfigError
-from gevrm_cli.models.planner import frames_to_pixels, pixels_to_frames
-from gevrm_cli.train.goal_recon import (
-    GoalReconConfig,
-    clip_rows,
-    goal_rows,
-    load_video_vae,
-    reconstruct_goals,
-)
+from gevrm_cli.models.planner import clip_rows, frames_to_pixels, pixels_to_frames
+from gevrm_cli.policies.gevrm.factory import load_video_vae
+from gevrm_cli.train.goal_recon import GoalReconConfig, goal_rows, reconstruct_goals
 from gevrm_cli.train.policy import PolicyDataConfig, PolicyDataset
 
 

@@ -179,6 +179,20 @@ def test_bad_lowdim_settings_are_refused(state_h5: Path) -> None:
         PolicyDataset(state_h5, PolicyDataConfig(lang_only=False), 4, 16, lowdim=["task"])
 
 
+def test_settings_that_would_change_nothing_are_refused(state_h5: Path, tmp_path: Path) -> None:
+    from gevrm_cli.errors import ConfigError
+
+    def cfg(*sets: str) -> PolicyTrainConfig:
+        recipe = RECIPES / "policy_state.yaml"
+        return load_config(PolicyTrainConfig, recipe, [*sets, f"train.out={tmp_path}"], data=str(state_h5))
+
+    with pytest.raises(ConfigError, match="sees no goal images"):
+        train_policy(cfg("dataset.goal_recon.vae=runs/vae"))
+    with pytest.raises(ConfigError, match="augment.enabled=true"):
+        train_policy(cfg("dataset.augment.lowdim_noise=0.1"))  # the state recipe's augment is off
+    assert not (tmp_path / "checkpoints").exists()
+
+
 def test_state_baseline_learns_the_task_to_action_map_and_runs_closed_loop(
     state_h5: Path, tmp_path: Path
 ) -> None:

@@ -155,7 +155,7 @@ class PlannerGoals:
         # goal_residual the current frame's decoding before it
         final = parse_goal_select(c.goal_select)[0] == "final"
         now = c.condition_frames - 1
-        frames = ([now] if c.goal_residual else []) + [c.goal_frames - 1] if final else None
+        frames = (([now] if c.goal_residual else []) + [c.goal_frames - 1]) if final else None
         clip = torch.as_tensor(
             self.planner.generate(
                 torch.cat(conds),

@@ -207,6 +207,10 @@ def load_agent(
             cfg, planner_size=cfg.planner_size or size, plan_stride=cfg.plan_stride or interval
         )
         goals = PlannerGoals(planner, cfg)
+    elif not model.uses_images and cfg.oracle_vae:  # no goal images: the VAE would change nothing
+        raise ConfigError(
+            "oracle_vae", cfg.oracle_vae, f"{checkpoint}: a {model.config.kind} policy sees no goals"
+        )
     elif model.uses_images:
         if oracle is None:
             raise ConfigError(

@@ -19,7 +19,8 @@ severity, one line per perturbation; severity 0 is the clean arm, the paper's se
 The instruction rows of a policy that takes no language (`evaluation.language.language_use`) are
 reported as "not language-conditioned" and left out of the mean relative drop and the CEs: a flat
 curve there says nothing about robustness. ``--perturb profile`` adds ``profile``: one row per axis in
-LIBERO-Plus's order of dimensions (`arms.PROFILE_GROUPS`), avg. length per level next to clean.
+LIBERO-Plus's order of dimensions (`arms.PROFILE_GROUPS`), avg. length per level next to clean; the
+visual axes of a policy that reads no images (`evaluation.image_use`) are not run and read "= clean".
 """
 
 from __future__ import annotations
@@ -165,9 +166,17 @@ def profile(report: dict[str, Any], rows: dict[str, dict[str, dict[str, Any]]]) 
     clean = report["arms"].get("clean")
     levels = sorted({int(s) for per in rows.values() for s in per if s != PAPER})
     out = []
+    skipped = {parse_arm(a).base for a in report.get("skipped_arms") or {}}
     for group, axes in PROFILE_GROUPS:
         for axis in axes:
             per = rows.get(axis)
+            if per is None and axis in skipped and clean is not None:  # image-blind policy: = clean
+                out.append({
+                    "dimension": group, "axis": axis, "graded": True, "not_run": True,
+                    "avg_len": {}, "success_1": {}, "mean_relative_drop": None,
+                    "excluded": "reads no images",
+                })  # fmt: skip
+                continue
             if per is None:
                 continue
             drops = [r["relative_drop"] for r in per.values() if r["relative_drop"] is not None]
@@ -236,6 +245,9 @@ def markdown(report: dict[str, Any]) -> list[str]:
                      f"{d['avg_len_delta']:+.2f}" if d else "–", drop]  # fmt: skip
             lines.append("| " + " | ".join(cells) + " |")
     lines += ["", f"Mean relative drop of avg. length vs clean: {_fmt(rob['mean_relative_drop'], '.1%')}."]
+    skipped = report.get("skipped_arms") or {}
+    if skipped:
+        lines += ["", f"Not run ({next(iter(skipped.values()))}): {', '.join(skipped)}."]
     if "profile" in rob:
         lines += profile_markdown(rob["profile"], rob.get("corruption_error"))
     lines += probes.markdown(report)
@@ -267,7 +279,9 @@ def profile_markdown(prof: dict[str, Any], ce: dict[str, Any] | None) -> list[st
     lines += ["| " + " | ".join(head) + " |", "|---|---|" + "---:|" * (len(head) - 2)]
     clean = f"{_fmt(prof['clean_avg_len'])} ({_fmt(prof['clean_success_1'])})"
     for r in prof["rows"]:
-        if r["graded"]:
+        if r.get("not_run"):
+            cells = ["= clean (not run)"] * len(levels)
+        elif r["graded"]:
             cells = [
                 f"{r['avg_len'][x]:.2f} ({r['success_1'][x]:.2f})" if x in r["avg_len"] else "–"
                 for x in levels

@@ -30,6 +30,7 @@ from gevrm_cli.evaluation import arms as arms_mod
 from gevrm_cli.evaluation import probes, robustness
 from gevrm_cli.evaluation import report as rep
 from gevrm_cli.evaluation.config import EvalConfig
+from gevrm_cli.evaluation.image_use import NOT_RUN, blind_arms, visual_only
 from gevrm_cli.evaluation.sequences import NUM_SEQUENCES, eval_chains, sequences_sha256
 from gevrm_cli.evaluation.store import ChainStore, config_key, start_state_mismatches
 from gevrm_cli.evaluation.worker import Worker, install, run_installed
@@ -81,6 +82,8 @@ def run_eval(cfg: EvalConfig, progress: Progress | None = None, observer: Any = 
     if rank == 0:
         store.save_config(cfg)
     arms = cfg.arms()
+    skipped = _blind_arms(cfg, arms)
+    arms = [a for a in arms if a not in skipped]
     key = config_key(cfg)
     all_chains = cfg.chain_list()
     mine = [c for i, c in enumerate(all_chains) if i % world == rank]
@@ -128,6 +131,8 @@ def run_eval(cfg: EvalConfig, progress: Progress | None = None, observer: Any = 
     records = _wait_for_ranks(store, key, expected, cfg.shard_wait_s) if world > 1 else mine_done
     recs = [records[u] for u in sorted(expected, key=lambda u: (u[1], arms.index(u[0])))]
     report = rep.build_report(recs, arms, _meta(cfg, all_chains, recs))
+    if skipped:
+        report["skipped_arms"] = skipped
     report.update(probes.section(recs, arms, report["meta"]["policy"], rep.wilson))  # listen? remember?
     robustness.attach(report, reference, cfg.relative_to, out)  # severity table, scores, curve PNG
     mismatched = start_state_mismatches(recs)
@@ -156,6 +161,22 @@ def run_eval(cfg: EvalConfig, progress: Progress | None = None, observer: Any = 
         reused=reused,
         errors=errors,
     )
+
+
+def _blind_arms(cfg: EvalConfig, arms: list[str]) -> dict[str, str]:
+    """``--perturb profile``: the visual arms a policy that reads no images would run for nothing
+    (`evaluation.image_use`), with why; the policy is built once here to ask its ``describe()``."""
+    if str(cfg.perturb).strip().lower() != arms_mod.PROFILE or not any(visual_only(a) for a in arms):
+        return {}
+    from gevrm_cli.evaluation.policy_loader import load_policy, policy_identity
+
+    # on CPU: the parent process need not hold a GPU context while the workers run
+    policy = load_policy(cfg.policy, cfg.checkpoint, "cpu", cfg.action_chunk, cfg.policy_options)
+    ident = policy_identity(policy, cfg.policy, cfg.checkpoint, cfg.policy_options)
+    close = getattr(policy, "close", None)
+    if callable(close):  # a ws:// connection
+        close()
+    return {a: NOT_RUN for a in blind_arms(arms, ident)}
 
 
 def _run_units(

@@ -102,5 +102,7 @@ def lowdim_noise_scale(cfg: PolicyModelConfig, lowdim: torch.Tensor) -> torch.Te
         width = LOWDIM_DIMS[key]
         if key == "task":
             std[at : at + width] = 0.0
+        elif key == "target_offset":  # the has-a-target flag is part of the task
+            std[at + 3] = 0.0
         at += width
     return std

@@ -149,8 +149,9 @@ class PolicyDataset(torch.utils.data.Dataset):
                         raise DatasetFormatError(
                             path, f"lowdim input {key} needs per-frame {src!r} (has: {', '.join(f.keys)})"
                         )
-        if "task" in lowdim and not cfg.lang_only:
-            raise ConfigError("model.lowdim", "task", "the task input needs dataset.lang_only=true")
+        for key in ("task", "target_offset"):
+            if key in lowdim and not cfg.lang_only:
+                raise ConfigError("model.lowdim", key, f"the {key} input needs dataset.lang_only=true")
         self.path, self.cfg, self.horizon, self.resample_goals = Path(path), cfg, horizon, resample_goals
         self.lowdim, self.images = list(lowdim), images
         self._actions: np.ndarray | None = None
@@ -193,7 +194,7 @@ class PolicyDataset(torch.utils.data.Dataset):
             robot,
             None if first or robot is None else low["robot_obs"][row - 1],
             low["scene_obs"][row] if "scene_obs" in low else None,
-            task_one_hot(task) if "task" in self.lowdim else None,
+            task_one_hot(task) if {"task", "target_offset"} & set(self.lowdim) else None,
         )
 
     def _starts(self, n: int) -> np.ndarray:
@@ -211,6 +212,10 @@ class PolicyDataset(torch.utils.data.Dataset):
             if key == "task":
                 means += [0.0] * 34
                 stds += [1.0] * 34
+                continue
+            if key == "target_offset":  # per-window task: a fixed scale, 5 cm = 1, the flag as is
+                means += [0.0] * 4
+                stds += [TARGET_OFFSET_SCALE] * 3 + [1.0]
                 continue
             if key == "robot_delta":
                 x = robot_delta(low["robot_obs"], np.roll(low["robot_obs"], 1, axis=0))
@@ -262,11 +267,15 @@ class PolicyDataset(torch.utils.data.Dataset):
         return out
 
 
+TARGET_OFFSET_SCALE = 0.05
+"""Metres per unit of the target_offset input (its stats would need each frame's task)."""
+
 LOWDIM_SOURCE = {
     "robot_obs": ("robot_obs",),
     "robot_delta": ("robot_obs",),
     "scene_obs": ("scene_obs",),
     "block_offsets": ("robot_obs", "scene_obs"),
+    "target_offset": ("robot_obs", "scene_obs"),
 }
 """The per-frame dataset keys each lowdim input is computed from (task comes from the language window)."""
 

@@ -16,6 +16,8 @@ from gevrm_cli.errors import ConfigError
 from gevrm_cli.evaluation import language, robustness
 from gevrm_cli.evaluation import start_perturb as sp
 from gevrm_cli.evaluation.arms import PROFILE_GROUPS, component_seed, scene_kinds
+from gevrm_cli.evaluation.image_use import image_use, visual_only
+from gevrm_cli.evaluation.policy_loader import RandomPolicy
 from gevrm_cli.evaluation.runner import EvalConfig, run_eval
 from gevrm_cli.evaluation.sequences import calvin_scene_state, check_sequence, eval_chains
 from gevrm_cli.instructions import TRAIN_INSTRUCTIONS, VAL_INSTRUCTIONS
@@ -317,10 +319,18 @@ def test_the_expert_solves_the_swapped_block_not_the_memorised_one(tmp_path: Pat
 # ----------------------------------------------------------------------------------------- profile
 
 
+class SeeingRandomPolicy(RandomPolicy):
+    """The random policy, declared image-conditioned: a profile runs every axis for it."""
+
+    def describe(self) -> dict[str, Any]:
+        return {**super().describe(), "image_conditioned": True}
+
+
 def test_profile_runs_every_axis_at_1_3_5_into_one_table_and_figure(tmp_path: Path) -> None:
     import cv2
 
-    r = run_eval(_builtin(tmp_path / "p", chains=1, ep_len=2, perturb="profile"))
+    seeing = "evaluation.test_eval_axes:SeeingRandomPolicy"
+    r = run_eval(_builtin(tmp_path / "p", chains=1, ep_len=2, perturb="profile", policy=seeing))
     axes = [a for _, g in PROFILE_GROUPS for a in g]
     want = ["clean"] + [
         a if a == "object-swap" else f"{a}@{lv}"
@@ -345,3 +355,23 @@ def test_profile_runs_every_axis_at_1_3_5_into_one_table_and_figure(tmp_path: Pa
     arms = EvalConfig(env="calvin", calvin_root=tmp_path, perturb="profile").arms()
     assert not any(a.split("@")[0] in scene_kinds() for a in arms) and "robot-init@5" in arms
     assert EvalConfig(perturb="profile", severity="2").arms()[:2] == ["clean", "object-swap"]
+
+
+def test_profile_of_an_image_blind_policy_runs_only_the_axes_it_can_feel(tmp_path: Path) -> None:
+    r = run_eval(_builtin(tmp_path / "b", chains=1, ep_len=2, perturb="profile"))  # random: reads no image
+    felt = ["object-swap"] + [f"{a}@{lv}" for a in ("robot-init", "instruction") for lv in (1, 3, 5)]
+    assert list(r.report["arms"]) == ["clean", *felt]
+    skipped = r.report["skipped_arms"]
+    assert len(skipped) == 30 and "rotation@5" in skipped and "distractors@1" in skipped
+    rows = {x["axis"]: x for x in r.report["robustness"]["profile"]["rows"]}
+    assert rows["camera"]["not_run"] and rows["noise"]["excluded"] == "reads no images"
+    assert not rows["robot-init"].get("not_run") and set(rows["robot-init"]["avg_len"]) == {"1", "3", "5"}
+    md = (tmp_path / "b" / "results.md").read_text()
+    assert "| camera | shift | 0.00 (0.00) | = clean (not run)" in md and "Not run (reads no images" in md
+    # what decides: the policy's describe(), else the known policies' identities
+    assert image_use({"name": "gevrm", "kind": "state"})["image_conditioned"] is False
+    assert image_use({"name": "gevrm", "kind": "diffusion"})["image_conditioned"] is True
+    assert image_use({"name": "x", "image_conditioned": False})["image_conditioned"] is False
+    assert image_use({"name": "ws://h:1"})["image_conditioned"] is None
+    assert visual_only("rotation+camera@3") and not visual_only("rotation+robot-init@3")
+    assert not visual_only("clean") and visual_only("mymod:fn@2")

@@ -111,6 +111,23 @@ def test_block_offsets_are_each_block_minus_the_tcp(state_h5: Path) -> None:
     assert len(mean) == 9 and all(s > 0 for s in std)
 
 
+def test_target_offset_is_the_named_block_seen_from_the_tcp(state_h5: Path) -> None:
+    ds = PolicyDataset(
+        state_h5, PolicyDataConfig(lang_only=True), 4, 16, lowdim=["target_offset"], images=False
+    )
+    from gevrm_cli.data.reader import GevrmFile
+
+    with GevrmFile(state_h5) as f:
+        robot, scene = f.read("robot_obs").astype(np.float64), f.read("scene_obs").astype(np.float64)
+    v = ds.lowdim_vector(3, 0, "push_red_block_left")  # red: scene_obs 6:9
+    np.testing.assert_allclose(v, np.r_[scene[3, 6:9] - robot[3, :3], 1], atol=1e-5)
+    v = ds.lowdim_vector(3, 0, "lift_pink_block_table")  # pink: 18:21
+    np.testing.assert_allclose(v[:3], scene[3, 18:21] - robot[3, :3], atol=1e-6)
+    assert ds.lowdim_vector(3, 0, "open_drawer").tolist() == [0.0] * 4  # names no block
+    mean, std = ds.lowdim_stats()
+    assert mean == [0.0] * 4 and std == [0.05] * 3 + [1.0]
+
+
 def test_euler_angles_are_continuous_across_plus_minus_pi() -> None:
     a, b = np.zeros(15), np.zeros(15)
     a[3], b[3] = np.pi - 0.005, -np.pi + 0.005  # one pose, two raw values 2π apart
@@ -245,7 +262,12 @@ def test_state_baseline_learns_the_task_to_action_map_and_runs_closed_loop(
 
 
 @pytest.mark.parametrize(
-    "keys", [["robot_obs", "robot_delta", "scene_obs", "task"], ["robot_obs", "block_offsets", "task"]]
+    "keys",
+    [
+        ["robot_obs", "robot_delta", "scene_obs", "task"],
+        ["robot_obs", "block_offsets", "task"],
+        ["robot_obs", "target_offset"],
+    ],
 )
 def test_the_agent_builds_the_lowdim_vector_training_saw(state_h5: Path, keys: list[str]) -> None:
     ds = PolicyDataset(state_h5, PolicyDataConfig(lang_only=True), 4, 16, lowdim=keys, images=False)
@@ -260,8 +282,8 @@ def test_the_agent_builds_the_lowdim_vector_training_saw(state_h5: Path, keys: l
     agent.reset()
     for row in range(24, 30):  # the second episode, from its first frame, as a closed loop sees it
         obs = {"robot_obs": robot[row].astype(np.float64), "scene_obs": scene[row].astype(np.float64)}
-        got = agent._lowdim(obs, VAL_INSTRUCTIONS["turn_on_led"])
-        want = ds.lowdim_vector(row, 1, "turn_on_led")
+        got = agent._lowdim(obs, VAL_INSTRUCTIONS["push_red_block_left"])
+        want = ds.lowdim_vector(row, 1, "push_red_block_left")
         np.testing.assert_allclose(got[0].numpy(), want, atol=1e-5)
     assert isinstance(got, torch.Tensor)
 

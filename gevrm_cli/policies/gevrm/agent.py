@@ -217,8 +217,10 @@ class GevrmPolicy:
             )
         if goals is not None and goals.kind != config.goals:
             raise ValueError(f"goals={config.goals}, but the goal source gives {goals.kind} goals")
-        if "task" in model.config.lowdim and task_vector is None:
-            raise ValueError("the model's lowdim input `task` needs task_vector (instruction -> one-hot)")
+        needs_task = {"task", "target_offset"} & set(model.config.lowdim)
+        if needs_task and task_vector is None:
+            key = sorted(needs_task)[0]
+            raise ValueError(f"the model's lowdim input `{key}` needs task_vector (instruction -> one-hot)")
         if config.action_chunk > model.config.horizon:
             raise ValueError(
                 f"action_chunk={config.action_chunk}: the policy predicts chunks of {model.config.horizon} actions"
@@ -271,6 +273,7 @@ class GevrmPolicy:
         return {
             "name": "gevrm",
             "kind": self.model.config.kind,
+            "image_conditioned": self.model.uses_images,
             "goals": c.goals,
             "planner": c.planner,
             "replan_every": c.replan_every,
@@ -374,9 +377,9 @@ class GevrmPolicy:
             robot,
             prev,
             np.asarray(obs["scene_obs"], dtype=np.float64)
-            if {"scene_obs", "block_offsets"} & set(keys)
+            if {"scene_obs", "block_offsets", "target_offset"} & set(keys)
             else None,
-            self.task_vector(instruction) if "task" in keys else None,  # type: ignore[misc]
+            self.task_vector(instruction) if {"task", "target_offset"} & set(keys) else None,  # type: ignore[misc]
         )
         return torch.from_numpy(vec)[None].to(self.device)
 

@@ -118,7 +118,9 @@ class PolicyModelConfig:
     (robot_obs[t] - robot_obs[t-1], first 7 dims: the arm's last move, which exposes the unobserved
     target-pose lag of relative control; zero on the first frame of a subtask), and the privileged
     scene_obs (24-d, block angles as sin/cos: 33 inputs), block_offsets (each block's position minus
-    the TCP's: 9 inputs, privileged) and task (one-hot over the 34 CALVIN tasks, from the instruction)."""
+    the TCP's: 9 inputs, privileged), target_offset (the position of the block the task names minus the
+    TCP's, and a flag that is 0 when the task names no block: 4 inputs, privileged, read from the task)
+    and task (one-hot over the 34 CALVIN tasks, from the instruction)."""
     lowdim_mean: list[float] | None = None
     """Per-dimension mean of the concatenated lowdim vector (training fills it from the dataset)."""
     lowdim_std: list[float] | None = None
@@ -177,7 +179,14 @@ class PolicyModelConfig:
             )
 
 
-LOWDIM_DIMS = {"robot_obs": 18, "robot_delta": 7, "scene_obs": 33, "block_offsets": 9, "task": 34}
+LOWDIM_DIMS = {
+    "robot_obs": 18,
+    "robot_delta": 7,
+    "scene_obs": 33,
+    "block_offsets": 9,
+    "target_offset": 4,
+    "task": 34,
+}
 """Size of each lowdim input as the network sees it (CALVIN layouts, docs/calvin.md §1.3, with every Euler
 angle as sin/cos: robot_obs 15 → 18, scene_obs 24 → 33; 34 tasks)."""
 

@@ -401,3 +401,44 @@ def perturb_cmd(
         summary["png"] = str(perturb_png(frames, perturbed, png / f"perturb_{source.stem}.png"))
     _size(opts, summary)
     _finish("perturb", opts, summary, out_dir, t0, as_json)
+
+
+@app.command("profile")
+def profile_cmd(
+    results: Annotated[
+        list[Path],
+        typer.Argument(
+            help="results.json files (or their run folders) of `gevrm eval --perturb profile` runs."
+        ),
+    ],
+    label: Annotated[
+        Optional[list[str]],
+        typer.Option("--label", help="Column name per run (default: the run folder's name)."),
+    ] = None,
+    out_dir: Annotated[
+        Path, typer.Option("--out", "-o", help="Folder for profile.md and profile.json.")
+    ] = Path("runs/viz"),
+    as_json: JsonOpt = False,
+) -> None:
+    """Several robustness profiles side by side: success@1 per axis and severity, one column per run.
+
+    Examples:
+        gevrm viz profile runs/prof_expert runs/prof_state runs/prof_visual --label expert --label state --label visual
+    """
+    from gevrm_cli.evaluation.compare import side_by_side, side_by_side_markdown
+    from gevrm_cli.evaluation.robustness import load_reference
+    from gevrm_cli.utils import atomic_path, to_json_text, write_json
+
+    reports = [load_reference(p, "gevrm viz profile") for p in results]
+    names = list(label) if label else [Path(r["_path"]).parent.name for r in reports]
+    side = side_by_side(reports, names)
+    text = side_by_side_markdown(side)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out_dir / "profile.md") as tmp:
+        tmp.write_text(text)
+    side["markdown"] = str(out_dir / "profile.md")
+    side["json"] = str(write_json(out_dir / "profile.json", side))
+    if as_json:
+        typer.echo(to_json_text(side))
+    else:
+        out.print(text)

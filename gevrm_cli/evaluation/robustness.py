@@ -45,15 +45,16 @@ def error_of(avg_len: float) -> float:
     return 1.0 - float(avg_len) / 5.0
 
 
-def load_reference(path: str | Path) -> dict[str, Any]:
-    """A reference run's results.json (``--relative-to``); one-line errors for anything else."""
+def load_reference(path: str | Path, needed_by: str = "--relative-to") -> dict[str, Any]:
+    """A run's results.json (a folder means its results.json): the reference of ``--relative-to``, or
+    the runs ``needed_by`` names; one-line errors for anything else."""
     path = Path(path)
     if path.is_dir():
         path = path / "results.json"
     try:
         data = json.loads(path.read_text())
     except FileNotFoundError:
-        raise DatasetFormatError(path, "not found (--relative-to needs a gevrm eval results.json)") from None
+        raise DatasetFormatError(path, f"not found ({needed_by} needs a gevrm eval results.json)") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise DatasetFormatError(path, f"not a readable JSON file ({type(e).__name__})") from None
     if not isinstance(data, dict) or data.get("format") != "gevrm-eval" or "arms" not in data:

@@ -375,3 +375,29 @@ def test_profile_of_an_image_blind_policy_runs_only_the_axes_it_can_feel(tmp_pat
     assert image_use({"name": "ws://h:1"})["image_conditioned"] is None
     assert visual_only("rotation+camera@3") and not visual_only("rotation+robot-init@3")
     assert not visual_only("clean") and visual_only("mymod:fn@2")
+
+
+def test_viz_profile_puts_runs_side_by_side(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from gevrm_cli.cli.app import run
+
+    run_eval(_builtin(tmp_path / "b", chains=2, ep_len=2, perturb="profile"))  # image-blind
+    seeing = "evaluation.test_eval_axes:SeeingRandomPolicy"
+    run_eval(_builtin(tmp_path / "s", chains=2, ep_len=2, perturb="profile", severity="1,3", policy=seeing))
+    out = tmp_path / "cmp"
+    argv = ["viz", "profile", str(tmp_path / "b"), str(tmp_path / "s" / "results.json"), "--out", str(out)]
+    assert run([*argv, "--label", "blind", "--label", "seeing"]) == 0
+    md = (out / "profile.md").read_text()
+    assert "| dimension | axis | blind | seeing |" in md and "n = 2, 0–66" in md
+    assert "| camera | rotation | = clean | 0 / 0 / – |" in md  # seeing ran levels 1, 3 of 1, 3, 5
+    assert "| language | instruction | 0 / 0 / 0 (not language-conditioned) |" in md
+    side = json.loads((out / "profile.json").read_text())
+    assert [c["name"] for c in side["columns"]] == ["blind", "seeing"] and side["levels"] == [1, 3, 5]
+    assert side["rows"][0]["axis"] == "object-swap"
+    # a run that is not a profile, a missing file, a label per run: one line each, exit 2
+    run_eval(_builtin(tmp_path / "c", chains=1, ep_len=2))
+    capsys.readouterr()
+    assert run(["viz", "profile", str(tmp_path / "c"), "--out", str(out)]) == 2
+    assert "not a --perturb profile run" in capsys.readouterr().err
+    assert run(["viz", "profile", str(tmp_path / "nope"), "--out", str(out)]) == 2
+    assert "not found (gevrm viz profile needs" in capsys.readouterr().err
+    assert run([*argv, "--label", "one"]) == 2

@@ -50,6 +50,9 @@ class ChainResult:
     elapsed_s: float = 0.0
     start_hash: str | None = None  # `start_state_hash` of the first observation: equal across paired arms
     start_parts: dict[str, str] | None = None  # the same per part, for arms that change one part on purpose
+    # robot_obs / scene_obs of the first observation: where an arm moved the arm or the blocks on purpose,
+    # the contact solver leaves the other part ~1e-6 off, which its hash cannot tell from a real change
+    start_state: dict[str, list[float]] | None = None
     subtasks: list[dict[str, Any]] = field(default_factory=list)  # instruction/object-swap arms: per subtask
 
     def to_json(self) -> dict[str, Any]:
@@ -205,6 +208,11 @@ def run_chain(
         obs = env.reset_to(condition) if edit is None else env.reset_to(condition, edit=edit)
         res.start_hash = start_state_hash(obs)
         res.start_parts = start_state_parts(obs)
+        res.start_state = {
+            k: np.asarray(obs[k], dtype=np.float64).round(9).tolist()
+            for k in ("robot_obs", "scene_obs")
+            if k in obs
+        }
         plans = plan or [{} for _ in tasks]  # an arm that changes no instruction: CALVIN's prompts
         prompts = [p.get("instruction", instruction_for(t)) for p, t in zip(plans, tasks)]
         if observer is not None:

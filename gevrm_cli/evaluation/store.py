@@ -21,6 +21,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from gevrm_cli.config import to_dict
 from gevrm_cli.errors import ConfigError
 from gevrm_cli.evaluation import arms as arms_mod
@@ -82,13 +84,31 @@ def read_jsonl(path: Path) -> tuple[list[dict[str, Any]], bool]:
     return records, clean
 
 
+START_ATOL = 1e-4
+"""Tolerance (m, rad, joint units) on the unchanged state part of an arm that changes the other part on
+purpose: a different block layout or arm pose moves the rest by ~1e-6 through the contact solver."""
+
+
+def _same_part(key: str, a: dict[str, Any], b: dict[str, Any]) -> bool:
+    if a["start_parts"].get(key) == b["start_parts"].get(key):
+        return True
+    va, vb = ((r.get("start_state") or {}).get(key) for r in (a, b))
+    return (
+        va is not None
+        and vb is not None
+        and len(va) == len(vb)
+        and bool(np.allclose(va, vb, rtol=0.0, atol=START_ATOL))
+    )
+
+
 def start_state_mismatches(recs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Chains whose arms saw different first observations (records without a hash are not compared,
     nor arms that perturb the scene itself: their first frame differs on purpose). An arm that changes
     a part of the start on purpose (``start_perturbed``: robot-init, object-swap) is compared on the
-    other parts (``start_parts``), against the arms that change nothing."""
+    other parts (``start_parts``), against the arms that change nothing: bit for bit, or for robot_obs
+    and scene_obs within `START_ATOL` (``start_state``)."""
     by_chain: dict[int, dict[str, str]] = {}
-    parts: dict[int, list[tuple[str, dict[str, str], set[str]]]] = {}
+    parts: dict[int, list[tuple[dict[str, Any], set[str]]]] = {}
     for r in recs:
         if not r.get("start_hash") or r.get("scene_perturb"):
             continue
@@ -96,18 +116,18 @@ def start_state_mismatches(recs: list[dict[str, Any]]) -> list[dict[str, Any]]:
         if not changed:
             by_chain.setdefault(int(r["chain"]), {})[r["arm"]] = r["start_hash"]
         if r.get("start_parts"):
-            parts.setdefault(int(r["chain"]), []).append((r["arm"], r["start_parts"], changed))
+            parts.setdefault(int(r["chain"]), []).append((r, changed))
     out = []
     for c in sorted(set(by_chain) | set(parts)):
         hashes = dict(by_chain.get(c, {}))
         bad = len(set(hashes.values())) > 1
-        plain = [p for _, p, changed in parts.get(c, []) if not changed]
-        for arm, p, changed in parts.get(c, []):
+        plain = [r for r, changed in parts.get(c, []) if not changed]
+        for r, changed in parts.get(c, []):
             if not changed or not plain:
                 continue
-            same = [k for k in p if k not in changed]
-            hashes[arm] = ",".join(f"{k}:{p[k]}" for k in same)
-            bad |= any(p[k] != plain[0].get(k) for k in same)
+            same = [k for k in r["start_parts"] if k not in changed]
+            hashes[r["arm"]] = ",".join(f"{k}:{r['start_parts'][k]}" for k in same)
+            bad |= not all(_same_part(k, r, plain[0]) for k in same)
         if bad:
             out.append({"chain": c, "hashes": hashes})
     return out

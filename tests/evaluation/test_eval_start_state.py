@@ -122,3 +122,27 @@ def test_cli_refuses_chains_with_chain_ids(tmp_path: Path, capfd: pytest.Capture
 
     assert run(["eval", "--chains", "3", "--chain-ids", "1,2", "--out", str(tmp_path)]) == 2
     assert "drop --chains" in capfd.readouterr().err
+
+
+def test_an_arm_that_moves_the_blocks_may_leave_the_arm_micrometres_off() -> None:
+    """object-swap moves blocks on purpose; the contact solver then leaves robot_obs ~1e-6 off (measured
+    on chain 5 of the builtin env): within START_ATOL that is the same start, beyond it a mismatch."""
+    from gevrm_cli.evaluation.rollout import start_state_parts
+    from gevrm_cli.evaluation.store import START_ATOL, start_state_mismatches
+
+    robot, scene = np.linspace(0.1, 1.5, 15), np.linspace(-0.5, 0.5, 24)
+
+    def rec(arm: str, r: np.ndarray, s: np.ndarray, changed: list[str]) -> dict[str, Any]:
+        obs = {"rgb_obs": {}, "robot_obs": r, "scene_obs": s}
+        return {"arm": arm, "chain": 0, "start_hash": start_state_hash(obs), "start_parts": start_state_parts(obs),
+                "start_state": {"robot_obs": r.tolist(), "scene_obs": s.tolist()},
+                "start_perturbed": changed}  # fmt: skip
+
+    clean = rec("clean", robot, scene, [])
+    swapped = scene[::-1].copy()
+    assert start_state_mismatches([clean, rec("object-swap", robot + 1.3e-6, swapped, ["scene_obs"])]) == []
+    off = start_state_mismatches([clean, rec("object-swap", robot + 2 * START_ATOL, swapped, ["scene_obs"])])
+    assert off[0]["chain"] == 0
+    old = rec("object-swap", robot + 1.3e-6, swapped, ["scene_obs"])
+    del old["start_state"]  # a record from before start_state: its hash is all there is
+    assert start_state_mismatches([clean, old])[0]["chain"] == 0

@@ -18,7 +18,7 @@ from typing import Any
 from gevrm_cli.evaluation.arms import parse_arm, scene_kinds
 from gevrm_cli.perturb import PERTURBATIONS
 
-NOT_RUN = "reads no images: equal to clean by construction, not run"
+NOT_RUN = "the policy reads no images, so they equal clean by construction"
 
 
 def image_use(policy: dict[str, Any] | None) -> dict[str, Any]:

@@ -438,7 +438,4 @@ def profile_cmd(
         tmp.write_text(text)
     side["markdown"] = str(out_dir / "profile.md")
     side["json"] = str(write_json(out_dir / "profile.json", side))
-    if as_json:
-        typer.echo(to_json_text(side))
-    else:
-        out.print(text)
+    typer.echo(to_json_text(side) if as_json else text)  # raw: a console would wrap the table rows

@@ -367,7 +367,10 @@ def test_profile_of_an_image_blind_policy_runs_only_the_axes_it_can_feel(tmp_pat
     assert rows["camera"]["not_run"] and rows["noise"]["excluded"] == "reads no images"
     assert not rows["robot-init"].get("not_run") and set(rows["robot-init"]["avg_len"]) == {"1", "3", "5"}
     md = (tmp_path / "b" / "results.md").read_text()
-    assert "| camera | shift | 0.00 (0.00) | = clean (not run)" in md and "Not run (the policy reads no images" in md
+    assert (
+        "| camera | shift | 0.00 (0.00) | = clean (not run)" in md
+        and "Not run (the policy reads no images" in md
+    )
     # what decides: the policy's describe(), else the known policies' identities
     assert image_use({"name": "gevrm", "kind": "state"})["image_conditioned"] is False
     assert image_use({"name": "gevrm", "kind": "diffusion"})["image_conditioned"] is True

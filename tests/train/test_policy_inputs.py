@@ -192,8 +192,9 @@ def test_bad_lowdim_settings_are_refused(state_h5: Path) -> None:
         PolicyModelConfig(lowdim=["task", "task"])
     from gevrm_cli.errors import ConfigError
 
-    with pytest.raises(ConfigError, match="lang_only"):
-        PolicyDataset(state_h5, PolicyDataConfig(lang_only=False), 4, 16, lowdim=["task"])
+    for key in ("task", "target_offset"):  # both read the language window's task
+        with pytest.raises(ConfigError, match="lang_only"):
+            PolicyDataset(state_h5, PolicyDataConfig(lang_only=False), 4, 16, lowdim=[key])
 
 
 def test_settings_that_would_change_nothing_are_refused(state_h5: Path, tmp_path: Path) -> None:
@@ -259,6 +260,12 @@ def test_state_baseline_learns_the_task_to_action_map_and_runs_closed_loop(
         a = agent.step(obs, VAL_INSTRUCTIONS[task])
         np.testing.assert_allclose(a[:6], TASK_ACTION[task][:6], atol=0.15)
         assert a[6] == TASK_ACTION[task][6]
+    # a policy without goal images refuses a VAE for them (it would change nothing)
+    from gevrm_cli.errors import ConfigError
+    from gevrm_cli.policies.gevrm.factory import load_agent
+
+    with pytest.raises(ConfigError, match="sees no goals"):
+        load_agent(str(res.checkpoint), overrides={"goals": "oracle", "oracle_vae": str(tmp_path / "vae")})
 
 
 @pytest.mark.parametrize(

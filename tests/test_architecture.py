@@ -277,7 +277,7 @@ _SEC_TOKEN = re.compile(_SEC)
 _HEADING = re.compile(rf"^#{{1,6}}[ \t]+(?:Part[ \t]+)?§?(?P<id>{_SEC})(?=[.:)]?(?:[ \t]|$))", re.M)
 #: Files the code writes, named in docstrings and strings: not citations. A placeholder folder such as
 #: ``RUN/report.md`` or ``OUT/results.md`` may precede them.
-OUTPUT_MD = {"report.md", "results.md"}
+OUTPUT_MD = {"report.md", "results.md", "profile.md"}
 
 
 def _sections(doc: Path) -> set[str]:

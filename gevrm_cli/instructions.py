@@ -230,6 +230,11 @@ def task_for_instruction(instruction: str) -> str | None:
     return text if text in TRAIN_INSTRUCTIONS else None
 
 
+TASK_INPUTS = frozenset({"task", "target_offset"})
+"""The policy lowdim inputs read from the task one-hot (the language window's task in training, this
+module's lookup of the instruction in the closed loop)."""
+
+
 def task_one_hot(task: str) -> np.ndarray:
     """One-hot over the 34 CALVIN tasks in `TASK_NAMES` order (zeros for an unknown or empty task):
     the policy's privileged ``task`` lowdim input, in training (from the language window's task)."""

@@ -16,33 +16,28 @@ from __future__ import annotations
 from typing import Any
 
 from gevrm_cli.evaluation.arms import parse_arm, scene_kinds
+from gevrm_cli.evaluation.language import input_use
 from gevrm_cli.perturb import PERTURBATIONS
 
 NOT_RUN = "the policy reads no images, so they equal clean by construction"
 
 
+def _image_rule(policy: dict[str, Any], name: str, cls: str) -> tuple[bool, str] | None:
+    if name == "expert" or cls.endswith("ScriptedExpert"):
+        return False, "the scripted expert reads the simulator"
+    if name == "random" or cls.endswith("RandomPolicy"):
+        return False, "the random policy ignores its input"
+    if policy.get("kind") in ("state", "state_diffusion"):
+        return False, f"kind {policy['kind']}: a privileged-state baseline"
+    if name == "gevrm" or policy.get("kind"):
+        return True, "its encoders read the static camera"
+    return None
+
+
 def image_use(policy: dict[str, Any] | None) -> dict[str, Any]:
     """Whether the policy (its identity, as in results.json) reads camera images: True, False or None
     (unknown: a ``ws://`` or ``module:Class`` policy whose ``describe()`` does not say)."""
-    policy = policy or {}
-    if "image_conditioned" in policy:
-        return {
-            "image_conditioned": bool(policy["image_conditioned"]),
-            "why": "the policy's describe() says so",
-        }
-    served = (policy.get("server") or {}).get("policy") if isinstance(policy.get("server"), dict) else None
-    if isinstance(served, dict):  # a ws:// policy served by `gevrm serve`: its metadata names the policy
-        return image_use(served)
-    name, cls = str(policy.get("name", "")), str(policy.get("class", ""))
-    if name == "expert" or cls.endswith("ScriptedExpert"):
-        return {"image_conditioned": False, "why": "the scripted expert reads the simulator"}
-    if name == "random" or cls.endswith("RandomPolicy"):
-        return {"image_conditioned": False, "why": "the random policy ignores its input"}
-    if policy.get("kind") in ("state", "state_diffusion"):
-        return {"image_conditioned": False, "why": f"kind {policy['kind']}: a privileged-state baseline"}
-    if name == "gevrm" or policy.get("kind"):
-        return {"image_conditioned": True, "why": "its encoders read the static camera"}
-    return {"image_conditioned": None, "why": "unknown: describe() has no image_conditioned key"}
+    return input_use(policy, "image_conditioned", _image_rule)
 
 
 def visual_only(arm: str) -> bool:

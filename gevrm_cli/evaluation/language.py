@@ -23,12 +23,13 @@ policy may set, or the known policies' fields; for ``ws://`` the identity ``gevr
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from gevrm_cli.evaluation.sequences import SYMBOLIC_TASKS, TASK_CATEGORIES, _matches
-from gevrm_cli.instructions import VAL_INSTRUCTIONS
+from gevrm_cli.instructions import TASK_INPUTS, VAL_INSTRUCTIONS
 
 INSTRUCTION = "instruction"
 PAPER_EQUIVALENT = 3
@@ -164,31 +165,43 @@ def chain_instructions(
     return out
 
 
+Rule = Callable[[dict[str, Any], str, str], "tuple[bool, str] | None"]
+"""(identity, name, class) -> (reads the input, why), or None when the identity does not tell."""
+
+
+def input_use(policy: dict[str, Any] | None, key: str, rule: Rule) -> dict[str, Any]:
+    """Whether a policy (its identity in results.json) reads an input: ``{key: True | False | None,
+    "why": ...}`` from its ``describe()[key]`` when it says, the served policy's identity for a ``ws://``
+    policy served by `gevrm serve`, else ``rule`` over the known policies; None: unknown."""
+    policy = policy or {}
+    if key in policy:
+        return {key: bool(policy[key]), "why": "the policy's describe() says so"}
+    served = (policy.get("server") or {}).get("policy") if isinstance(policy.get("server"), dict) else None
+    if isinstance(served, dict):  # a ws:// policy served by `gevrm serve`: its metadata names the policy
+        return input_use(served, key, rule)
+    verdict = rule(policy, str(policy.get("name", "")), str(policy.get("class", "")))
+    if verdict is None:
+        return {key: None, "why": f"unknown: describe() has no {key} key"}
+    return {key: verdict[0], "why": verdict[1]}
+
+
+def _language_rule(policy: dict[str, Any], name: str, cls: str) -> tuple[bool, str] | None:
+    if name == "expert" or cls.endswith("ScriptedExpert"):
+        return False, "the scripted expert reads the task from the simulator"
+    if name == "random" or cls.endswith("RandomPolicy"):
+        return False, "the random policy ignores its input"
+    lookup = " (the task input is a lookup of the exact instruction string)"
+    if policy.get("kind") in ("state", "state_diffusion"):  # privileged-state baselines: no goal images
+        return True, "its only language is the task input" + lookup
+    if policy.get("goals") == "oracle":
+        why = "goals=oracle: the goal source replays the expert on the true task and takes no language"
+        return False, why + lookup if TASK_INPUTS & set(policy.get("lowdim") or []) else why
+    if policy.get("goals") == "planner":
+        return True, "the planner is conditioned on the instruction"
+    return None
+
+
 def language_use(policy: dict[str, Any] | None) -> dict[str, Any]:
     """Whether the policy (its identity in results.json) reads the instruction: True, False or None
     (unknown: a ws:// or module:Class policy whose ``describe()`` does not say)."""
-    policy = policy or {}
-    if "language_conditioned" in policy:
-        return {
-            "language_conditioned": bool(policy["language_conditioned"]),
-            "why": "the policy's describe() says so",
-        }
-    served = (policy.get("server") or {}).get("policy") if isinstance(policy.get("server"), dict) else None
-    if isinstance(served, dict):  # a ws:// policy served by `gevrm serve`: its metadata names the policy
-        return language_use(served)
-    name, cls = str(policy.get("name", "")), str(policy.get("class", ""))
-    if name == "expert" or cls.endswith("ScriptedExpert"):
-        return {"language_conditioned": False, "why": "the scripted expert reads the task from the simulator"}
-    if name == "random" or cls.endswith("RandomPolicy"):
-        return {"language_conditioned": False, "why": "the random policy ignores its input"}
-    lookup = " (the task input is a lookup of the exact instruction string)"
-    if policy.get("kind") in ("state", "state_diffusion"):  # privileged-state baselines: no goal images
-        return {"language_conditioned": True, "why": "its only language is the task input" + lookup}
-    if policy.get("goals") == "oracle":
-        why = "goals=oracle: the goal source replays the expert on the true task and takes no language"
-        if "task" in (policy.get("lowdim") or []):
-            why += lookup
-        return {"language_conditioned": False, "why": why}
-    if policy.get("goals") == "planner":
-        return {"language_conditioned": True, "why": "the planner is conditioned on the instruction"}
-    return {"language_conditioned": None, "why": "unknown: describe() has no language_conditioned key"}
+    return input_use(policy, "language_conditioned", _language_rule)

@@ -31,7 +31,7 @@ from gevrm_cli.data import schema as S
 from gevrm_cli.data.loader import GoalSpec, WindowDataset
 from gevrm_cli.data.reader import GevrmFile
 from gevrm_cli.errors import ConfigError, DatasetFormatError
-from gevrm_cli.instructions import task_one_hot
+from gevrm_cli.instructions import TASK_INPUTS, task_one_hot
 from gevrm_cli.models.resnet import load_torchvision_file
 from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig
 from gevrm_cli.policies.gevrm.factory import build_policy_model
@@ -149,7 +149,7 @@ class PolicyDataset(torch.utils.data.Dataset):
                         raise DatasetFormatError(
                             path, f"lowdim input {key} needs per-frame {src!r} (has: {', '.join(f.keys)})"
                         )
-        for key in ("task", "target_offset"):
+        for key in sorted(TASK_INPUTS):
             if key in lowdim and not cfg.lang_only:
                 raise ConfigError("model.lowdim", key, f"the {key} input needs dataset.lang_only=true")
         self.path, self.cfg, self.horizon, self.resample_goals = Path(path), cfg, horizon, resample_goals
@@ -194,7 +194,7 @@ class PolicyDataset(torch.utils.data.Dataset):
             robot,
             None if first or robot is None else low["robot_obs"][row - 1],
             low["scene_obs"][row] if "scene_obs" in low else None,
-            task_one_hot(task) if {"task", "target_offset"} & set(self.lowdim) else None,
+            task_one_hot(task) if TASK_INPUTS & set(self.lowdim) else None,
         )
 
     def _starts(self, n: int) -> np.ndarray:

@@ -4,6 +4,7 @@ same chains with one deprecation line, and planner settings under non-planner go
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -17,17 +18,16 @@ from gevrm_cli.models.planner import Planner, PlannerConfig
 from gevrm_cli.models.resnet import ResNetConfig
 from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig, PolicyModelConfig, ScoreNetConfig
 from gevrm_cli.policies.gevrm.factory import build_policy_model
+from gevrm_cli.utils import one_torch_thread
 
 FAKE_ENV = "evaluation.evalfakes:make_env"
 COMMON = ["--env", FAKE_ENV, "--chains", "2", "--ep-len", "6", "--static-size", "16", "--device", "cpu"]
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+def _one_thread() -> Iterator[None]:
+    with one_torch_thread():
+        yield
 
 
 def _state_policy(root: Path) -> Path:

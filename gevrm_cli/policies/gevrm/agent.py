@@ -39,6 +39,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
+from gevrm_cli.instructions import TASK_INPUTS
 from gevrm_cli.policies.gevrm.algorithm1 import parse_goal_select
 from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig
 from gevrm_cli.policies.gevrm.networks import GoalConditionedPolicy, lowdim_vector, preprocess_images
@@ -217,7 +218,7 @@ class GevrmPolicy:
             )
         if goals is not None and goals.kind != config.goals:
             raise ValueError(f"goals={config.goals}, but the goal source gives {goals.kind} goals")
-        needs_task = {"task", "target_offset"} & set(model.config.lowdim)
+        needs_task = TASK_INPUTS & set(model.config.lowdim)
         if needs_task and task_vector is None:
             key = sorted(needs_task)[0]
             raise ValueError(f"the model's lowdim input `{key}` needs task_vector (instruction -> one-hot)")
@@ -379,7 +380,7 @@ class GevrmPolicy:
             np.asarray(obs["scene_obs"], dtype=np.float64)
             if {"scene_obs", "block_offsets", "target_offset"} & set(keys)
             else None,
-            self.task_vector(instruction) if {"task", "target_offset"} & set(keys) else None,  # type: ignore[misc]
+            self.task_vector(instruction) if TASK_INPUTS & set(keys) else None,  # type: ignore[misc]
         )
         return torch.from_numpy(vec)[None].to(self.device)
 

@@ -28,7 +28,7 @@ from torch import nn
 from gevrm_cli.models.alignment import StateAlignment
 from gevrm_cli.models.resnet import ResNetEncoder
 from gevrm_cli.policies.gevrm.configuration import PolicyModelConfig, ScoreNetConfig, lowdim_dim
-from gevrm_cli.task_table import TASK_NAMES
+from gevrm_cli.task_table import TASK_NAMES, TASK_SPECS
 from gevrm_cli.utils import inference_autocast
 
 
@@ -82,21 +82,22 @@ def block_offsets(robot_obs: np.ndarray, scene_obs: np.ndarray) -> np.ndarray:
     return np.concatenate([scene[..., sl] - tcp for sl in BLOCK_POSITIONS], axis=-1).astype(np.float32)
 
 
-BLOCK_COLOURS = ("red", "blue", "pink")
-"""The blocks in `BLOCK_POSITIONS` order, as the task names spell them."""
+SCENE_BLOCKS = ("block_red", "block_blue", "block_pink")
+"""The blocks in `BLOCK_POSITIONS` order, as `task_table.TASK_SPECS` names a task's object."""
 
 
 def target_offset(robot_obs: np.ndarray, scene_obs: np.ndarray, task: np.ndarray) -> np.ndarray:
-    """(4,): the position of the block the task names minus the TCP's, and 1; zeros when the task names
-    no block colour (drawer, slider, lights, stack/unstack, place). ``task`` is the one-hot of
-    `task_table.TASK_NAMES`: from the language window in training, from the instruction in the closed
-    loop. The policy then need not learn to pick one block's coordinates by the task."""
+    """(4,): the position of the block the task acts on minus the TCP's, and 1; zeros when its task
+    spec names no single block (drawer, slider, lights, stack/unstack, place, push_into_drawer).
+    ``task`` is the one-hot of `task_table.TASK_NAMES`: from the language window in training, from
+    the instruction in the closed loop. The policy then need not learn to pick one block's coordinates
+    by the task."""
     one_hot = np.asarray(task, dtype=np.float32)
-    name = TASK_NAMES[int(one_hot.argmax())] if one_hot.any() else ""
-    colour = next((c for c in BLOCK_COLOURS if f"_{c}_" in f"_{name}_"), None)
-    if colour is None:
+    spec = TASK_SPECS[TASK_NAMES[int(one_hot.argmax())]] if one_hot.any() else []
+    block = spec[1] if len(spec) > 1 and isinstance(spec[1], str) else None
+    if block not in SCENE_BLOCKS:
         return np.zeros(4, np.float32)
-    sl = BLOCK_POSITIONS[BLOCK_COLOURS.index(colour)]
+    sl = BLOCK_POSITIONS[SCENE_BLOCKS.index(block)]
     d = np.asarray(scene_obs, dtype=np.float64)[sl] - np.asarray(robot_obs, dtype=np.float64)[0:3]
     return np.concatenate([d, [1.0]]).astype(np.float32)
 

@@ -67,7 +67,9 @@ class DemoConfig:
             raise GevrmError(f"--workers {self.workers}: the demo needs at least one CPU core")
         if self.budget == "long":
             self.train_scenes, self.chains_per_scene, self.heldout_scene = "A,B,C", 100, "D"
-            self.vae_steps, self.planner_steps, self.policy_steps, self.state_steps = 1000, 2000, 8000, 5000
+            # 12000 policy steps: as many passes over the 3.3x larger data as the default's 4000
+            # (README "What the policies need": passes, not data, are what the visual policy lacks)
+            self.vae_steps, self.planner_steps, self.policy_steps, self.state_steps = 1000, 2000, 12000, 5000
             self.chains = 50
         if self.quick:
             self.chains_per_scene, self.heldout_episodes = 1, 1

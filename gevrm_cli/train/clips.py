@@ -42,6 +42,11 @@ class ClipsConfig:
     """Clips inside language windows (with their instruction) or anywhere in an episode (text '')."""
     extend_past_window: bool = True
     """A language window shorter than a clip may continue into the rest of its episode."""
+    hold_past_window: bool = False
+    """Frames of a clip past its language window repeat the window's last frame (the subtask held
+    done) instead of showing the expert's next subtask; every start inside the window is a clip. A
+    planner conditioned on one instruction then ends its plans where that subtask ends, on the frame
+    a policy trained with ``goal.mode: last`` calls the goal (source ``lang`` only)."""
     max_clips: int | None = None
     """Keep at most this many clips (evenly spaced; for quick runs)."""
 
@@ -80,6 +85,7 @@ class VideoClips(Dataset):
             ep_start, ep_len = ds.episode_starts, ds.episode_lengths
             keep_ep = set(range(len(ep_start))) if episodes is None else set(episodes)
             starts: list[int] = []
+            holds: list[int] = []  # last row a clip may show (later frames repeat it)
             eps: list[int] = []
             texts: list[str] = []
             tasks: list[str] = []
@@ -95,9 +101,11 @@ class VideoClips(Dataset):
                     n_win += 1
                     a, b = int(lang.start[i]), int(lang.end[i])
                     limit = int(ep_start[e] + ep_len[e]) if cfg.extend_past_window else b
-                    last = min(b - 1, limit - span)  # clip must start inside the window and fit
+                    # a clip must start inside the window and fit (held clips always fit)
+                    last = b - 1 if cfg.hold_past_window else min(b - 1, limit - span)
                     for s in range(a, last + 1, cfg.stride):
                         starts.append(s)
+                        holds.append(b - 1 if cfg.hold_past_window else s + span - 1)
                         eps.append(e)
                         texts.append(lang.ann[i])
                         tasks.append(lang.task[i])
@@ -107,15 +115,17 @@ class VideoClips(Dataset):
                     a, n = int(ep_start[e]), int(ep_len[e])
                     for s in range(a, a + n - span + 1, cfg.stride):
                         starts.append(s)
+                        holds.append(s + span - 1)
                         eps.append(e)
                         texts.append("")
                         tasks.append("")
             report[f"clips of {span} rows that fit"] = len(starts)
         if cfg.max_clips is not None and len(starts) > cfg.max_clips:
             pick = np.linspace(0, len(starts) - 1, cfg.max_clips).round().astype(int)
-            starts, eps = [starts[i] for i in pick], [eps[i] for i in pick]
+            starts, eps, holds = [starts[i] for i in pick], [eps[i] for i in pick], [holds[i] for i in pick]
             texts, tasks = [texts[i] for i in pick], [tasks[i] for i in pick]
         self.starts = np.asarray(starts, dtype=np.int64)
+        self.holds = np.asarray(holds, dtype=np.int64)
         self.episodes = np.asarray(eps, dtype=np.int64)
         self.texts, self.tasks = texts, tasks
         self._report = report
@@ -132,15 +142,20 @@ class VideoClips(Dataset):
             self._file, self._pid = open_dataset(self.path), os.getpid()
         return self._file
 
-    def read_video(self, start: int) -> np.ndarray:
-        """uint8 (T, H, W, 3) of the clip starting at row ``start``."""
+    def read_video(self, start: int, hold: int | None = None) -> np.ndarray:
+        """uint8 (T, H, W, 3) of the clip starting at row ``start``; rows after ``hold`` repeat it."""
         c = self.cfg
         stop = start + (c.frames - 1) * c.frame_interval + 1
-        return self._ds().read_frames(c.camera, start, stop, c.frame_interval)
+        if hold is None or hold >= stop - 1:
+            return self._ds().read_frames(c.camera, start, stop, c.frame_interval)
+        rows = np.minimum(np.arange(start, stop, c.frame_interval), hold)
+        frames = self._ds().read_frames(c.camera, start, hold + 1, 1)
+        return frames[rows - start]
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         start = int(self.starts[i])
-        video = resize_crop(torch.from_numpy(np.ascontiguousarray(self.read_video(start))), self.cfg.size)
+        raw = self.read_video(start, int(self.holds[i]))
+        video = resize_crop(torch.from_numpy(np.ascontiguousarray(raw)), self.cfg.size)
         return {
             "video": video,  # (3, T, H, W) in [-1, 1]
             "text": self.texts[i],

@@ -193,7 +193,9 @@ def generate_goals(cfg: GenerateConfig, progress: Progress | None = None) -> Gen
         )
         for b0 in range(0, n, cfg.batch_size):
             idx = range(b0, min(b0 + cfg.batch_size, n))
-            truth = np.stack([clips.read_video(int(clips.starts[i])) for i in idx])  # (B, T, H, W, 3)
+            truth = np.stack(
+                [clips.read_video(int(clips.starts[i]), int(clips.holds[i])) for i in idx]
+            )  # (B, T, H, W, 3)
             truth = resize_frames(truth, size)
             g = torch.Generator(device).manual_seed(cfg.seed + b0)
             if cfg.copy_last:

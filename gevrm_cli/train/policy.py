@@ -46,6 +46,7 @@ from gevrm_cli.policies.gevrm.networks import (
 from gevrm_cli.progress import Progress
 from gevrm_cli.train.augment import AugmentConfig, augment_pair, lowdim_noise_scale
 from gevrm_cli.train.config import TrainConfig, TrainResult
+from gevrm_cli.train.goal_plan import GoalPlanConfig, generate_plan_goals
 from gevrm_cli.train.goal_recon import GoalReconConfig, goal_rows, reconstruct_goals
 from gevrm_cli.train.policy_val import action_error, heldout_batch
 from gevrm_cli.train.trainer import train
@@ -74,6 +75,9 @@ class PolicyDataConfig:
     goal_recon: GoalReconConfig = dataclasses.field(default_factory=GoalReconConfig)
     """Replace a fraction of the goals by the planner VAE's reconstruction (train/goal_recon.py):
     what planner goals look like in the closed loop. Needs goal.mode=last."""
+    goal_plan: GoalPlanConfig = dataclasses.field(default_factory=GoalPlanConfig)
+    """Replace a fraction of the goals by the plan the planner makes at that frame in the closed
+    loop (train/goal_plan.py): the goals GEVRM's policy tracks. Needs lang_only."""
 
 
 @dataclasses.dataclass
@@ -159,6 +163,17 @@ class PolicyDataset(torch.utils.data.Dataset):
         self._recon: np.ndarray | None = None  # (N, 3, S, S) uint8 reconstructed goals
         self._recon_of: dict[int, int] = {}  # goal row -> index into _recon
         self._recon_prob = 0.0
+        self._plans: np.ndarray | None = None  # (N, 3, S, S) uint8 planned goals
+        self._plan_of: dict[tuple[int, int], int] = {}  # (language window, replan index) -> row of _plans
+        self._plan_prob, self._replan_every = 0.0, 1
+
+    def use_planned_goals(
+        self, points: np.ndarray, frames: np.ndarray, prob: float, replan_every: int
+    ) -> None:
+        """Show ``frames[i]`` (plan ``points[i]`` = (language window, k)) instead of the goal of the
+        samples from step k * replan_every of that window on, with probability ``prob`` per sample."""
+        self._plans, self._plan_prob, self._replan_every = frames, float(prob), int(replan_every)
+        self._plan_of = {(int(li), int(k)): i for i, (li, k) in enumerate(points)}
 
     def use_reconstructed_goals(self, rows: np.ndarray, frames: np.ndarray, prob: float) -> None:
         """Show ``frames[i]`` instead of goal row ``rows[i]`` with probability ``prob`` per sample."""
@@ -252,6 +267,11 @@ class PolicyDataset(torch.utils.data.Dataset):
         # torch's generator (seeded and restored by the trainer) decides, so resume is exact
         if self._recon is not None and k is not None and float(torch.rand(())) < self._recon_prob:
             goal = torch.from_numpy(self._recon[k])
+        if self._plans is not None and float(torch.rand(())) < self._plan_prob:
+            li = int(self.windows.row_lang[i])
+            p = self._plan_of.get((li, (row - int(self.windows.lang_start[li])) // self._replan_every))
+            if p is not None:
+                goal = torch.from_numpy(self._plans[p])
         out = {
             "obs": w[cam][0] if self.images else none,  # uint8 (3, S, S)
             "goal": goal,
@@ -404,10 +424,13 @@ def train_policy(cfg: PolicyTrainConfig, progress: Progress | None = None) -> Tr
         raise ConfigError("--data", cfg.data, "a gevrm HDF5 dataset is required")
     if cfg.val_data and cfg.val_samples < 1:
         raise ConfigError("val_samples", cfg.val_samples, "must be >= 1 with --val-data")
-    recon, aug = cfg.dataset.goal_recon, cfg.dataset.augment
-    if recon.vae and not cfg.model.uses_images:  # a setting that would change nothing is refused
+    recon, planned, aug = cfg.dataset.goal_recon, cfg.dataset.goal_plan, cfg.dataset.augment
+    for key, value in (("goal_recon.vae", recon.vae), ("goal_plan.planner", planned.planner)):
+        if value and not cfg.model.uses_images:  # a setting that would change nothing is refused
+            raise ConfigError(f"dataset.{key}", value, f"model.kind={cfg.model.kind} sees no goal images")
+    if recon.vae and planned.planner:
         raise ConfigError(
-            "dataset.goal_recon.vae", recon.vae, f"model.kind={cfg.model.kind} sees no goal images"
+            "dataset.goal_plan.planner", planned.planner, "choose one of goal_recon and goal_plan, not both"
         )
     if aug.lowdim_noise > 0 and not (aug.enabled and cfg.model.lowdim):
         raise ConfigError(
@@ -423,6 +446,11 @@ def train_policy(cfg: PolicyTrainConfig, progress: Progress | None = None) -> Tr
             cfg.data, cfg.dataset.camera, rows, firsts, cfg.model.image_size, recon, progress
         )
         data.use_reconstructed_goals(rows, frames, recon.prob)
+    if planned.planner and planned.prob > 0:
+        points, frames = generate_plan_goals(
+            cfg.data, cfg.dataset.camera, data.windows, cfg.model.image_size, planned, progress
+        )
+        data.use_planned_goals(points, frames, planned.prob, planned.replan_every)
     with GevrmFile(cfg.data) as f:
         action_space = dict(f.attrs.get("action_space") or {})
         source_format = f.attrs.get("source_format")

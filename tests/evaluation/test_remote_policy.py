@@ -158,6 +158,12 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _default_sigint() -> None:
+    """In the child: Ctrl-C as a terminal delivers it. A background job's shell ignores SIGINT, and an
+    ignored signal is inherited across exec, so the server would never see the test's Ctrl-C."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_gevrm_serve_cli_binds_loopback_and_serves_the_openpi_client(tmp_path: Path) -> None:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "tests")])}
     port = _free_port()
@@ -166,6 +172,7 @@ def test_gevrm_serve_cli_binds_loopback_and_serves_the_openpi_client(tmp_path: P
         stderr=subprocess.PIPE,
         text=True,
         env=env,
+        preexec_fn=_default_sigint,
     )
     try:
         line = proc.stderr.readline()

@@ -54,6 +54,8 @@ class ClipsConfig:
         for name in ("frames", "frame_interval", "stride", "size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"data.{name}", getattr(self, name), "must be >= 1")
+        if self.hold_past_window and self.source != "lang":  # episodes have no window to hold
+            raise ConfigError("clips.hold_past_window", True, f"needs clips.source=lang (got {self.source})")
 
 
 def resize_crop(video: torch.Tensor, size: int) -> torch.Tensor:

@@ -21,6 +21,7 @@ import torch
 from gevrm_cli.data.loader import WindowDataset
 from gevrm_cli.data.reader import GevrmFile
 from gevrm_cli.errors import ConfigError
+from gevrm_cli.models.planner import clip_rows
 from gevrm_cli.policies.gevrm.networks import preprocess_images
 from gevrm_cli.progress import Progress, ensure
 
@@ -77,9 +78,7 @@ def plan_points(windows: WindowDataset, replan_every: int) -> np.ndarray:
 def condition_rows(start: int, k: int, cfg: GoalPlanConfig, stride: int) -> np.ndarray:
     """Rows of the condition frames of plan k of the window starting at ``start``: the agent's history
     at step k * replan_every, every ``stride``-th frame, padded with the window's first frame."""
-    now = start + k * cfg.replan_every
-    back = (cfg.condition_frames - 1 - np.arange(cfg.condition_frames)) * stride
-    return np.maximum(start, now - back).astype(np.int64)
+    return clip_rows(start + k * cfg.replan_every, start, cfg.condition_frames, stride).astype(np.int64)
 
 
 def generate_plan_goals(

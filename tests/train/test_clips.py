@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from gevrm_cli.data.writer import DatasetWriter
+from gevrm_cli.errors import ConfigError
 from gevrm_cli.train.clips import ClipsConfig, VideoClips
 
 
@@ -46,3 +47,8 @@ def test_held_clips_repeat_the_windows_last_frame_and_start_anywhere_in_it(two_w
     assert _rows(hold, 30) == [30, 34, 38, 39, 39]
     assert _rows(hold, 15) == [15, 19, 23, 27, 31]  # a clip inside its window is unchanged
     assert hold[10]["text"] == "open the drawer" and hold[15]["text"] == "turn on the light"
+
+
+def test_holding_needs_language_windows() -> None:
+    with pytest.raises(ConfigError, match="source=lang"):
+        ClipsConfig(source="episodes", hold_past_window=True)

@@ -93,6 +93,15 @@ def generate(
             "per-frame SSIM/PSNR must clear.",
         ),
     ] = False,
+    training_clips: Annotated[
+        bool,
+        typer.Option(
+            "--training-clips",
+            help="Sample the planner's own training clips (its recorded stride, max_clips and held ends; "
+            "--data must be the file they came from) instead of one clip per language window: an "
+            "overfit check.",
+        ),
+    ] = False,
     overwrite: OverwriteOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
@@ -106,6 +115,7 @@ def generate(
         gevrm generate runs/planner --data mini.h5 --out gen.h5
         gevrm generate runs/planner --data calvin_d.h5 --frames 51 --steps 50 --cfg 7 --out gen.h5
         gevrm generate runs/planner --data mini.h5 --reconstruct --out recon.h5   # VAE ceiling
+        gevrm generate runs/overfit --data mini.h5 --training-clips --out of.h5   # what it trained on
     """
     from gevrm_cli.train.generate import GenerateConfig, generate_goals
 
@@ -129,6 +139,7 @@ def generate(
         overwrite=overwrite,
         reconstruct=reconstruct,
         copy_last=copy_last,
+        training_clips=training_clips,
     )
     with output_lock(out_path):  # before --overwrite replaces anything
         with progress("clip", enabled=not as_json) as bar:

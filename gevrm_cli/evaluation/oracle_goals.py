@@ -10,7 +10,7 @@ here with evaluation and not in the policy package (which knows no simulator).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -72,6 +72,12 @@ class OracleGoals:
             frames.append(static_image(nxt).copy())
         env.reset(robot_obs=robot, scene_obs=scene)
         self.record(frames)
+
+    def view(self, perturb: Callable[[np.ndarray], np.ndarray]) -> None:
+        """With ``oracle_perturbed``: the recorded frames as the perturbed camera shows them (the
+        progress search then compares like with like)."""
+        if self.config.oracle_perturbed and self.frames is not None:
+            self.record([perturb(f.copy()) for f in self.frames])
 
     def plan(
         self, history: Sequence[np.ndarray], instruction: str, generator: torch.Generator

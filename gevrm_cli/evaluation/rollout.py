@@ -13,6 +13,7 @@ failed chain instead of ending the evaluation. The start-state and instruction a
 
 from __future__ import annotations
 
+import copy
 import logging
 import os
 import time
@@ -234,6 +235,10 @@ def run_chain(
             if perturber is not None:
                 # redraws per subtask unless resample="episode" (noise redraws every step anyway)
                 perturber.reset("subtask")
+                view = getattr(policy, "view_goals", None)
+                if callable(view) and "rgb_static" in cameras:
+                    # a copy: perturbing the goal frames must not use up the observations' random draws
+                    view(copy.deepcopy(perturber))
             ok = False
             for step in range(ep_len):
                 seen = policy_view(obs, perturber, cameras)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -131,6 +132,13 @@ class VideoClips(Dataset):
         self.episodes = np.asarray(eps, dtype=np.int64)
         self.texts, self.tasks = texts, tasks
         self._report = report
+
+    def keep(self, idx: Sequence[int] | np.ndarray) -> None:
+        """Narrow the selection to clips ``idx`` (in that order), e.g. a subset of a training selection
+        that ``max_clips`` or an episode filter at construction would pick differently."""
+        idx = np.asarray(idx, dtype=np.int64)
+        self.starts, self.holds, self.episodes = self.starts[idx], self.holds[idx], self.episodes[idx]
+        self.texts, self.tasks = [self.texts[i] for i in idx], [self.tasks[i] for i in idx]
 
     def selection_report(self) -> str:
         """How each filter narrowed the data (shown when nothing is left)."""

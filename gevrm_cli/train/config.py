@@ -42,6 +42,9 @@ class TrainConfig:
     """Final learning rate of the cosine schedule."""
     grad_clip: float | None = 1.0
     """Max global gradient norm (None = no clipping)."""
+    divergence_factor: float | None = 1000.0
+    """Stop with an error, before saving, once a logged mean loss exceeds this multiple of the lowest
+    one so far (a run that blew up keeps its earlier checkpoints); None turns the check off."""
     ema_decay: float | None = 0.99
     """EMA decay per step (GEVRM planner: 0.99); None turns EMA off."""
     stop_after: int | None = None
@@ -87,6 +90,8 @@ class TrainConfig:
             raise ConfigError("train.ema_decay", self.ema_decay, "must be in [0, 1) or null")
         if self.grad_clip is not None and self.grad_clip <= 0:
             raise ConfigError("train.grad_clip", self.grad_clip, "must be > 0 or null")
+        if self.divergence_factor is not None and not self.divergence_factor > 1:
+            raise ConfigError("train.divergence_factor", self.divergence_factor, "must be > 1 or null")
         if self.resume and self.overwrite:
             raise ConfigError("train.resume", True, "cannot be combined with overwrite")
         if self.stop_after is not None and self.stop_after < 1:

@@ -91,6 +91,10 @@ class GenerateConfig:
     copy_last: bool = False
     """Write the last condition frame repeated (a plan that predicts no motion): the bar a planner's
     per-frame SSIM/PSNR must clear to show it predicts anything."""
+    training_clips: bool = False
+    """Sample the planner's own training clips (the clip selection its checkpoint records: stride,
+    max_clips, held ends) from ``data``, the file they came from, instead of one clip per language
+    window: an overfit check must regenerate what it trained on, not its neighbours."""
 
     def __post_init__(self) -> None:
         if self.condition_frames < 1:
@@ -150,9 +154,21 @@ def generate_goals(cfg: GenerateConfig, progress: Progress | None = None) -> Gen
     steps = cfg.steps or planner.cfg.flow.num_sampling_steps
     cfg_scale = planner.cfg.flow.cfg_scale if cfg.cfg_scale is None else cfg.cfg_scale
 
-    # One clip per language window, starting at the window's first row.
-    sel = dataclasses.replace(tc, frames=frames, stride=10**12, source="lang", max_clips=cfg.max_samples)
-    clips = VideoClips(cfg.data, sel, episodes=cfg.episodes)
+    if cfg.training_clips:
+        if frames != tc.frames:
+            raise ConfigError(
+                "--frames", frames, f"--training-clips samples the planner's {tc.frames}-frame clips"
+            )
+        clips = VideoClips(cfg.data, tc)  # then narrowed: a filter at construction would pick other clips
+        pick = np.arange(len(clips))
+        if cfg.episodes is not None:
+            pick = pick[np.isin(clips.episodes, cfg.episodes)]
+        if cfg.max_samples is not None and len(pick) > cfg.max_samples:
+            pick = pick[np.linspace(0, len(pick) - 1, cfg.max_samples).round().astype(int)]
+        clips.keep(pick)
+    else:  # one clip per language window, starting at the window's first row
+        sel = dataclasses.replace(tc, frames=frames, stride=10**12, source="lang", max_clips=cfg.max_samples)
+        clips = VideoClips(cfg.data, sel, episodes=cfg.episodes)
     n = len(clips)
     if n == 0:
         raise GevrmError(f"nothing to generate: {clips.selection_report()}")
@@ -189,6 +205,7 @@ def generate_goals(cfg: GenerateConfig, progress: Progress | None = None) -> Gen
                 # Where the sampler departs from Open-Sora's on purpose (models/flow.py docstring).
                 "sampler_deviations": "; ".join(SAMPLER_DEVIATIONS),
                 "content": _content(cfg),
+                "clips": "training clips" if cfg.training_clips else "first clip of each language window",
             }
         )
         for b0 in range(0, n, cfg.batch_size):

@@ -316,6 +316,8 @@ class Trainer:
         self.samples = 0  # over all ranks, since this process started
         self._window: dict[str, list[float]] = {}  # per-key values since the last metrics row
         self._since_ckpt: list[float] = []  # losses since the last checkpoint (its keep_top_k metric)
+        self._lowest_loss: float | None = None  # lowest and first logged mean loss (divergence check)
+        self._first_row_loss: float | None = None
         self._samples_logged = 0
         self._t0 = self._t_log = time.perf_counter()
 
@@ -406,12 +408,33 @@ class Trainer:
         self.history.append(row)
         self.metrics.write(row)
         self._window, self._t_log, self._samples_logged = {}, now, self.samples
+        self._check_divergence(row["loss"])
+        if self._first_row_loss is None:
+            self._first_row_loss = row["loss"]
+        self._lowest_loss = row["loss"] if self._lowest_loss is None else min(self._lowest_loss, row["loss"])
+
+    def _check_divergence(self, loss: float) -> None:
+        """Raise when a mean loss (the same on every rank: all-reduced) blew up: over divergence_factor x
+        the lowest logged one and above the first (worse than untrained; a loss that fell to ~0 may
+        bounce by orders of magnitude without diverging). Raised before saving, so no checkpoint of the
+        blown-up weights replaces the good ones."""
+        f, low, first = self.cfg.divergence_factor, self._lowest_loss, self._first_row_loss
+        if f is None or low is None or first is None or low <= 0 or loss <= max(f * low, first):
+            return
+        kept = f"; the checkpoint before it is kept ({self.last_saved})" if self.last_saved else ""
+        raise GevrmError(
+            f"training diverged at step {self.step_num}: mean loss {loss:.4g} is over {f:g}x the lowest so far "
+            f"({low:.4g}) and above the first ({first:.4g}){kept}; lower train.lr "
+            "(or set train.divergence_factor=null to go on)"
+        )
 
     def checkpoint(self) -> None:
         """Save ``checkpoints/{step}`` and point ``last`` at it. Every rank takes part (the state
         gathers are collective); rank 0 writes."""
         losses, self._since_ckpt = self._since_ckpt, []
         metric = all_reduce_mean(sum(losses) / len(losses), self.info) if losses else None
+        if metric is not None:
+            self._check_divergence(metric)
         model_sd = _model_state(self.model)
         shadow = self.ema.full_shadow() if self.ema else None  # collective under FSDP
         train_state = {

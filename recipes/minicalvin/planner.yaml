@@ -1,4 +1,6 @@
 # Tiny CPU recipe: a small STDiT3 planner that visibly learns the embedded mini-CALVIN clips in minutes.
+# (gevrm demo's planner. For GEVRM's closed loop, planner_latents.yaml -- timesteps shifted towards noise,
+# every mask the test-time prefix -- guides the policy better: 13/50 first subtasks against 6/50.)
 # Encode the clips once (about 5x faster steps on CPU), then train on the latents:
 #   gevrm encode --vae runs/mini/vae --data mini.h5 --out runs/mini/latents.h5 \
 #       --set clips.frames=17 --set clips.size=64 --set clips.stride=2

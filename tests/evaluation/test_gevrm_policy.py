@@ -330,3 +330,50 @@ def test_policy_settings_from_set_override_the_agent_yaml(tmp_path):
     assert pol.config.goals == "oracle"  # what the YAML set and no --set touched stays
     plain = load_policy("gevrm", str(folder), options={"replan_every": 7})  # a checkpoint folder too
     assert plain.config.replan_every == 7 and plain.config.goals == "oracle"
+
+
+class _RecordedOracle(OracleGoals):
+    """OracleGoals whose bind records fixed frames (the expert's rollout needs the real simulator)."""
+
+    def bind(self, env, task):
+        frames = []
+        for i in range(6):
+            f = np.full((16, 16, 3), 30 * i, np.uint8)
+            f[:8, :, 1] = 220  # structure, so that a rotation changes pixels
+            frames.append(f)
+        self.clean = [f.copy() for f in frames]
+        self.record(frames)
+
+
+class _GoalRecorder(ScriptedModel):
+    def sample(self, obs, goal, **kw):
+        self.obs_seen = [*getattr(self, "obs_seen", []), obs.clone()]
+        return super().sample(obs, goal, **kw)
+
+
+@pytest.mark.parametrize("kind", ["rotation", "noise"])
+def test_oracle_perturbed_shows_the_goal_through_the_subtasks_own_perturbation(kind):
+    from gevrm_cli.perturb import Perturber, apply_params
+
+    runs = {}
+    for on in (False, True):
+        cfg = GevrmPolicyConfig(goals="oracle", goal_select="final", replan_every=20, oracle_perturbed=on)
+        model = _GoalRecorder(tiny_model_config(horizon=1))
+        pol = GevrmPolicy(model, cfg, _RecordedOracle(cfg))
+        perturber = Perturber(kind, seed=5)
+        res = run_chain(FakeEnv(), pol, chain=0, condition=CONDITION, tasks=TASKS[:1], ep_len=3,
+                        perturber=perturber, perturb_seed=5, arm=kind)  # fmt: skip
+        assert res.error is None, res.error
+        runs[on] = (pol, model, perturber)
+    (off, off_model, _), (on, on_model, perturber) = runs[False], runs[True]
+    np.testing.assert_array_equal(off.goals.frames[-1], off.goals.clean[-1])  # off: the clean camera's
+    assert not np.array_equal(on.goals.frames[-1], on.goals.clean[-1])
+    if kind == "rotation":  # one draw per subtask: the goal went through the observations' own draw
+        expected = apply_params(on.goals.clean[-1].copy(), kind, perturber.params[(16, 16)])
+        np.testing.assert_array_equal(on.goals.frames[-1], expected)
+    # the goals' perturbation used a copy: the observations saw the same perturbed pixels either way
+    assert len(on_model.obs_seen) == len(off_model.obs_seen) >= 2
+    for a, b in zip(on_model.obs_seen, off_model.obs_seen):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="oracle_perturbed under goals: planner"):
+        GevrmPolicyConfig(oracle_perturbed=True)

@@ -120,3 +120,32 @@ def test_reconstruct_writes_the_vae_round_trip(tiny_h5: Path, tiny_planner, tmp_
         np.testing.assert_array_equal(gen[:, :5], ref[:, :5])
         assert (gen[:, 5:] == ref[:, 4:5]).all()
     assert run([*base, "--copy-last", "--reconstruct", "--out", str(tmp_path / "x.h5")]) == 2
+
+
+def test_training_clips_are_the_planners_own_selection(tiny_h5: Path, tiny_planner, tmp_path: Path) -> None:
+    """--training-clips samples the clips the planner trained on (stride 2 here), where the default
+    takes the first clip of each language window: an overfit check must score what was memorised."""
+    from gevrm_cli.config import from_dict
+    from gevrm_cli.train.clips import ClipsConfig, VideoClips
+
+    ckpt_dir, _ = tiny_planner
+    stored = json.loads((ckpt_dir / "checkpoints/last/config.json").read_text())
+    trained = VideoClips(tiny_h5, from_dict(ClipsConfig, stored["clips"], prefix="clips."))
+    base = ["generate", str(ckpt_dir), "--data", str(tiny_h5), "--device", "cpu", "--copy-last", "--json"]
+
+    def starts(name: str, *extra: str) -> tuple[list[int], list[int], str]:
+        out = tmp_path / f"{name}.h5"
+        assert run([*base, "--out", str(out), *extra]) == 0
+        with h5py.File(out) as f:
+            return f[S.GEN_START][...].tolist(), f[S.GEN_EPISODE][...].tolist(), f.attrs["clips"]
+
+    every, _, kind = starts("all", "--training-clips")
+    assert every == trained.starts.tolist() and len(every) > 4 and kind == "training clips"
+    windows, _, kind = starts("windows")
+    assert windows != every and set(windows) < set(every) and kind == "first clip of each language window"
+    some, _, _ = starts("some", "--training-clips", "--max-samples", "3")
+    pick = np.linspace(0, len(every) - 1, 3).round().astype(int)
+    assert some == [every[i] for i in pick]
+    ep0, eps, _ = starts("ep0", "--training-clips", "--episodes", "0")
+    assert set(eps) == {0} and ep0 == [s for s, e in zip(every, trained.episodes.tolist()) if e == 0]
+    assert run([*base, "--out", str(tmp_path / "f.h5"), "--training-clips", "--frames", "17"]) == 2

@@ -84,3 +84,19 @@ def test_pre_encoded_latents_train_the_planner(
     planner_dir, _ = tiny_planner
     with pytest.raises(ConfigError, match="differs from the VAE"):
         train_planner(planner_cfg(lat, tmp_path / "q", vae=planner_dir, steps=1))
+
+
+def test_the_latents_recipe_trains_on_the_test_time_prefix_with_timesteps_shifted_to_noise() -> None:
+    """planner_latents.yaml overrides planner.yaml only where its header says (README "What caps GEVRM's goals")."""
+    from gevrm_cli.config import load_config
+    from gevrm_cli.policies.gevrm.algorithm1 import check_planner_condition
+    from gevrm_cli.train.planner import PlannerTrainConfig
+
+    base = load_config(PlannerTrainConfig, "recipes/minicalvin/planner.yaml", data="x.h5")
+    lat = load_config(PlannerTrainConfig, "recipes/minicalvin/planner_latents.yaml", data="x.h5")
+    assert (base.planner.flow.loc, lat.planner.flow.loc) == (0.0, 1.0)
+    assert check_planner_condition(base.planner, 5, 17)["train_mask_rate"] < 0.5
+    assert check_planner_condition(lat.planner, 5, 17)["train_mask_rate"] == pytest.approx(1.0)
+    assert lat.clips.hold_past_window and not base.clips.hold_past_window
+    assert (lat.train.steps, lat.train.batch_size, lat.train.lr) == (3000, 32, base.train.lr)
+    assert lat.planner.stdit == base.planner.stdit and lat.clips.frame_interval == base.clips.frame_interval

@@ -282,3 +282,35 @@ def test_trainer_driven_by_hand_equals_train(tmp_path: Path) -> None:
     # restore() puts a fresh trainer where the checkpoint left off
     again = Trainer(Noisy(), mse, data, _cfg(tmp_path / "hand", steps=6, ckpt_every=100, resume=True))
     assert again.start_step == again.step_num == 5 and again.fit().steps == 6
+
+
+class _BlowsUp(torch.nn.Module):
+    """A regression model whose loss jumps 10^5-fold from step ``at`` on, as the 4x-downsampling VAE's did."""
+
+    def __init__(self, at: int) -> None:
+        super().__init__()
+        self.lin, self.at, self.calls = torch.nn.Linear(3, 1), at, 0
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        self.calls += 1
+        return self.lin(x) * (1e3 if self.calls >= self.at else 1.0)
+
+
+def test_divergence_stops_before_saving_the_blown_up_weights(tmp_path: Path) -> None:
+    cfg = _cfg(tmp_path, steps=40, log_every=5, ckpt_every=10, keep_last=5, lr=0.01)
+    with pytest.raises(
+        GevrmError, match=r"diverged at step 25: .*1000x the lowest.*above the first.*00000020"
+    ):
+        train(_BlowsUp(at=24), mse, toy_data(), cfg)
+    assert ckpt.list_checkpoints(tmp_path / "checkpoints") == [10, 20]
+    assert ckpt.read_checkpoint_config(tmp_path / "checkpoints" / "last")["step"] == 20
+    # a blow-up between two metrics rows is caught by the checkpoint it would have saved
+    cfg = _cfg(tmp_path / "ck", steps=40, log_every=7, ckpt_every=10, keep_last=5, lr=0.01)
+    with pytest.raises(GevrmError, match="diverged at step 30"):
+        train(_BlowsUp(at=29), mse, toy_data(), cfg)
+    assert ckpt.list_checkpoints(tmp_path / "ck" / "checkpoints") == [10, 20]
+    # the same run with the check off trains on through the blow-up
+    res = train(_BlowsUp(at=24), mse, toy_data(), _cfg(tmp_path / "off", steps=40, divergence_factor=None))
+    assert res.steps == 40 and res.final_loss > 1e4
+    with pytest.raises(ConfigError, match="divergence_factor"):
+        TrainConfig(divergence_factor=1.0)

@@ -269,6 +269,13 @@ class GevrmPolicy:
         if self.goals is not None and self.model.uses_images:  # the state baseline needs no goal images
             self.goals.bind(env, task)
 
+    def view_goals(self, perturb: Callable[[np.ndarray], np.ndarray]) -> None:
+        """After ``bind``, once the subtask's image perturbation is drawn: a goal source with a ``view``
+        (goals=oracle with ``oracle_perturbed``) shows its frames through ``perturb``."""
+        view = getattr(self.goals, "view", None)
+        if callable(view) and self.model.uses_images:
+            view(perturb)
+
     def describe(self) -> dict[str, Any]:
         c = self.config
         return {

@@ -251,6 +251,10 @@ class GevrmPolicyConfig:
     ceiling of goals drawn by that VAE, which tells the VAE's share of a planner's failure apart."""
     oracle_vae_interval: int = 4
     """Control steps between the frames of the clip ``oracle_vae`` decodes (the planner's spacing)."""
+    oracle_perturbed: bool = False
+    """goals=oracle under an image perturbation: show the goal frames through the subtask's own
+    perturbation draw, as a planner that sees the perturbed camera would ideally draw them. Off, the
+    goals are the clean camera's, so a shifted or rotated observation also disagrees with its goal."""
     seed: int = 0
     """Seed of the planner and policy samplers (reset per chain by seed())."""
     device: str = "cpu"
@@ -284,6 +288,8 @@ class GevrmPolicyConfig:
             raise ValueError(f"ensemble={self.ensemble}: needs ensemble >= 0 and action_chunk=1")
         if self.oracle_vae is not None and self.goals != "oracle":
             raise ValueError(f"oracle_vae under goals: {self.goals}: it applies only to goals: oracle")
+        if self.oracle_perturbed and self.goals != "oracle":
+            raise ValueError(f"oracle_perturbed under goals: {self.goals}: it applies only to goals: oracle")
         if self.oracle_vae_interval < 1:
             raise ValueError(f"oracle_vae_interval={self.oracle_vae_interval}: must be >= 1")
         if self.goals != "planner":  # no planner runs: a planner setting here would be silently ignored

@@ -43,8 +43,9 @@ class TrainConfig:
     grad_clip: float | None = 1.0
     """Max global gradient norm (None = no clipping)."""
     divergence_factor: float | None = 1000.0
-    """Stop with an error, before saving, once a logged mean loss exceeds this multiple of the lowest
-    one so far (a run that blew up keeps its earlier checkpoints); None turns the check off."""
+    """Stop with an error, before saving, once a logged mean loss exceeds both this multiple of the
+    lowest one so far and the first (a run that blew up keeps its earlier checkpoints); None turns
+    the check off."""
     ema_decay: float | None = 0.99
     """EMA decay per step (GEVRM planner: 0.99); None turns EMA off."""
     stop_after: int | None = None

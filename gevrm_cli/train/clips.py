@@ -72,6 +72,11 @@ def resize_crop(video: torch.Tensor, size: int) -> torch.Tensor:
     return (x / 127.5 - 1.0).clamp(-1, 1).permute(1, 0, 2, 3).contiguous()  # (3, T, size, size)
 
 
+def evenly_spaced(n: int, k: int) -> np.ndarray:
+    """Indices of ``k`` of ``n`` items spread evenly, first and last included (``max_clips``' pick)."""
+    return np.linspace(0, n - 1, k).round().astype(int)
+
+
 class VideoClips(Dataset):
     """Clips of ``cfg.frames`` frames; item = dict(video, text, task, episode, start)."""
 
@@ -124,7 +129,7 @@ class VideoClips(Dataset):
                         tasks.append("")
             report[f"clips of {span} rows that fit"] = len(starts)
         if cfg.max_clips is not None and len(starts) > cfg.max_clips:
-            pick = np.linspace(0, len(starts) - 1, cfg.max_clips).round().astype(int)
+            pick = evenly_spaced(len(starts), cfg.max_clips)
             starts, eps, holds = [starts[i] for i in pick], [eps[i] for i in pick], [holds[i] for i in pick]
             texts, tasks = [texts[i] for i in pick], [tasks[i] for i in pick]
         self.starts = np.asarray(starts, dtype=np.int64)

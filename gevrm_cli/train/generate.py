@@ -36,7 +36,7 @@ from gevrm_cli.models.vae3d import check_frame_count
 from gevrm_cli.policies.gevrm.algorithm1 import check_planner_condition
 from gevrm_cli.policies.gevrm.factory import load_planner
 from gevrm_cli.progress import Progress, ensure
-from gevrm_cli.train.clips import ClipsConfig, VideoClips, resize_crop
+from gevrm_cli.train.clips import ClipsConfig, VideoClips, evenly_spaced, resize_crop
 from gevrm_cli.utils import atomic_path, resolve_device, sha256_file
 
 log = logging.getLogger(__name__)
@@ -164,7 +164,7 @@ def generate_goals(cfg: GenerateConfig, progress: Progress | None = None) -> Gen
         if cfg.episodes is not None:
             pick = pick[np.isin(clips.episodes, cfg.episodes)]
         if cfg.max_samples is not None and len(pick) > cfg.max_samples:
-            pick = pick[np.linspace(0, len(pick) - 1, cfg.max_samples).round().astype(int)]
+            pick = pick[evenly_spaced(len(pick), cfg.max_samples)]
         clips.keep(pick)
     else:  # one clip per language window, starting at the window's first row
         sel = dataclasses.replace(tc, frames=frames, stride=10**12, source="lang", max_clips=cfg.max_samples)

@@ -7,6 +7,8 @@
 2. Training throughput per stage: a VAE step, a planner step that VAE-encodes its clip, the same
    step on pre-encoded latents (the `gevrm encode` path; ratio vs encoding every step), and the common
    Trainer around a planner step vs a bare optimizer loop (trainer overhead).
+3. `gevrm encode` throughput: overlapping clips (17 frames 4 rows apart, stride 2: the demo's) encoded
+   pixels-per-clip vs with each row's spatial posterior cached (`FramePosteriors`), same latents.
 Weights are random (same compute as trained ones). Paper Table 6 (STDiT3-XL/2, GPU, 50 steps): 0.598 s.
 """
 
@@ -150,6 +152,47 @@ def bench_training(planner: Planner, size: int, frames: int, batch: int, steps: 
     )
 
 
+def bench_encode(planner: Planner, size: int, frames: int, clips_n: int) -> None:
+    import numpy as np
+
+    from gevrm_cli.data.writer import DatasetWriter
+    from gevrm_cli.train.clips import ClipsConfig, VideoClips
+    from gevrm_cli.train.encode import FramePosteriors
+    from gevrm_cli.train.vae import collate_clips
+
+    vae, dev = planner.vae, planner.device
+    interval, stride = 4, 2
+    rows = (frames - 1) * interval + stride * clips_n
+    with tempfile.TemporaryDirectory() as d:
+        w = DatasetWriter(f"{d}/b.h5", source_format="calvin", fps=30, codec="none", action_space={})
+        rgb = np.random.default_rng(0).integers(0, 255, (rows, size, size, 3), dtype=np.uint8)
+        w.add_episode(
+            {"rel_actions": np.zeros((rows, 7), np.float32)}, {"rgb_static": rgb}, source="e", scene="A"
+        )
+        w.add_lang(episode=0, start=0, end=rows, ann="open the drawer", task="open_drawer")
+        clips = VideoClips(
+            w.finalize(), ClipsConfig(frames=frames, size=size, stride=stride, frame_interval=interval)
+        )
+        n = min(clips_n, len(clips))
+        with torch.no_grad():
+            t0 = time.perf_counter()
+            for b0 in range(0, n, 4):
+                vae.encode(collate_clips([clips[i] for i in range(b0, min(b0 + 4, n))])["video"].to(dev))
+            t_pix = time.perf_counter() - t0
+            cache = FramePosteriors(vae, clips, dev)
+            t0 = time.perf_counter()
+            for b0 in range(0, n, 4):
+                cache.encode([clips.rows(i) for i in range(b0, min(b0 + 4, n))])
+            t_cache = time.perf_counter() - t0
+    print(
+        f"\n## `gevrm encode` ({n} clips of {frames} frames {interval} rows apart, stride {stride}, {size}x{size})"
+    )
+    print("| path | clips/s | ratio |")
+    print("| --- | --- | --- |")
+    print(f"| encode each clip's pixels | {n / t_pix:.1f} | 1.00 |")
+    print(f"| cached frame posteriors (gevrm encode) | {n / t_cache:.1f} | {t_pix / t_cache:.2f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="tiny", choices=["tiny", "small", "base", "XL/2"])
@@ -159,6 +202,7 @@ def main() -> None:
     ap.add_argument("--train-steps", type=int, default=5)
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--encode-clips", type=int, default=200)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -168,6 +212,7 @@ def main() -> None:
     print(f"# bench_planner: STDiT3 {a.preset} ({n / 1e6:.1f} M params) on {a.device}, {a.threads} threads")
     bench_sampling(planner, a.size, a.frames, a.repeat)
     bench_training(planner, a.size, a.frames, a.batch, a.train_steps)
+    bench_encode(planner, a.size, a.frames, a.encode_clips)
 
 
 if __name__ == "__main__":

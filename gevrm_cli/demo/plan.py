@@ -28,7 +28,8 @@ class DemoConfig:
     """CPU cores the demo keeps busy: stages run concurrently up to this many (one torch thread
     each for training: on 2 cores two 1-thread trainings finish sooner than two 2-thread ones in turn)."""
     recipes: Path | None = None
-    """Folder with vae.yaml, planner.yaml, policy.yaml, policy_state.yaml (default: recipes/minicalvin)."""
+    """Folder with vae_frames.yaml, vae_clips.yaml, planner_latents.yaml, policy.yaml and
+    policy_state.yaml (default: recipes/minicalvin)."""
     train_scenes: str = "A"
     """Scenes the training chains are collected in."""
     chains_per_scene: int = 90
@@ -39,8 +40,16 @@ class DemoConfig:
     """Scene-D play episodes for goal generation and metrics."""
     image_size: int = 64
     """Static camera side (px) for collection, training and evaluation."""
+    vae_frames_steps: int = 1000
+    """Steps of the VAE's first stage: its 2D encoder/decoder on single frames (vae_frames.yaml)."""
+    vae_frames_lr: float | None = None
+    """Learning rate of the first stage (None: vae_frames.yaml's 3e-3). Long budget: 1.5e-3; at 3e-3 its
+    2000-step run on three scenes diverged at step 425 (latent MSE 0.1 to 5e6; `train.divergence_factor`
+    stopped it)."""
     vae_steps: int = 300
-    planner_steps: int = 600
+    """Steps of its second stage: the temporal VAE on clips, 2D frozen (vae_clips.yaml)."""
+    planner_steps: int = 3000
+    """Planner steps on the pre-encoded latents (planner_latents.yaml: batch 32)."""
     policy_steps: int = 4000  # the CPU recipe's steps (README "What the policies need": 2000 left it short)
     state_steps: int = 3000
     chains: int = 50
@@ -69,11 +78,14 @@ class DemoConfig:
             self.train_scenes, self.chains_per_scene, self.heldout_scene = "A,B,C", 100, "D"
             # 12000 policy steps: as many passes over the 3.3x larger data as the default's 4000
             # (README "What the policies need": passes, not data, are what the visual policy lacks)
-            self.vae_steps, self.planner_steps, self.policy_steps, self.state_steps = 1000, 2000, 12000, 5000
+            self.vae_frames_steps, self.vae_steps, self.planner_steps = 2000, 600, 6000
+            self.vae_frames_lr = 1.5e-3
+            self.policy_steps, self.state_steps = 12000, 5000
             self.chains = 50
         if self.quick:
             self.chains_per_scene, self.heldout_episodes = 1, 1
-            self.vae_steps, self.planner_steps, self.policy_steps, self.state_steps = 10, 10, 10, 10
+            self.vae_frames_steps, self.vae_steps, self.planner_steps = 10, 10, 10
+            self.policy_steps, self.state_steps = 10, 10
             self.chains, self.ep_len, self.generate_samples = 1, 60, 2
 
 
@@ -82,6 +94,24 @@ def default_recipes() -> Path:
     if not (here / "policy.yaml").exists():
         raise GevrmError(f"{here}: recipes not found; run from a gevrm source checkout or pass --recipes DIR")
     return here
+
+
+PLANNER_RECIPE = "planner_latents.yaml"
+GEVRM_POLICY = "policy_gevrm"
+"""The policy of the planner-goal arms: trained with half its goals decoded by the demo's VAE
+(``dataset.goal_recon``), as the planner's goals are; the oracle-goal arm keeps ``policy``, trained on
+real frames (README "What caps GEVRM's goals": 12/50 first subtasks against 7/50 with planner goals)."""
+GOAL_RECON = ["--set", "dataset.goal_recon.vae=vae"]
+
+
+def planner_clips(r: Path) -> list[str]:
+    """``--set clips.*`` flags that make `gevrm encode` write the clips the planner recipe trains on."""
+    clips = read_recipe(r / PLANNER_RECIPE).get("clips") or {}
+    return [
+        a
+        for k, v in clips.items()
+        for a in ("--set", f"clips.{k}={str(v).lower() if isinstance(v, bool) else v}")
+    ]
 
 
 def recipe_file(name: str) -> str:
@@ -124,10 +154,10 @@ def plan(cfg: DemoConfig) -> list[Stage]:
     both = min(2, cfg.workers)
 
     def train(kind: str, name: str, recipe: str, steps: int, after: tuple[str, ...],
-              extra: list[str] | None = None) -> Stage:  # fmt: skip
+              extra: list[str] | None = None, data: str = "data/train.h5") -> Stage:  # fmt: skip
         return Stage(
             f"train-{name.replace('_', '-')}",
-            ["train", kind, "--recipe", str(r / recipe), "--data", "data/train.h5", *(extra or []),
+            ["train", kind, "--recipe", str(r / recipe), "--data", data, *(extra or []),
              "--out", name, "--steps", str(steps), *seed],
             [f"{name}/checkpoints/last"],
             resume_dir=name,
@@ -159,9 +189,17 @@ def plan(cfg: DemoConfig) -> list[Stage]:
               ["data/train.h5"], after=("collect",)),
         Stage("ingest-heldout", ["ingest", "calvin", "data/d/validation", "--out", "data/d.h5", "--overwrite"],
               ["data/d.h5"], after=("collect-heldout",)),
-        train("vae", "vae", "vae.yaml", cfg.vae_steps, ("ingest",)),
+        train("vae", "vae_frames", "vae_frames.yaml", cfg.vae_frames_steps, ("ingest",),
+              ["--set", f"train.lr={cfg.vae_frames_lr}"] if cfg.vae_frames_lr else None),
         train("policy", "policy", "policy.yaml", cfg.policy_steps, ("ingest",)),
-        train("planner", "planner", "planner.yaml", cfg.planner_steps, ("ingest", "train-vae"), ["--vae", "vae"]),
+        train("vae", "vae", "vae_clips.yaml", cfg.vae_steps, ("train-vae-frames",), ["--init", "vae_frames"]),
+        Stage("encode",
+              ["encode", "vae", "--data", "data/train.h5", "--out", "latents.h5", *planner_clips(r), *seed,
+               "--overwrite"],
+              ["latents.h5"], "the planner's training clips, VAE-encoded once", after=("train-vae",),
+              inputs=(str(r / PLANNER_RECIPE),)),
+        train("policy", GEVRM_POLICY, "policy.yaml", cfg.policy_steps, ("ingest", "train-vae"), GOAL_RECON),
+        train("planner", "planner", PLANNER_RECIPE, cfg.planner_steps, ("encode",), data="latents.h5"),
         train("policy", "policy_state", "policy_state.yaml", cfg.state_steps, ("ingest",)),
         Stage(
             "generate",
@@ -171,7 +209,7 @@ def plan(cfg: DemoConfig) -> list[Stage]:
             "goal videos for held-out scene-D episodes",
             after=("train-planner", "ingest-heldout"),
         ),
-        _eval_stage(cfg, "gevrm", recipe_file("gevrm"), cfg.eval_scene, ("train-policy", "train-planner"),
+        _eval_stage(cfg, "gevrm", recipe_file("gevrm"), cfg.eval_scene, ("train-policy-gevrm", "train-planner"),
                     arms if cfg.tables else "none",
                     "GEVRM closed loop (planner goals)" + (", clean and under each perturbation" if cfg.tables else ""),
                     ["--video", "videos", "--video-count", "1"], cpus=both),
@@ -189,7 +227,7 @@ def plan(cfg: DemoConfig) -> list[Stage]:
     if cfg.heldout_scene:
         for name, after in (
             ("oracle-goals", ("train-policy",)),
-            ("gevrm", ("train-policy", "train-planner")),
+            ("gevrm", ("train-policy-gevrm", "train-planner")),
         ):
             stages.append(
                 _eval_stage(cfg, f"{name}-{cfg.heldout_scene.lower()}", recipe_file(name), cfg.heldout_scene, after,
@@ -228,16 +266,17 @@ def goal_quality_stages(cfg: DemoConfig) -> list[Stage]:
     return stages
 
 
-def write_eval_recipe(run_dir: Path, name: str = "gevrm", policy: str = "policy", **settings: Any) -> Path:
+def write_eval_recipe(run_dir: Path, name: str = "gevrm", policy: str | None = None, **settings: Any) -> Path:
     """The eval recipe `gevrm eval --recipe` reads for arm ``name``: a ``policy:`` block with the gevrm
-    policy run ``policy`` and its closed-loop settings (Algorithm 1, paper test hyperparameters), the
-    planner only under goals: planner.
+    policy run ``policy`` (default: ``policy_gevrm`` under planner goals, else ``policy``) and its
+    closed-loop settings (Algorithm 1, paper test hyperparameters), the planner only under goals: planner.
 
     Rewritten only when its text changes, so an unchanged file keeps its stages' cache keys."""
     import yaml
 
     p = run_dir / recipe_file(name)
     settings = {"goals": "planner", **DEMO_AGENT, **settings}
+    policy = policy or (GEVRM_POLICY if settings["goals"] == "planner" else "policy")
     block: dict[str, Any] = {"name": "gevrm", "checkpoint": str(run_dir / policy / "checkpoints" / "last"),
                              "goals": settings.pop("goals")}  # fmt: skip
     if block["goals"] == "planner":  # a planner under other goals is refused (GevrmPolicyConfig)
@@ -269,7 +308,7 @@ STATE_AGENT: dict[str, Any] = {"goals": "oracle", "ensemble": 0.1}  # no images:
 
 # Policies of the paper's Table 2/3 on the embedded benchmark: eval name: (policy settings, policy run).
 TABLE_POLICIES = {
-    "gevrm": ({}, "policy"),
+    "gevrm": ({}, GEVRM_POLICY),
     "oracle-goals": ({"goals": "oracle"}, "policy"),
     "no-sa": ({}, "policy_nosa"),
     "sa": ({}, "policy_sa"),  # trained only when the recipe fuses goals early (sa_ablation)
@@ -306,10 +345,10 @@ def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
             Stage(
                 f"train-{run_name.replace('_', '-')}",
                 ["train", "policy", "--recipe", str(r / "policy.yaml"), "--data", "data/train.h5", "--out", run_name,
-                 "--steps", str(cfg.policy_steps), *sets, *seed],
+                 "--steps", str(cfg.policy_steps), *sets, *GOAL_RECON, *seed],  # twins of policy_gevrm
                 [f"{run_name}/checkpoints/last"],
                 resume_dir=run_name,
-                after=("ingest",),
+                after=("ingest", "train-vae"),
                 inputs=(str(r / "policy.yaml"),),
             )
         )  # fmt: skip
@@ -317,7 +356,7 @@ def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
         after = (f"train-{run_name.replace('_', '-')}", "train-planner")
         stages.append(_eval_stage(cfg, name, recipe_file(name), cfg.eval_scene, after, arms, cpus=both))
     sweep_arm = "none" if cfg.quick else SWEEP_ARM
-    up = ("train-policy", "train-planner")
+    up = ("train-policy-gevrm", "train-planner")
     for name in [f"steps-{steps}" for steps in TABLE6_STEPS] + [f"chunk-{k}" for k in TABLE7_CHUNKS]:
         stages.append(_eval_stage(cfg, name, recipe_file(name), cfg.eval_scene, up, sweep_arm))
     return stages

@@ -285,6 +285,26 @@ class SpatialVAE(nn.Module):
         m = self.cfg.micro_batch_size or x.shape[0]
         return list(x.split(m, dim=0))
 
+    def posterior(self, x: torch.Tensor) -> DiagonalGaussian:
+        """Images (N, 3, H, W) in [-1, 1] -> the (unscaled) posterior of each, micro-batched."""
+        moments = [self.module.encode(chunk) for chunk in self._chunks(x)]
+        return DiagonalGaussian(torch.cat([m.mean for m in moments]), torch.cat([m.logvar for m in moments]))
+
+    def scaled_latents(
+        self, post: DiagonalGaussian, generator: torch.Generator | None = None, sample: bool = True
+    ) -> torch.Tensor:
+        """Scaled latents (N, 4, h, w) of per-frame posteriors: a draw (noise taken micro-batch by
+        micro-batch, as :meth:`encode` always has) or the mean. Lets a caller that caches frames'
+        posteriors (`gevrm encode`) draw exactly what encoding the pixels again would."""
+        if not sample:
+            return post.mode() * self.cfg.scaling_factor
+        m = self.cfg.micro_batch_size or post.mean.shape[0]
+        draws = [
+            DiagonalGaussian(mean, logvar).sample(generator)
+            for mean, logvar in zip(post.mean.split(m), post.logvar.split(m), strict=True)
+        ]
+        return torch.cat(draws) * self.cfg.scaling_factor
+
     def encode(
         self, x: torch.Tensor, generator: torch.Generator | None = None, sample: bool = True
     ) -> torch.Tensor:
@@ -293,11 +313,7 @@ class SpatialVAE(nn.Module):
         if video:
             b, c, t, h, w = x.shape
             x = x.permute(0, 2, 1, 3, 4).reshape(b * t, c, h, w)  # (B·T, 3, H, W)
-        outs = []
-        for chunk in self._chunks(x):
-            post = self.module.encode(chunk)
-            outs.append(post.sample(generator) if sample else post.mode())
-        z = torch.cat(outs) * self.cfg.scaling_factor
+        z = self.scaled_latents(self.posterior(x), generator, sample)
         if video:
             z = z.view(b, t, *z.shape[1:]).permute(0, 2, 1, 3, 4)  # (B, 4, T, h, w)
         return z

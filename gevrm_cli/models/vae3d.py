@@ -370,6 +370,12 @@ class VideoAutoencoder(nn.Module):
         if x.ndim != 5:
             raise ValueError(f"expected pixels (B, 3, T, H, W), got shape {tuple(x.shape)}")
         x_z = self.spatial_vae.encode(x, generator=generator, sample=sample)  # (B, 4, T, h, w)
+        return self.encode_spatial_latents(x_z, generator=generator, sample=sample)
+
+    def encode_spatial_latents(
+        self, x_z: torch.Tensor, generator: torch.Generator | None = None, sample: bool = True
+    ) -> torch.Tensor:
+        """Scaled spatial latents (B, 4, T, h, w) -> normalised latents: the temporal half of :meth:`encode`."""
         zs = []
         for i in range(0, x_z.shape[2], self.cfg.micro_frame_size):
             post = self.temporal_vae.encode(x_z[:, :, i : i + self.cfg.micro_frame_size])

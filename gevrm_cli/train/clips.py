@@ -157,6 +157,12 @@ class VideoClips(Dataset):
             self._file, self._pid = open_dataset(self.path), os.getpid()
         return self._file
 
+    def rows(self, i: int) -> np.ndarray:
+        """Dataset rows of clip ``i``'s frames, in order (a held clip repeats its last row)."""
+        c, start = self.cfg, int(self.starts[i])
+        rows = np.arange(start, start + (c.frames - 1) * c.frame_interval + 1, c.frame_interval)
+        return np.minimum(rows, int(self.holds[i]))
+
     def read_video(self, start: int, hold: int | None = None) -> np.ndarray:
         """uint8 (T, H, W, 3) of the clip starting at row ``start``; rows after ``hold`` repeat it."""
         c = self.cfg
@@ -166,6 +172,18 @@ class VideoClips(Dataset):
         rows = np.minimum(np.arange(start, stop, c.frame_interval), hold)
         frames = self._ds().read_frames(c.camera, start, hold + 1, 1)
         return frames[rows - start]
+
+    def read_rows(self, rows: np.ndarray) -> torch.Tensor:
+        """(N, 3, size, size) in [-1, 1]: the frames of sorted, distinct dataset ``rows``, resized as
+        clips are. Rows at most 4 clip frames apart share one contiguous read."""
+        if len(rows) == 0:
+            return torch.empty(0, 3, self.cfg.size, self.cfg.size)
+        runs = np.split(rows, np.flatnonzero(np.diff(rows) > 4 * self.cfg.frame_interval) + 1)
+        out = []
+        for run in runs:
+            raw = self._ds().read_frames(self.cfg.camera, int(run[0]), int(run[-1]) + 1, 1)
+            out.append(resize_crop(torch.from_numpy(raw[run - run[0]]), self.cfg.size))
+        return torch.cat(out, dim=1).permute(1, 0, 2, 3)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         start = int(self.starts[i])

@@ -28,6 +28,7 @@ from gevrm_cli.data.loader import GoalSpec
 from gevrm_cli.errors import ConfigError
 from gevrm_cli.policies.gevrm.factory import load_policy_model
 from gevrm_cli.progress import Progress, ensure
+from gevrm_cli.train.clips import evenly_spaced
 from gevrm_cli.train.policy import PolicyDataConfig, PolicyDataset
 from gevrm_cli.utils import atomic_path
 
@@ -87,7 +88,7 @@ def export_embeddings(cfg: EmbedConfig, progress: Progress | None = None) -> dic
     )
     idx = np.arange(0, len(ds), cfg.stride)
     if len(idx) > cfg.max_samples:
-        idx = idx[np.linspace(0, len(idx) - 1, cfg.max_samples).round().astype(int)]
+        idx = idx[evenly_spaced(len(idx), cfg.max_samples)]
     bar = ensure(progress)
     bar.start(len(idx), "embed")
     zs, zhs, eps, rows, goals, cz, czh, tasks, instr = [], [], [], [], [], [], [], [], []

@@ -25,6 +25,7 @@ import dataclasses
 import json
 import os
 import time
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -38,10 +39,11 @@ from gevrm_cli import checkpoint as ckpt
 from gevrm_cli.config import from_dict, to_dict
 from gevrm_cli.data.reader import open_dataset
 from gevrm_cli.errors import DatasetFormatError, GevrmError
+from gevrm_cli.models.vae2d import DiagonalGaussian
 from gevrm_cli.models.vae3d import VideoAutoencoder, VideoVAEConfig, check_frame_count
 from gevrm_cli.progress import Progress, ensure
 from gevrm_cli.train.clips import ClipsConfig, VideoClips
-from gevrm_cli.train.vae import collate_clips, load_vae
+from gevrm_cli.train.vae import load_vae
 from gevrm_cli.utils import atomic_path, sha256_file
 
 LATENTS_FORMAT = "gevrm-latents"
@@ -114,6 +116,45 @@ def open_vae(cfg: EncodeConfig, device: torch.device) -> tuple[VideoAutoencoder,
     return vae.to(device).eval(), released, OPENSORA_VAE
 
 
+class FramePosteriors:
+    """The spatial VAE's posterior of each dataset row, computed once and kept (least recently used
+    first out, up to ``max_bytes``): overlapping clips share most frames (17 frames 4 rows apart at
+    stride 2 put each row in about 8 clips), and the 2D encoder is over 90 % of a clip's encode on CPU.
+    Draws are taken per clip from the cached moments in the order :meth:`VideoAutoencoder.encode`
+    takes them, so the latents are the ones encoding each clip's pixels would give."""
+
+    def __init__(self, vae: VideoAutoencoder, clips: VideoClips, device: torch.device,
+                 max_bytes: int = 2**30) -> None:  # fmt: skip
+        self.vae, self.clips, self.device, self.max_bytes = vae, clips, device, max_bytes
+        self._cache: OrderedDict[int, torch.Tensor] = OrderedDict()  # row -> (2, 4, h, w) mean, logvar
+        self._bytes = 0
+
+    def _fill(self, rows: np.ndarray) -> None:
+        missing = np.unique(rows[[int(r) not in self._cache for r in rows]])  # sorted, as read_rows needs
+        if len(missing):
+            post = self.vae.spatial_vae.posterior(self.clips.read_rows(missing).to(self.device))
+            for r, m, lv in zip(missing, post.mean, post.logvar, strict=True):
+                self._cache[int(r)] = torch.stack([m, lv])
+                self._bytes += self._cache[int(r)].nbytes
+        keep = np.unique(rows)
+        for r in keep:
+            self._cache.move_to_end(int(r))
+        while self._bytes > self.max_bytes and len(self._cache) > len(keep):  # the batch's own rows stay
+            self._bytes -= self._cache.popitem(last=False)[1].nbytes
+
+    def encode(self, clip_rows: list[np.ndarray], generator: torch.Generator | None = None,
+               sample: bool = True) -> torch.Tensor:  # fmt: skip
+        """Normalised latents (B, C, T_lat, h, w) of the clips whose frames are ``clip_rows``."""
+        rows = np.concatenate(clip_rows)
+        self._fill(rows)
+        moments = torch.stack([self._cache[int(r)] for r in rows])  # (B·T, 2, 4, h, w), clip-major
+        post = DiagonalGaussian(moments[:, 0], moments[:, 1])
+        x_z = self.vae.spatial_vae.scaled_latents(post, generator, sample)
+        b, t = len(clip_rows), len(clip_rows[0])
+        x_z = x_z.view(b, t, *x_z.shape[1:]).permute(0, 2, 1, 3, 4)  # (B, 4, T, h, w)
+        return self.vae.encode_spatial_latents(x_z, generator=generator, sample=sample)
+
+
 def _part_path(out: Path, rank: int, world: int) -> Path:
     return out.with_name(f".{out.name}.part{rank}-of-{world}.h5")
 
@@ -161,10 +202,11 @@ def encode_latents(cfg: EncodeConfig, progress: Progress | None = None) -> dict[
         lat = f.create_dataset("latents", (hi - lo, *shape[1:]), dtype=np.float32, chunks=chunks)
         if not info.distributed:
             _write_index(f, clips, attrs)
+        frames = FramePosteriors(vae, clips, device)
         for b0 in range(lo, hi, cfg.batch_size):
-            batch = collate_clips([clips[i] for i in range(b0, min(b0 + cfg.batch_size, hi))])
+            idx = range(b0, min(b0 + cfg.batch_size, hi))
             with torch.no_grad():
-                z = vae.encode(batch["video"].to(device), generator=g, sample=cfg.sample)
+                z = frames.encode([clips.rows(i) for i in idx], generator=g, sample=cfg.sample)
             lat[b0 - lo : b0 - lo + z.shape[0]] = z.float().cpu().numpy()
             bar.advance(z.shape[0])
     if info.distributed:

@@ -12,14 +12,15 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
 import torch
+
+from gevrm_cli.train.clips import evenly_spaced
 
 
 def heldout_batch(ds: Any, samples: int) -> dict[str, torch.Tensor]:
     """Up to ``samples`` evenly spread samples of the held-out ``PolicyDataset`` ``ds`` as one batch
     (build it with fixed goals and augmentation off)."""
-    idx = np.unique(np.linspace(0, len(ds) - 1, min(samples, len(ds))).round().astype(np.int64))
+    idx = evenly_spaced(len(ds), min(samples, len(ds)))
     items = [ds[int(i)] for i in idx]
     batch = {k: torch.stack([it[k] for it in items]) for k in ("obs", "goal", "actions")}
     if "lowdim" in items[0]:

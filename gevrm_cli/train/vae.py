@@ -15,7 +15,6 @@ import dataclasses
 import logging
 from typing import Any
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -25,7 +24,7 @@ from gevrm_cli.errors import ConfigError
 from gevrm_cli.models.vae2d import DiagonalGaussian
 from gevrm_cli.models.vae3d import VideoAutoencoder, VideoVAEConfig, check_frame_count
 from gevrm_cli.progress import Progress
-from gevrm_cli.train.clips import ClipsConfig, VideoClips
+from gevrm_cli.train.clips import ClipsConfig, VideoClips, evenly_spaced
 from gevrm_cli.train.config import TrainConfig, TrainResult
 from gevrm_cli.train.trainer import train
 
@@ -134,7 +133,7 @@ def _lpips(weights: str) -> torch.nn.Module:
 
 def median_frame(clips: VideoClips, samples: int = 64) -> torch.Tensor:
     """(3, H, W) per-pixel median of the frames of ``samples`` clips spread over the dataset."""
-    idx = np.linspace(0, len(clips) - 1, min(samples, len(clips))).round().astype(int)
+    idx = evenly_spaced(len(clips), min(samples, len(clips)))
     frames = torch.cat([clips[int(i)]["video"].float().permute(1, 0, 2, 3) for i in idx])  # (N, 3, H, W)
     return frames.median(dim=0).values
 

@@ -66,9 +66,11 @@ def test_demo_evals_run_eval_recipes_with_a_policy_block(tmp_path: Path) -> None
         assert cfg.policy == "gevrm" and ("planner" in cfg.policy_options) == (agent.goals == "planner")
     oracle = load_config(EvalConfig, run_dir / "eval-oracle-goals.yaml", normalize=policy_block, device="cpu")
     assert oracle.policy_options["goals"] == "oracle" and "planner" not in oracle.policy_options
+    assert oracle.checkpoint == str(run_dir / "policy" / "checkpoints" / "last")  # trained on real frames
     steps = load_config(EvalConfig, run_dir / "eval-steps-10.yaml", normalize=policy_block, device="cpu")
     assert steps.policy_options["planner_steps"] == 10
-    assert steps.checkpoint == str(run_dir / "policy" / "checkpoints" / "last")
+    # planner goals go to the policy trained with half its goals through the demo's VAE
+    assert steps.checkpoint == str(run_dir / "policy_gevrm" / "checkpoints" / "last")
 
     path = run_dir / "eval-gevrm.yaml"
     os.utime(path, ns=(1, 1))
@@ -130,3 +132,41 @@ def test_quick_demo_artifacts_and_reuse(tmp_path: Path, capsys: pytest.CaptureFi
     assert run(["demo", "--quick", "--out", str(out), "--json"]) == 0
     again = json.loads(capsys.readouterr().out)
     assert [s["status"] for s in again["stages"]] == ["reused"] * len(names)
+
+
+def test_the_demo_plans_with_the_two_stage_vae_and_a_planner_on_encoded_latents() -> None:
+    """GEVRM's row comes from the study's best pipeline (README "What caps GEVRM's goals"): 2D VAE on
+    frames, temporal VAE on clips from it, the clips encoded once, the planner on those latents."""
+    from gevrm_cli.config import read_recipe
+    from gevrm_cli.demo import DemoConfig, plan
+    from gevrm_cli.demo.plan import PLANNER_RECIPE, default_recipes
+
+    s = {st.name: st for st in plan(DemoConfig())}
+
+    def opt(name: str, flag: str) -> str:
+        return s[name].argv[s[name].argv.index(flag) + 1]
+
+    assert Path(opt("train-vae-frames", "--recipe")).name == "vae_frames.yaml"
+    assert (
+        Path(opt("train-vae", "--recipe")).name == "vae_clips.yaml"
+        and opt("train-vae", "--init") == "vae_frames"
+    )
+    assert s["train-vae"].after == ("train-vae-frames",) and s["encode"].after == ("train-vae",)
+    assert s["encode"].argv[:2] == ["encode", "vae"] and opt("encode", "--out") == "latents.h5"
+    sets = dict(a.removeprefix("clips.").split("=", 1) for a in s["encode"].argv if a.startswith("clips."))
+    clips = read_recipe(default_recipes() / PLANNER_RECIPE)["clips"]
+    assert sets == {k: str(v).lower() if isinstance(v, bool) else str(v) for k, v in clips.items()}
+    assert sets["hold_past_window"] == "true" and sets["frame_interval"] == "4"
+    assert (
+        "dataset.goal_recon.vae=vae" in s["train-policy-gevrm"].argv
+        and "train-vae" in s["train-policy-gevrm"].after
+    )
+    assert not any(a.startswith("dataset.goal_recon") for a in s["train-policy"].argv)
+    assert set(s["eval-gevrm"].after) == {"train-policy-gevrm", "train-planner"}
+    assert Path(opt("train-planner", "--recipe")).name == PLANNER_RECIPE
+    assert opt("train-planner", "--data") == "latents.h5" and s["train-planner"].after == ("encode",)
+    assert (opt("train-vae-frames", "--steps"), opt("train-vae", "--steps"), opt("train-planner", "--steps")) == (
+        "1000", "300", "3000")  # fmt: skip
+    long = {st.name: st for st in plan(DemoConfig(budget="long"))}
+    assert long["train-planner"].argv[long["train-planner"].argv.index("--steps") + 1] == "6000"
+    assert "train.lr=0.0015" in long["train-vae-frames"].argv and "--set" not in s["train-vae-frames"].argv

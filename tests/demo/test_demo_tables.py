@@ -30,6 +30,8 @@ def test_an_early_fusion_recipe_gets_a_two_encoder_sa_pair(tmp_path: Path) -> No
     assert "model.goal_fusion=late" in sa and "model.sa_lambda=1" in sa
     assert "model.goal_fusion=late" in nosa and "model.sa_lambda=0" in nosa
     assert "eval-sa" in stages and "eval-no-sa" in stages
+    for argv in (sa, nosa):  # twins of the planner-goal policy: trained on goals through the VAE, as it is
+        assert "dataset.goal_recon.vae=vae" in argv
     default = {s.name for s in table_stages(DemoConfig(out=tmp_path, tables=True), default_recipes())}
     if "goal_fusion: early" not in (default_recipes() / "policy.yaml").read_text():
         assert "train-policy-sa" not in default and "train-policy-nosa" in default

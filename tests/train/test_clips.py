@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from gevrm_cli.data.writer import DatasetWriter
 from gevrm_cli.errors import ConfigError
@@ -52,3 +53,14 @@ def test_held_clips_repeat_the_windows_last_frame_and_start_anywhere_in_it(two_w
 def test_holding_needs_language_windows() -> None:
     with pytest.raises(ConfigError, match="source=lang"):
         ClipsConfig(source="episodes", hold_past_window=True)
+
+
+def test_rows_name_the_frames_a_clip_shows_and_read_rows_reads_them(two_windows: Path) -> None:
+    hold = VideoClips(two_windows, ClipsConfig(frames=5, frame_interval=4, stride=1, size=16, hold_past_window=True))  # type: ignore[arg-type]  # fmt: skip
+    for i in (0, 10, 15, 30):
+        assert hold.rows(i).tolist() == _rows(hold, i)
+    rows = np.array([3, 4, 20, 39])  # two reads: rows 3-4 and 20..39 are more than 16 rows apart
+    frames = hold.read_rows(rows)
+    assert frames.shape == (4, 3, 16, 16)
+    assert [round(float(v)) for v in (frames[:, 0, 0, 0] + 1) * 127.5] == rows.tolist()
+    torch.testing.assert_close(frames[2], hold[20]["video"][:, 0])  # resized exactly as clips are

@@ -3,6 +3,7 @@ and the closed-loop settings written next to them."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -107,10 +108,11 @@ GOAL_RECON = ["--set", "dataset.goal_recon.vae=vae"]
 def planner_clips(r: Path) -> list[str]:
     """``--set clips.*`` flags that make `gevrm encode` write the clips the planner recipe trains on."""
     clips = read_recipe(r / PLANNER_RECIPE).get("clips") or {}
+    # --set values are read as YAML: JSON spells true, null and numbers the way YAML reads them back
     return [
         a
         for k, v in clips.items()
-        for a in ("--set", f"clips.{k}={str(v).lower() if isinstance(v, bool) else v}")
+        for a in ("--set", f"clips.{k}={v if isinstance(v, str) else json.dumps(v)}")
     ]
 
 

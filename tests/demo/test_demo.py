@@ -137,6 +137,8 @@ def test_quick_demo_artifacts_and_reuse(tmp_path: Path, capsys: pytest.CaptureFi
 def test_the_demo_plans_with_the_two_stage_vae_and_a_planner_on_encoded_latents() -> None:
     """GEVRM's row comes from the study's best pipeline (README "What caps GEVRM's goals"): 2D VAE on
     frames, temporal VAE on clips from it, the clips encoded once, the planner on those latents."""
+    import yaml
+
     from gevrm_cli.config import read_recipe
     from gevrm_cli.demo import DemoConfig, plan
     from gevrm_cli.demo.plan import PLANNER_RECIPE, default_recipes
@@ -155,7 +157,7 @@ def test_the_demo_plans_with_the_two_stage_vae_and_a_planner_on_encoded_latents(
     assert s["encode"].argv[:2] == ["encode", "vae"] and opt("encode", "--out") == "latents.h5"
     sets = dict(a.removeprefix("clips.").split("=", 1) for a in s["encode"].argv if a.startswith("clips."))
     clips = read_recipe(default_recipes() / PLANNER_RECIPE)["clips"]
-    assert sets == {k: str(v).lower() if isinstance(v, bool) else str(v) for k, v in clips.items()}
+    assert {k: yaml.safe_load(v) for k, v in sets.items()} == clips  # --set reads values as YAML
     assert sets["hold_past_window"] == "true" and sets["frame_interval"] == "4"
     assert (
         "dataset.goal_recon.vae=vae" in s["train-policy-gevrm"].argv

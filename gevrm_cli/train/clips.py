@@ -157,11 +157,15 @@ class VideoClips(Dataset):
             self._file, self._pid = open_dataset(self.path), os.getpid()
         return self._file
 
+    def _clip_rows(self, start: int, hold: int) -> np.ndarray:
+        c = self.cfg
+        return np.minimum(
+            np.arange(start, start + (c.frames - 1) * c.frame_interval + 1, c.frame_interval), hold
+        )
+
     def rows(self, i: int) -> np.ndarray:
         """Dataset rows of clip ``i``'s frames, in order (a held clip repeats its last row)."""
-        c, start = self.cfg, int(self.starts[i])
-        rows = np.arange(start, start + (c.frames - 1) * c.frame_interval + 1, c.frame_interval)
-        return np.minimum(rows, int(self.holds[i]))
+        return self._clip_rows(int(self.starts[i]), int(self.holds[i]))
 
     def read_video(self, start: int, hold: int | None = None) -> np.ndarray:
         """uint8 (T, H, W, 3) of the clip starting at row ``start``; rows after ``hold`` repeat it."""
@@ -169,9 +173,8 @@ class VideoClips(Dataset):
         stop = start + (c.frames - 1) * c.frame_interval + 1
         if hold is None or hold >= stop - 1:
             return self._ds().read_frames(c.camera, start, stop, c.frame_interval)
-        rows = np.minimum(np.arange(start, stop, c.frame_interval), hold)
         frames = self._ds().read_frames(c.camera, start, hold + 1, 1)
-        return frames[rows - start]
+        return frames[self._clip_rows(start, hold) - start]
 
     def read_rows(self, rows: np.ndarray) -> torch.Tensor:
         """(N, 3, size, size) in [-1, 1]: the frames of sorted, distinct dataset ``rows``, resized as

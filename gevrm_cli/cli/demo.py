@@ -38,9 +38,20 @@ def demo(
             help="default (about 30 min on 2 cores: scene A) or long (about 2 h: scenes A, B, C and held-out D).",
         ),
     ] = "default",
+    robustness: Annotated[
+        bool,
+        typer.Option(
+            "--robustness",
+            help="Also run GEVRM, the oracle-goal policy and the state-alignment twins under the five "
+            "perturbations (paper Tables 3/8).",
+        ),
+    ] = False,
     tables: Annotated[
         bool,
-        typer.Option("--tables", help="Also run the ablations and sweeps of the paper's Tables 2, 3, 6, 7."),
+        typer.Option(
+            "--tables",
+            help="Also run the ablations and sweeps of the paper's Tables 2, 3, 6, 7 (implies --robustness).",
+        ),
     ] = False,
     as_json: JsonOpt = False,
 ) -> None:
@@ -55,6 +66,7 @@ def demo(
         gevrm demo --quick --out runs/smoke
         gevrm demo --out runs/demo
         gevrm demo --budget long --out runs/demo-long   # scenes A, B, C; held-out D; about 2 h
+        gevrm demo --robustness --out runs/demo       # + the five perturbations, GEVRM and its twins
         gevrm demo --tables --out runs/minicalvin     # the paper's tables on the embedded benchmark
     """
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
@@ -63,7 +75,15 @@ def demo(
     from gevrm_cli.locks import output_lock
     from gevrm_cli.utils import to_json_text
 
-    cfg = DemoConfig(out=out_dir, quick=quick, budget=budget, workers=workers, recipes=recipes, tables=tables)
+    cfg = DemoConfig(
+        out=out_dir,
+        quick=quick,
+        budget=budget,
+        workers=workers,
+        recipes=recipes,
+        robustness=robustness,
+        tables=tables,
+    )
 
     # One spinner line per running stage (several run at once; their own output is in RUN/logs/).
     live = Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), console=err)

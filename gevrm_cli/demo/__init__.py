@@ -52,7 +52,7 @@ def run_demo(cfg: DemoConfig, on_stage: Callable[[Stage, str, float], None] | No
     write_eval_recipe(run)
     write_eval_recipe(run, "oracle-goals", goals="oracle")
     write_eval_recipe(run, "state", "policy_state", **STATE_AGENT)
-    if cfg.tables:
+    if cfg.robustness:
         write_table_recipes(run)
     result = run_stages(run, plan(cfg), on_stage=on_stage, cpus=cfg.workers)
     rep = build_report(cfg, result)

@@ -64,10 +64,13 @@ class DemoConfig:
     ep_len: int = 360
     """Steps per subtask in evaluation (CALVIN: 360; --quick uses fewer, labelled in the report)."""
     generate_samples: int = 8
+    robustness: bool = False
+    """Also run the paper's Table 3/8 comparison: GEVRM, the oracle-goal policy and the state-alignment
+    twins (:func:`sa_ablation`), each clean and under the five perturbations, paired."""
     tables: bool = False
-    """Also run the ablations and sweeps of the paper's tables (recipes/README.md):
-    no state alignment (λ = 0), the MLP policy, each under the five perturbations, planner sampling
-    steps 50/40/30/20/10 (Table 6) and open-loop action steps 1–4 (Table 7) on the noise arm."""
+    """Also run the ablations and sweeps of the paper's tables (recipes/README.md): the robustness
+    comparison, the MLP policy under the five perturbations, planner sampling steps 50/40/30/20/10
+    (Table 6) and open-loop action steps 1–4 (Table 7) on the noise arm."""
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -75,6 +78,7 @@ class DemoConfig:
             raise GevrmError(f"--budget {self.budget!r}: expected default or long")
         if self.workers < 1:
             raise GevrmError(f"--workers {self.workers}: the demo needs at least one CPU core")
+        self.robustness = self.robustness or self.tables
         if self.budget == "long":
             self.train_scenes, self.chains_per_scene, self.heldout_scene = "A,B,C", 100, "D"
             # 12000 policy steps: as many passes over the 3.3x larger data as the default's 4000
@@ -212,13 +216,15 @@ def plan(cfg: DemoConfig) -> list[Stage]:
             after=("train-planner", "ingest-heldout"),
         ),
         _eval_stage(cfg, "gevrm", recipe_file("gevrm"), cfg.eval_scene, ("train-policy-gevrm", "train-planner"),
-                    arms if cfg.tables else "none",
-                    "GEVRM closed loop (planner goals)" + (", clean and under each perturbation" if cfg.tables else ""),
+                    arms if cfg.robustness else "none",
+                    "GEVRM closed loop (planner goals)" + (", clean and under each perturbation" if cfg.robustness else ""),
                     ["--video", "videos", "--video-count", "1"], cpus=both),
         _eval_stage(cfg, "state", recipe_file("state"), cfg.eval_scene, ("train-policy-state",),
                     description="privileged-state behaviour cloning (robot_obs + scene_obs + task): is the loop sound?"),
         _eval_stage(cfg, "oracle-goals", recipe_file("oracle-goals"), cfg.eval_scene, ("train-policy",),
-                    description="the visual policy with the subtask's final expert frame as goal (its upper bound)"),
+                    arms if cfg.robustness else "none",
+                    "the visual policy with the subtask's final expert frame as goal (its upper bound)",
+                    cpus=both if cfg.robustness else 1),
         _eval_stage(cfg, "expert", None, cfg.eval_scene, (), description="the scripted expert (upper bound)"),
         Stage("metrics", ["metrics", "goals.h5", "--metrics", "ssim,psnr", "--out", "metrics.json", "--force"],
               ["metrics.json"], after=("generate",)),
@@ -235,7 +241,7 @@ def plan(cfg: DemoConfig) -> list[Stage]:
                 _eval_stage(cfg, f"{name}-{cfg.heldout_scene.lower()}", recipe_file(name), cfg.heldout_scene, after,
                             description=f"{name} on held-out scene {cfg.heldout_scene}", cpus=both)
             )  # fmt: skip
-    return stages + (table_stages(cfg, r) if cfg.tables else [])
+    return stages + (table_stages(cfg, r) if cfg.robustness else [])
 
 
 GOAL_QUALITY = {  # report key: (generated-goals file, dataset, extra generate flags)
@@ -278,6 +284,7 @@ def write_eval_recipe(run_dir: Path, name: str = "gevrm", policy: str | None = N
 
     p = run_dir / recipe_file(name)
     settings = {"goals": "planner", **DEMO_AGENT, **settings}
+    settings = {k: v for k, v in settings.items() if v is not None}  # None: the agent's default (off)
     policy = policy or (GEVRM_POLICY if settings["goals"] == "planner" else "policy")
     block: dict[str, Any] = {"name": "gevrm", "checkpoint": str(run_dir / policy / "checkpoints" / "last"),
                              "goals": settings.pop("goals")}  # fmt: skip
@@ -302,11 +309,13 @@ DEMO_AGENT: dict[str, Any] = {
     # Deterministic DDPM sampling (SuSIE's CALVIN eval; Eq. 6 uses 1); the recorded 20-chain comparisons
     # do not separate 0 from 1 (bench/README.md §2.10).
     "temperature": 0.0,
+    # Temporal ensembling (ACT, m = 0.1) of the overlapping chunk predictions: the long budget's
+    # oracle-goal arm 16/50 -> 29/50 on the same weights, the default demo's arms unchanged
+    # (README "What the policies need").
+    "ensemble": 0.1,
 }
 
-# The state baseline executes its chunks with temporal ensembling (ACT, m = 0.1), which helped it and
-# not the visual policy, whose arms execute each chunk's first action (bench/README.md §2.10).
-STATE_AGENT: dict[str, Any] = {"goals": "oracle", "ensemble": 0.1}  # no images: no goals are used
+STATE_AGENT: dict[str, Any] = {"goals": "oracle"}  # no images: no goals are used
 
 # Policies of the paper's Table 2/3 on the embedded benchmark: eval name: (policy settings, policy run).
 TABLE_POLICIES = {
@@ -334,14 +343,15 @@ def sa_ablation(r: Path) -> list[tuple[str, str, list[str]]]:
 
 
 def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
-    """Extra stages for the paper's tables: ablation policies, their evals, and the two sweeps.
+    """Extra stages for the paper's tables: the state-alignment twins (``robustness``), with ``tables``
+    also the MLP policy and the two sweeps; each ablation policy clean and under the five perturbations.
 
     The sweeps run on the noise-perturbed arm, as the paper's Tables 6 and 7 do."""
     seed = ["--seed", str(cfg.seed)]
     arms = "none" if cfg.quick else "all"
     both = min(2, cfg.workers)
     stages = []
-    ablations = [*sa_ablation(r), ("mlp", "policy_mlp", ["--set", "model.kind=mlp"])]
+    ablations = sa_ablation(r) + ([("mlp", "policy_mlp", ["--set", "model.kind=mlp"])] if cfg.tables else [])
     for _, run_name, sets in ablations:
         stages.append(
             Stage(
@@ -357,6 +367,8 @@ def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
     for name, run_name, _ in ablations:
         after = (f"train-{run_name.replace('_', '-')}", "train-planner")
         stages.append(_eval_stage(cfg, name, recipe_file(name), cfg.eval_scene, after, arms, cpus=both))
+    if not cfg.tables:
+        return stages
     sweep_arm = "none" if cfg.quick else SWEEP_ARM
     up = ("train-policy-gevrm", "train-planner")
     for name in [f"steps-{steps}" for steps in TABLE6_STEPS] + [f"chunk-{k}" for k in TABLE7_CHUNKS]:
@@ -370,5 +382,5 @@ def write_table_recipes(run_dir: Path) -> None:
         write_eval_recipe(run_dir, name, policy, **settings)
     for steps in TABLE6_STEPS:
         write_eval_recipe(run_dir, f"steps-{steps}", planner_steps=steps)
-    for k in TABLE7_CHUNKS:
-        write_eval_recipe(run_dir, f"chunk-{k}", action_chunk=k)
+    for k in TABLE7_CHUNKS:  # open-loop steps: each chunk's first k actions as predicted, not ensembled
+        write_eval_recipe(run_dir, f"chunk-{k}", action_chunk=k, ensemble=None)

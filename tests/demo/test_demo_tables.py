@@ -35,3 +35,47 @@ def test_an_early_fusion_recipe_gets_a_two_encoder_sa_pair(tmp_path: Path) -> No
     default = {s.name for s in table_stages(DemoConfig(out=tmp_path, tables=True), default_recipes())}
     if "goal_fusion: early" not in (default_recipes() / "policy.yaml").read_text():
         assert "train-policy-sa" not in default and "train-policy-nosa" in default
+
+
+def test_robustness_runs_the_perturbation_table_without_the_mlp_and_the_sweeps(tmp_path: Path) -> None:
+    """--robustness: GEVRM, the oracle-goal policy and the SA twins under all five perturbations; the
+    MLP policy and the Table 6/7 sweeps only with --tables (which implies --robustness)."""
+    from gevrm_cli.demo import plan
+
+    def perturb(stages: dict[str, list[str]], name: str) -> str:
+        return stages[name][stages[name].index("--perturb") + 1]
+
+    plain = {s.name: s.argv for s in plan(DemoConfig(out=tmp_path))}
+    assert perturb(plain, "eval-gevrm") == "none" and perturb(plain, "eval-oracle-goals") == "none"
+    assert not any(n.startswith(("train-policy-sa", "train-policy-nosa", "eval-no-sa")) for n in plain)
+
+    rob = {s.name: s.argv for s in plan(DemoConfig(out=tmp_path, robustness=True))}
+    twins = [n.removeprefix("train-") for n in rob if n.startswith(("train-policy-sa", "train-policy-nosa"))]
+    assert twins and "eval-no-sa" in rob
+    for name in ("eval-gevrm", "eval-oracle-goals", "eval-no-sa"):
+        assert perturb(rob, name) == "all", name
+    assert "train-policy-mlp" not in rob and not any(
+        n.startswith(("eval-steps-", "eval-chunk-")) for n in rob
+    )
+
+    cfg = DemoConfig(out=tmp_path, tables=True)
+    full = {s.name for s in plan(cfg)}
+    assert (
+        cfg.robustness and set(rob) < full and {"train-policy-mlp", "eval-steps-10", "eval-chunk-4"} <= full
+    )
+
+
+def test_the_open_loop_sweep_executes_chunks_without_ensembling(tmp_path: Path) -> None:
+    """Ensembling needs one action per query (GevrmPolicyConfig refuses it with action_chunk > 1): the
+    demo's arms ensemble, the Table 7 rows execute each chunk's first k actions as predicted."""
+    import yaml
+
+    from gevrm_cli.demo.plan import write_eval_recipe, write_table_recipes
+
+    write_eval_recipe(tmp_path)
+    write_table_recipes(tmp_path)
+    gevrm = yaml.safe_load((tmp_path / "eval-gevrm.yaml").read_text())["policy"]
+    assert gevrm["ensemble"] == 0.1 and gevrm["action_chunk"] == 1
+    for k in (1, 4):
+        chunk = yaml.safe_load((tmp_path / f"eval-chunk-{k}.yaml").read_text())["policy"]
+        assert chunk["action_chunk"] == k and "ensemble" not in chunk

@@ -150,6 +150,35 @@ def _goal_quality_lines(gq: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
+def _paired_delta_lines(perturbed: list[tuple[str, dict[str, Any]]], arms: list[str]) -> list[str]:
+    """Each perturbed arm's avg. length minus its clean arm's over the same chains, with the paired 95 %
+    interval (`gevrm eval`'s ``delta_vs_clean``): an interval that excludes 0 is a measured loss."""
+    rows = []
+    for k, e in perturbed:
+        d = e.get("delta_vs_clean") or {}
+        if not d:
+            continue
+        cells = []
+        for a in arms:
+            x = d.get(a)
+            cells.append(
+                f"{x['avg_len_delta']:+.2f} ({x['avg_len_delta_ci95'][0]:+.2f}, {x['avg_len_delta_ci95'][1]:+.2f})"
+                if x and x.get("avg_len_delta_ci95")
+                else ""
+            )
+        rows.append(f"| {dict(_TABLE2).get(k, k)} | " + " | ".join(cells) + " |")
+    if not rows:
+        return []
+    return [
+        "",
+        "Paired Δ avg. length against the clean arm on the same chains (95 % interval):",
+        "",
+        "| policy | " + " | ".join(arms) + " |",
+        "| --- " * (len(arms) + 1) + "|",
+        *rows,
+    ]
+
+
 def report_markdown(rep: dict[str, Any]) -> str:
     ev = rep["eval"]
     lines = ["# gevrm demo report", ""]
@@ -202,6 +231,7 @@ def report_markdown(rep: dict[str, Any]) -> str:
                 else ""
             )
             lines.append("| " + " | ".join(cells) + " |")
+        lines += _paired_delta_lines(perturbed, arms)
     sweeps = [("Planner sampling steps (paper Table 6 layout)", "steps-", "sampling steps"),
               ("Open-loop action steps (paper Table 7 layout)", "chunk-", "action steps")]  # fmt: skip
     for title, prefix, col in sweeps:

@@ -79,3 +79,27 @@ def test_the_open_loop_sweep_executes_chunks_without_ensembling(tmp_path: Path) 
     for k in (1, 4):
         chunk = yaml.safe_load((tmp_path / f"eval-chunk-{k}.yaml").read_text())["policy"]
         assert chunk["action_chunk"] == k and "ensemble" not in chunk
+
+
+def test_the_report_prints_each_perturbation_s_paired_delta_with_its_interval() -> None:
+    """report.md's perturbation section shows `gevrm eval`'s paired Δ avg. length and 95 % interval per
+    arm, not only each arm's own avg. length."""
+    from gevrm_cli.demo.report import report_markdown
+
+    def arm(avg: float) -> dict:
+        return {"n": 50, "avg_len": avg, "avg_len_ci95": [avg - 0.1, avg + 0.1], "chain_sr": {"1": avg}}
+
+    gevrm = {
+        "arms": {"clean": arm(0.22), "shift": arm(0.10), "noise": arm(0.06)},
+        "delta_vs_clean": {
+            "shift": {"n_pairs": 50, "avg_len_delta": -0.12, "avg_len_delta_ci95": [-0.2406, 0.0006]},
+            "noise": {"n_pairs": 50, "avg_len_delta": -0.16, "avg_len_delta_ci95": [-0.2626, -0.0574]},
+        },
+        "perturbed_average": {"avg_len": 0.08},
+    }
+    rep = {"quick": False, "run_dir": "/r", "seconds": 60.0, "goal_metrics": {}, "goal_quality": {},
+           "config": {"eval_scene": "A", "train_scenes": "A"}, "eval": {"gevrm": gevrm}, "stages": [],
+           "artifacts": {"rrd": "goals.rrd", "videos": [], "logs": "logs"}}  # fmt: skip
+    md = report_markdown(rep)
+    assert "| GEVRM | 0.22 | 0.10 | 0.06 | 0.08 |" in md
+    assert "| GEVRM | -0.12 (-0.24, +0.00) | -0.16 (-0.26, -0.06) |" in md

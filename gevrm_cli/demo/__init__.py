@@ -53,7 +53,7 @@ def run_demo(cfg: DemoConfig, on_stage: Callable[[Stage, str, float], None] | No
     write_eval_recipe(run, "oracle-goals", goals="oracle")
     write_eval_recipe(run, "state", "policy_state", **STATE_AGENT)
     if cfg.robustness:
-        write_table_recipes(run)
+        write_table_recipes(run, tables=cfg.tables)
     result = run_stages(run, plan(cfg), on_stage=on_stage, cpus=cfg.workers)
     rep = build_report(cfg, result)
     write_json(run / "report.json", rep)

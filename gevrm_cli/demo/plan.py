@@ -376,10 +376,14 @@ def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
     return stages
 
 
-def write_table_recipes(run_dir: Path) -> None:
-    """The eval recipes of :func:`table_stages`: the Table 2/3 policies and the Table 6/7 sweeps."""
+def write_table_recipes(run_dir: Path, tables: bool = True) -> None:
+    """The eval recipes of :func:`table_stages`: the Table 2/3 policies and, with ``tables``, the MLP
+    policy and the Table 6/7 sweeps (without it, only what ``robustness`` evaluates)."""
     for name, (settings, policy) in TABLE_POLICIES.items():
-        write_eval_recipe(run_dir, name, policy, **settings)
+        if tables or name != "mlp":
+            write_eval_recipe(run_dir, name, policy, **settings)
+    if not tables:
+        return
     for steps in TABLE6_STEPS:
         write_eval_recipe(run_dir, f"steps-{steps}", planner_steps=steps)
     for k in TABLE7_CHUNKS:  # open-loop steps: each chunk's first k actions as predicted, not ensembled

@@ -58,6 +58,13 @@ def test_robustness_runs_the_perturbation_table_without_the_mlp_and_the_sweeps(t
         n.startswith(("eval-steps-", "eval-chunk-")) for n in rob
     )
 
+    from gevrm_cli.demo.plan import write_table_recipes
+
+    write_table_recipes(tmp_path, tables=False)  # only the recipes of the planned evals
+    written = {p.name for p in tmp_path.glob("eval-*.yaml")}
+    assert {"eval-no-sa.yaml", "eval-oracle-goals.yaml"} <= written and "eval-mlp.yaml" not in written
+    assert not any(n.startswith(("eval-steps-", "eval-chunk-")) for n in written)
+
     cfg = DemoConfig(out=tmp_path, tables=True)
     full = {s.name for s in plan(cfg)}
     assert (

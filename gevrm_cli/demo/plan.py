@@ -61,6 +61,10 @@ class DemoConfig:
     """Scene of the main evaluation (a training scene; generalisation is what heldout_scene measures)."""
     heldout_scene: str | None = None
     """Also evaluate the oracle-goal and GEVRM policies here (long budget: D, never seen in training)."""
+    planner_cfg_scale: float | None = None
+    """Text guidance of the planner-goal arms (None: the planner's own, planner_latents.yaml's 2.0).
+    Long budget: 4.0; with the three-scene planner GEVRM solved 8/50 first subtasks on A at 4, 7/50 at
+    6 and 3/50 at 2 (the default demo's planner: 10/50 at 4, 12/50 at 2)."""
     ep_len: int = 360
     """Steps per subtask in evaluation (CALVIN: 360; --quick uses fewer, labelled in the report)."""
     generate_samples: int = 8
@@ -84,7 +88,7 @@ class DemoConfig:
             # 12000 policy steps: as many passes over the 3.3x larger data as the default's 4000
             # (README "What the policies need": passes, not data, are what the visual policy lacks)
             self.vae_frames_steps, self.vae_steps, self.planner_steps = 2000, 600, 6000
-            self.vae_frames_lr = 1.5e-3
+            self.vae_frames_lr, self.planner_cfg_scale = 1.5e-3, 4.0
             self.policy_steps, self.state_steps = 12000, 5000
             self.chains = 50
         if self.quick:
@@ -274,16 +278,21 @@ def goal_quality_stages(cfg: DemoConfig) -> list[Stage]:
     return stages
 
 
-def write_eval_recipe(run_dir: Path, name: str = "gevrm", policy: str | None = None, **settings: Any) -> Path:
+def write_eval_recipe(run_dir: Path, name: str = "gevrm", policy: str | None = None,
+                      planner_settings: dict[str, Any] | None = None, **settings: Any) -> Path:  # fmt: skip
     """The eval recipe `gevrm eval --recipe` reads for arm ``name``: a ``policy:`` block with the gevrm
     policy run ``policy`` (default: ``policy_gevrm`` under planner goals, else ``policy``) and its
-    closed-loop settings (Algorithm 1, paper test hyperparameters), the planner only under goals: planner.
+    closed-loop settings (Algorithm 1, paper test hyperparameters), the planner and
+    ``planner_settings`` only under goals: planner.
 
     Rewritten only when its text changes, so an unchanged file keeps its stages' cache keys."""
     import yaml
 
     p = run_dir / recipe_file(name)
-    settings = {"goals": "planner", **DEMO_AGENT, **settings}
+    given = settings
+    settings = {"goals": "planner", **DEMO_AGENT, **given}
+    if settings["goals"] == "planner":  # the demo's planner settings, unless this arm sets its own
+        settings = {**settings, **(planner_settings or {}), **given}
     settings = {k: v for k, v in settings.items() if v is not None}  # None: the agent's default (off)
     policy = policy or (GEVRM_POLICY if settings["goals"] == "planner" else "policy")
     block: dict[str, Any] = {"name": "gevrm", "checkpoint": str(run_dir / policy / "checkpoints" / "last"),
@@ -376,15 +385,23 @@ def table_stages(cfg: DemoConfig, r: Path) -> list[Stage]:
     return stages
 
 
-def write_table_recipes(run_dir: Path, tables: bool = True) -> None:
+def write_table_recipes(
+    run_dir: Path, tables: bool = True, planner_settings: dict[str, Any] | None = None
+) -> None:
     """The eval recipes of :func:`table_stages`: the Table 2/3 policies and, with ``tables``, the MLP
     policy and the Table 6/7 sweeps (without it, only what ``robustness`` evaluates)."""
+    ps = planner_settings
     for name, (settings, policy) in TABLE_POLICIES.items():
         if tables or name != "mlp":
-            write_eval_recipe(run_dir, name, policy, **settings)
+            write_eval_recipe(run_dir, name, policy, ps, **settings)
     if not tables:
         return
     for steps in TABLE6_STEPS:
-        write_eval_recipe(run_dir, f"steps-{steps}", planner_steps=steps)
+        write_eval_recipe(run_dir, f"steps-{steps}", planner_settings=ps, planner_steps=steps)
     for k in TABLE7_CHUNKS:  # open-loop steps: each chunk's first k actions as predicted, not ensembled
-        write_eval_recipe(run_dir, f"chunk-{k}", action_chunk=k, ensemble=None)
+        write_eval_recipe(run_dir, f"chunk-{k}", planner_settings=ps, action_chunk=k, ensemble=None)
+
+
+def planner_settings(cfg: DemoConfig) -> dict[str, Any]:
+    """Closed-loop settings of the planner-goal arms that the demo's configuration sets."""
+    return {"cfg_scale": cfg.planner_cfg_scale} if cfg.planner_cfg_scale is not None else {}

@@ -110,3 +110,33 @@ def test_the_report_prints_each_perturbation_s_paired_delta_with_its_interval() 
     md = report_markdown(rep)
     assert "| GEVRM | 0.22 | 0.10 | 0.06 | 0.08 |" in md
     assert "| GEVRM | -0.12 (-0.24, +0.00) | -0.16 (-0.26, -0.06) |" in md
+
+
+def test_the_long_budget_guides_its_planner_arms_at_4_and_leaves_the_others_alone(tmp_path: Path) -> None:
+    """DemoConfig.planner_cfg_scale reaches every planner-goal eval recipe (GEVRM, the twins, the
+    sweeps), never the oracle-goal or state arms (GevrmPolicyConfig refuses it there); unset, the
+    recipes leave the planner's own guidance."""
+    import yaml
+
+    from gevrm_cli.demo import planner_settings, write_eval_recipe, write_table_recipes
+    from gevrm_cli.demo.plan import STATE_AGENT
+    from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig
+
+    def block(d: Path, name: str) -> dict:
+        return yaml.safe_load((d / f"eval-{name}.yaml").read_text())["policy"]
+
+    long = DemoConfig(out=tmp_path, budget="long")
+    assert planner_settings(long) == {"cfg_scale": 4.0} and planner_settings(DemoConfig(out=tmp_path)) == {}
+    for d, ps in ((tmp_path / "long", planner_settings(long)), (tmp_path / "default", {})):
+        d.mkdir()
+        write_eval_recipe(d, planner_settings=ps)
+        write_eval_recipe(d, "oracle-goals", planner_settings=ps, goals="oracle")
+        write_eval_recipe(d, "state", "policy_state", ps, **STATE_AGENT)
+        write_table_recipes(d, planner_settings=ps)
+        for name in ("gevrm", "no-sa", "steps-10", "chunk-2"):
+            assert block(d, name).get("cfg_scale") == ps.get("cfg_scale"), (d, name)
+        assert block(d, "steps-10")["planner_steps"] == 10
+        for name in ("oracle-goals", "state"):
+            b = block(d, name)
+            assert "cfg_scale" not in b
+            GevrmPolicyConfig(**{k: v for k, v in b.items() if k not in ("name",)})

@@ -320,7 +320,7 @@ DEMO_AGENT: dict[str, Any] = {
     "temperature": 0.0,
     # Temporal ensembling (ACT, m = 0.1) of the overlapping chunk predictions: the long budget's
     # oracle-goal arm 16/50 -> 29/50 on the same weights, the default demo's arms unchanged
-    # (README "What the policies need").
+    # (bench/README.md §2.10).
     "ensemble": 0.1,
 }
 

@@ -50,11 +50,12 @@ def run_demo(cfg: DemoConfig, on_stage: Callable[[Stage, str, float], None] | No
 
     run = cfg.out.resolve()
     run.mkdir(parents=True, exist_ok=True)
-    write_eval_recipe(run, planner_settings=planner_settings(cfg))
+    ps = planner_settings(cfg)
+    write_eval_recipe(run, planner_settings=ps)
     write_eval_recipe(run, "oracle-goals", goals="oracle")
     write_eval_recipe(run, "state", "policy_state", **STATE_AGENT)
     if cfg.robustness:
-        write_table_recipes(run, tables=cfg.tables, planner_settings=planner_settings(cfg))
+        write_table_recipes(run, tables=cfg.tables, planner_settings=ps)
     result = run_stages(run, plan(cfg), on_stage=on_stage, cpus=cfg.workers)
     rep = build_report(cfg, result)
     write_json(run / "report.json", rep)

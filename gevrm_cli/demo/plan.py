@@ -289,10 +289,8 @@ def write_eval_recipe(run_dir: Path, name: str = "gevrm", policy: str | None = N
     import yaml
 
     p = run_dir / recipe_file(name)
-    given = settings
-    settings = {"goals": "planner", **DEMO_AGENT, **given}
-    if settings["goals"] == "planner":  # the demo's planner settings, unless this arm sets its own
-        settings = {**settings, **(planner_settings or {}), **given}
+    planned = settings.get("goals", "planner") == "planner"
+    settings = {"goals": "planner", **DEMO_AGENT, **((planner_settings or {}) if planned else {}), **settings}
     settings = {k: v for k, v in settings.items() if v is not None}  # None: the agent's default (off)
     policy = policy or (GEVRM_POLICY if settings["goals"] == "planner" else "policy")
     block: dict[str, Any] = {"name": "gevrm", "checkpoint": str(run_dir / policy / "checkpoints" / "last"),

@@ -179,6 +179,21 @@ def _paired_delta_lines(perturbed: list[tuple[str, dict[str, Any]]], arms: list[
     ]
 
 
+def _time_line(rep: dict[str, Any]) -> str:
+    """This invocation's wall time, and, when it reused stages, what the stages took when they ran:
+    a rerun that reuses most of a run says so instead of passing off its own minutes as the run's."""
+    here = f"this invocation {rep['seconds'] / 60:.1f} min"
+    stages = rep.get("stages") or []
+    reused = [s for s in stages if s.get("status") == "reused"]
+    if not reused:
+        return here
+    own = sum(float(s.get("seconds", 0.0)) for s in stages) / 60
+    return (
+        f"{here} ({len(reused)} of {len(stages)} stages reused); the stages' own times add up to "
+        f"{own:.1f} min (up to --workers ran at once)"
+    )
+
+
 def report_markdown(rep: dict[str, Any]) -> str:
     ev = rep["eval"]
     lines = ["# gevrm demo report", ""]
@@ -187,7 +202,7 @@ def report_markdown(rep: dict[str, Any]) -> str:
             "> **Smoke run (`--quick`)**: every stage ran on a tiny budget; the numbers below are not meaningful.",
             "",
         ]
-    lines += [f"Run folder: `{rep['run_dir']}` — total {rep['seconds'] / 60:.1f} min.", ""]
+    lines += [f"Run folder: `{rep['run_dir']}` — {_time_line(rep)}.", ""]
     lines += ["## Goal generation (paper Table 1 layout; held-out scene D)", ""]
     gm = rep["goal_metrics"]
     if gm:

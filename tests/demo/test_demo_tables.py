@@ -140,3 +140,24 @@ def test_the_long_budget_guides_its_planner_arms_at_4_and_leaves_the_others_alon
             b = block(d, name)
             assert "cfg_scale" not in b
             GevrmPolicyConfig(**{k: v for k, v in b.items() if k not in ("name",)})
+
+
+def test_a_rerun_s_report_tells_its_own_time_from_the_stages_it_reused() -> None:
+    """report.md's header gives this invocation's minutes and, when stages were reused, what all the
+    stages took when they ran; a fresh run shows only its own time."""
+    from gevrm_cli.demo.report import report_markdown
+
+    def stage(name: str, seconds: float, status: str) -> dict:
+        return {"name": name, "command": f"gevrm {name}", "seconds": seconds, "status": status,
+                "log": f"logs/{name}.log", "returncode": 0, "reason": ""}  # fmt: skip
+
+    rep = {"quick": False, "run_dir": "/r", "seconds": 120.0, "goal_metrics": {}, "goal_quality": {},
+           "config": {"eval_scene": "A", "train_scenes": "A"}, "eval": {},
+           "stages": [stage("collect", 600.0, "reused"), stage("train-policy", 1800.0, "reused"),
+                      stage("eval-gevrm", 120.0, "done")],
+           "artifacts": {"rrd": "goals.rrd", "videos": [], "logs": "logs"}}  # fmt: skip
+    md = report_markdown(rep)
+    assert "this invocation 2.0 min (2 of 3 stages reused); the stages' own times add up to 42.0 min" in md
+    rep["stages"] = [stage("eval-gevrm", 120.0, "done")]
+    md = report_markdown(rep)
+    assert "— this invocation 2.0 min." in md and "add up to" not in md

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 
 from gevrm_cli import checkpoint as ckpt
 from gevrm_cli.config import from_dict, to_dict
+from gevrm_cli.data.reader import open_dataset
 from gevrm_cli.errors import ConfigError
 from gevrm_cli.models.vae2d import DiagonalGaussian
 from gevrm_cli.models.vae3d import VideoAutoencoder, VideoVAEConfig, check_frame_count
@@ -138,10 +139,47 @@ def median_frame(clips: VideoClips, samples: int = 64) -> torch.Tensor:
     return frames.median(dim=0).values
 
 
+@dataclasses.dataclass
+class SceneMedians:
+    """One median frame per scene and, per episode, the row of its scene's frame: the background the
+    foreground weight measures against. With one median over several scenes (CALVIN ABC's desks differ
+    in colour and texture), 31-42 % of a frame's pixels count as foreground against 15-18 % per scene,
+    and the weight no longer singles out the blocks (bench/README.md §2.13)."""
+
+    frames: torch.Tensor
+    """(S, 3, H, W), one median frame per scene that has clips."""
+    episode_row: torch.Tensor
+    """(E,) int64: the row of ``frames`` for each episode of the dataset."""
+
+    def for_episodes(self, episodes: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W): each clip's scene median, from the clips' episode indices."""
+        return self.frames[self.episode_row[episodes.long().cpu()]]
+
+
+def scene_medians(clips: VideoClips, samples: int = 64) -> SceneMedians:
+    """Per-scene :func:`median_frame`: ``samples`` clips spread over each scene's clips (a dataset of
+    one scene gets exactly the frame :func:`median_frame` computes)."""
+    with open_dataset(clips.path) as ds:
+        scene_of_episode = [str(s) for s in ds.episode_scene]
+    scenes = sorted({scene_of_episode[int(e)] for e in clips.episodes})
+    rows = {name: i for i, name in enumerate(scenes)}
+    frames = []
+    for name in scenes:
+        members = [i for i, e in enumerate(clips.episodes) if scene_of_episode[int(e)] == name]
+        pick = evenly_spaced(len(members), min(samples, len(members)))
+        video = [clips[members[int(i)]]["video"].float().permute(1, 0, 2, 3) for i in pick]
+        frames.append(torch.cat(video).median(dim=0).values)
+    episode_row = torch.tensor([rows.get(s, 0) for s in scene_of_episode], dtype=torch.long)
+    return SceneMedians(torch.stack(frames), episode_row)
+
+
 def make_loss(
-    cfg: VAELossConfig, perceptual: torch.nn.Module | None = None, median: torch.Tensor | None = None
+    cfg: VAELossConfig,
+    perceptual: torch.nn.Module | None = None,
+    median: torch.Tensor | SceneMedians | None = None,
 ):
-    """loss_fn(model, batch) for the Trainer; ``median`` (3, H, W) enables the foreground weight."""
+    """loss_fn(model, batch) for the Trainer; ``median`` (a (3, H, W) frame, or per-scene frames
+    looked up by the batch's ``episode``) enables the foreground weight."""
 
     def l1(rec: torch.Tensor, x: torch.Tensor, w: torch.Tensor | None) -> torch.Tensor:
         err = (rec.float() - x.float()).abs()
@@ -151,7 +189,8 @@ def make_loss(
         x = batch["video"]
         w = None
         if median is not None and cfg.foreground_weight > 0:  # x: (B, 3, T, H, W)
-            fg = (x.float() - median.to(x.device)[None, :, None]).abs().amax(1, keepdim=True)
+            bg = median.for_episodes(batch["episode"]) if isinstance(median, SceneMedians) else median[None]
+            fg = (x.float() - bg.to(x.device)[:, :, None]).abs().amax(1, keepdim=True)
             w = 1.0 + cfg.foreground_weight * (fg > cfg.foreground_threshold).float()
         out = model(x, sample=cfg.sample_posterior, spatial=cfg.spatial_weight > 0)
         rec = l1(out["recon"], x, w)
@@ -216,7 +255,7 @@ def train_vae(cfg: VAETrainConfig, progress: Progress | None = None) -> TrainRes
     vae, model_cfg = build_vae(cfg)
     clips = VideoClips(cfg.data, cfg.clips)
     perceptual = _lpips(cfg.loss.lpips_weights) if cfg.loss.perceptual_weight > 0 else None
-    median = median_frame(clips) if cfg.loss.foreground_weight > 0 else None
+    median = scene_medians(clips) if cfg.loss.foreground_weight > 0 else None
     stage = {**to_dict(dataclasses.replace(cfg, model=model_cfg)), "kind": "vae"}
     return train(
         vae,

@@ -106,3 +106,58 @@ def test_foreground_weight_counts_pixels_away_from_the_median_frame_more(tiny_h5
     clips = VideoClips(tiny_h5, ClipsConfig(frames=3, size=16, stride=5, frame_interval=1, source="episodes"))
     m = median_frame(clips, samples=8)
     assert m.shape == (3, 16, 16) and float(m.min()) >= -1 and float(m.max()) <= 1
+
+
+def _two_scene_h5(path: Path, size: int = 16, length: int = 12) -> Path:
+    """Scene A on a dark desk, scene B on a bright one, two episodes each; a 2x2 white block wanders."""
+    import numpy as np
+
+    from gevrm_cli.data.ingest.calvin import ACTION_SPACE
+    from gevrm_cli.data.writer import DatasetWriter
+
+    rng = np.random.default_rng(0)
+    w = DatasetWriter(path, source_format="calvin", fps=30, codec="none", action_space=ACTION_SPACE)
+    for e, (scene, desk) in enumerate([("A", 40), ("B", 200), ("A", 40), ("B", 200)]):
+        frames = np.full((length, size, size, 3), desk, np.uint8)
+        for t in range(length):
+            y, x = rng.integers(0, size - 2, 2)
+            frames[t, y : y + 2, x : x + 2] = 255
+        w.add_episode({"rel_actions": np.zeros((length, 7), np.float32)}, {"rgb_static": frames},
+                      source=f"ep{e}", scene=scene)  # fmt: skip
+    return w.finalize()
+
+
+def test_the_foreground_weight_measures_each_scene_against_its_own_desk(tmp_path: Path) -> None:
+    """With several scenes each clip's background is its scene's median frame, so only the block
+    counts as foreground; one median over both desks would flag the whole of one scene's frame."""
+    from gevrm_cli.train.vae import VAELossConfig, make_loss, median_frame, scene_medians
+
+    data = _two_scene_h5(tmp_path / "ab.h5")
+    clips = VideoClips(data, ClipsConfig(frames=3, size=16, stride=2, frame_interval=1, source="episodes"))
+    med = scene_medians(clips, samples=16)
+    assert med.frames.shape == (2, 3, 16, 16) and med.episode_row.tolist() == [0, 1, 0, 1]
+    dark, bright = 40 / 127.5 - 1, 200 / 127.5 - 1
+    assert torch.allclose(med.frames[0], torch.full((3, 16, 16), dark), atol=0.02)
+    assert torch.allclose(med.frames[1], torch.full((3, 16, 16), bright), atol=0.02)
+
+    batch = {"video": torch.stack([clips[0]["video"], clips[len(clips) - 1]["video"]]),
+             "episode": torch.tensor([clips[0]["episode"], clips[len(clips) - 1]["episode"]])}  # fmt: skip
+    assert batch["episode"].tolist() == [0, 3]  # one clip of each scene
+    block = (batch["video"] > 0.99).all(1, keepdim=True)  # (B, 1, T, H, W): the 2x2 blocks
+    # a reconstruction that is off by 1 on the blocks only: the weighted mean says how much they count
+    rec = torch.where(block.expand_as(batch["video"]), batch["video"] - 1.0, batch["video"])
+    n_block, n = float(block.sum()), block.numel()
+    per_scene = float(make_loss(VAELossConfig(foreground_weight=10.0), median=med)(_Copy(rec), batch)[0])
+    assert per_scene == pytest.approx(11 * n_block / (n - n_block + 11 * n_block), rel=1e-5)
+    one = median_frame(clips, samples=16)  # one median: one scene's whole desk is "foreground" too
+    pooled = float(make_loss(VAELossConfig(foreground_weight=10.0), median=one)(_Copy(rec), batch)[0])
+    assert pooled < 0.5 * per_scene
+
+
+def test_one_scene_gets_the_single_median_frame(tiny_h5: Path) -> None:
+    from gevrm_cli.train.vae import median_frame, scene_medians
+
+    clips = VideoClips(tiny_h5, ClipsConfig(frames=3, size=16, stride=5, frame_interval=1, source="episodes"))
+    med = scene_medians(clips, samples=8)
+    assert med.frames.shape == (1, 3, 16, 16) and set(med.episode_row.tolist()) == {0}
+    assert torch.equal(med.frames[0], median_frame(clips, samples=8))

@@ -50,7 +50,7 @@ class VAELossConfig:
     initialised temporal VAE sits between encoder and decoder and the decoder learns to ignore its
     latents (outputs the mean frame). Open-Sora instead starts from a pretrained 2D VAE."""
     foreground_weight: float = 0.0
-    """Extra L1 weight on pixels that differ from the dataset's median frame by more than
+    """Extra L1 weight on pixels that differ from their scene's median frame by more than
     ``foreground_threshold`` (blocks, arm, drawer: a few percent of a frame, which a small VAE
     otherwise leaves out). 0 = plain L1."""
     foreground_threshold: float = 0.1
@@ -142,9 +142,9 @@ def median_frame(clips: VideoClips, samples: int = 64) -> torch.Tensor:
 @dataclasses.dataclass
 class SceneMedians:
     """One median frame per scene and, per episode, the row of its scene's frame: the background the
-    foreground weight measures against. With one median over several scenes (CALVIN ABC's desks differ
-    in colour and texture), 31-42 % of a frame's pixels count as foreground against 15-18 % per scene,
-    and the weight no longer singles out the blocks (bench/README.md §2.13)."""
+    foreground weight measures against. One median over several scenes (CALVIN ABC's desks differ in
+    colour and texture) counts much of every desk as foreground, and the weight no longer singles out
+    the blocks (bench/README.md §2.13)."""
 
     frames: torch.Tensor
     """(S, 3, H, W), one median frame per scene that has clips."""

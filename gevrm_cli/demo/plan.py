@@ -63,8 +63,8 @@ class DemoConfig:
     """Also evaluate the oracle-goal and GEVRM policies here (long budget: D, never seen in training)."""
     planner_cfg_scale: float | None = None
     """Text guidance of the planner-goal arms (None: the planner's own, planner_latents.yaml's 2.0).
-    Long budget: 4.0; with the three-scene planner GEVRM solved 8/50 first subtasks on A at 4, 7/50 at
-    6 and 3/50 at 2 (the default demo's planner: 10/50 at 4, 12/50 at 2)."""
+    Long budget: 4.0, which the three-scene planner gained from and the one-scene planner did not
+    (README "`gevrm demo --budget long`")."""
     ep_len: int = 360
     """Steps per subtask in evaluation (CALVIN: 360; --quick uses fewer, labelled in the report)."""
     generate_samples: int = 8
@@ -316,9 +316,8 @@ DEMO_AGENT: dict[str, Any] = {
     # Deterministic DDPM sampling (SuSIE's CALVIN eval; Eq. 6 uses 1); the recorded 20-chain comparisons
     # do not separate 0 from 1 (bench/README.md §2.10).
     "temperature": 0.0,
-    # Temporal ensembling (ACT, m = 0.1) of the overlapping chunk predictions: the long budget's
-    # oracle-goal arm 16/50 -> 29/50 on the same weights, the default demo's arms unchanged
-    # (bench/README.md §2.10).
+    # Temporal ensembling (ACT, m = 0.1) of the overlapping chunk predictions: it lifts the long
+    # budget's oracle-goal arm and costs no arm (bench/README.md §2.10).
     "ensemble": 0.1,
 }
 

@@ -132,11 +132,13 @@ def _lpips(weights: str) -> torch.nn.Module:
     return model.eval()
 
 
-def median_frame(clips: VideoClips, samples: int = 64) -> torch.Tensor:
-    """(3, H, W) per-pixel median of the frames of ``samples`` clips spread over the dataset."""
-    idx = evenly_spaced(len(clips), min(samples, len(clips)))
-    frames = torch.cat([clips[int(i)]["video"].float().permute(1, 0, 2, 3) for i in idx])  # (N, 3, H, W)
-    return frames.median(dim=0).values
+def median_frame(clips: VideoClips, samples: int = 64, members: list[int] | None = None) -> torch.Tensor:
+    """(3, H, W) per-pixel median of the frames of ``samples`` clips spread over the dataset (or over
+    the clip indices ``members``)."""
+    members = list(range(len(clips))) if members is None else members
+    idx = evenly_spaced(len(members), min(samples, len(members)))
+    frames = torch.cat([clips[members[int(i)]]["video"].float().permute(1, 0, 2, 3) for i in idx])
+    return frames.median(dim=0).values  # frames: (N, 3, H, W)
 
 
 @dataclasses.dataclass
@@ -161,14 +163,11 @@ def scene_medians(clips: VideoClips, samples: int = 64) -> SceneMedians:
     one scene gets exactly the frame :func:`median_frame` computes)."""
     with open_dataset(clips.path) as ds:
         scene_of_episode = [str(s) for s in ds.episode_scene]
-    scenes = sorted({scene_of_episode[int(e)] for e in clips.episodes})
+    of_clip = [scene_of_episode[int(e)] for e in clips.episodes]
+    scenes = sorted(set(of_clip))
     rows = {name: i for i, name in enumerate(scenes)}
-    frames = []
-    for name in scenes:
-        members = [i for i, e in enumerate(clips.episodes) if scene_of_episode[int(e)] == name]
-        pick = evenly_spaced(len(members), min(samples, len(members)))
-        video = [clips[members[int(i)]]["video"].float().permute(1, 0, 2, 3) for i in pick]
-        frames.append(torch.cat(video).median(dim=0).values)
+    members = [[i for i, s in enumerate(of_clip) if s == name] for name in scenes]
+    frames = [median_frame(clips, samples, m) for m in members]
     episode_row = torch.tensor([rows.get(s, 0) for s in scene_of_episode], dtype=torch.long)
     return SceneMedians(torch.stack(frames), episode_row)
 

@@ -64,6 +64,11 @@ class MissingPackageError(GevrmError):
         )
 
 
+class MissingObservationError(GevrmError, ValueError):
+    """An observation lacks an input the policy reads (a camera the env does not render): every chain
+    would fail the same way, so evaluation stops with this one line instead of counting failures."""
+
+
 def require_package(module: str, pip_name: str | None = None):
     """Import ``module`` or raise a one-line MissingPackageError naming the pip package."""
     import importlib

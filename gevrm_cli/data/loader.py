@@ -12,6 +12,9 @@ frame as the goal (goal relabelling, docs/bridge_policy.md §1.4).
     s["goal.rgb_static"]   # uint8 (3, H, W), the frame goal_offset rows after the window's last frame
     s["instruction"], s["task"], s["episode"], s["row"]
 
+``resize`` is one (h, w) for every camera or one per camera (``{"rgb_static": (64, 64),
+"rgb_gripper": (32, 32)}``); ``goal_cameras`` (default: all) limits which cameras get a goal frame.
+
 The file is opened lazily inside each DataLoader worker (h5py handles cannot cross processes).
 Load it through :class:`gevrm_cli.data.shared_batches.SharedDataLoader` (the trainer does): its
 workers hand batches over through reused shared memory, where torch's DataLoader spends more
@@ -89,13 +92,14 @@ class WindowDataset(torch.utils.data.Dataset):
         cameras: tuple[str, ...] = ("rgb_static",),
         keys: tuple[str, ...] = ("rel_actions",),
         goal: GoalSpec | None = None,
-        resize: tuple[int, int] | None = None,
+        resize: tuple[int, int] | dict[str, tuple[int, int]] | None = None,
         lang_only: bool = False,
         episodes: list[int] | np.ndarray | None = None,
         scenes: tuple[str, ...] | None = None,
         seed: int = 0,
         cache_lowdim_mb: float = 512.0,
         decode_threads: int | None = None,
+        goal_cameras: tuple[str, ...] | None = None,
     ) -> None:
         if window < 1:
             raise ConfigError("window", window, "must be >= 1")
@@ -104,6 +108,10 @@ class WindowDataset(torch.utils.data.Dataset):
         self.path = Path(path)
         self.window, self.stride = int(window), int(stride)
         self.cameras, self.keys, self.goal, self.resize = tuple(cameras), tuple(keys), goal, resize
+        # a wrist camera is observed, never shown as a goal: decoding its goal frame would be wasted
+        self.goal_cameras = self.cameras if goal_cameras is None else tuple(goal_cameras)
+        if not set(self.goal_cameras) <= set(self.cameras):
+            raise ConfigError("goal_cameras", goal_cameras, f"must be among cameras {self.cameras}")
         self.lang_only, self.seed, self.epoch = lang_only, int(seed), 0
         self.span = (self.window - 1) * self.stride + 1
         self._f: GevrmFile | None = None
@@ -202,6 +210,10 @@ class WindowDataset(torch.utils.data.Dataset):
         self.epoch = int(epoch)
 
     # ---------------------------------------------------------------- reading
+    def _size(self, camera: str) -> tuple[int, int] | None:
+        """The (h, w) ``camera`` is resized to (``resize`` may name one size per camera)."""
+        return self.resize.get(camera) if isinstance(self.resize, dict) else self.resize
+
     def _file(self) -> GevrmFile:
         if self._f is not None and self._pid != os.getpid():
             # A forked DataLoader worker inherited the parent's handles (the parent read a sample
@@ -253,7 +265,7 @@ class WindowDataset(torch.utils.data.Dataset):
         out: dict[str, Any] = {}
         for c in self.cameras:  # (T, 3, H, W)
             out[c] = torch.from_numpy(
-                f.read_chw(self._cams[c], row, row + self.span, self.stride, self.resize)
+                f.read_chw(self._cams[c], row, row + self.span, self.stride, self._size(c))
             )
         for k in self.keys:
             src = (
@@ -265,8 +277,8 @@ class WindowDataset(torch.utils.data.Dataset):
         if self.goal is not None:
             g = self.goal_row(i)
             out["goal_offset"] = g - (row + self.span - 1)
-            for c in self.cameras:  # (3, H, W)
-                out[f"goal.{c}"] = torch.from_numpy(f.read_chw(self._cams[c], g, g + 1, 1, self.resize)[0])
+            for c in self.goal_cameras:  # (3, H, W)
+                out[f"goal.{c}"] = torch.from_numpy(f.read_chw(self._cams[c], g, g + 1, 1, self._size(c))[0])
         out["instruction"] = self.lang_ann[li] if li >= 0 else ""
         out["task"] = self.lang_task[li] if li >= 0 else ""
         out["lang_index"] = li

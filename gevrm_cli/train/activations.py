@@ -182,9 +182,11 @@ def policy_activations(model_cfg: PolicyModelConfig, batch: int, precision: str 
         actions = torch.rand(batch, model_cfg.horizon, model_cfg.action_dim)
         n_low = lowdim_dim(model_cfg.lowdim)
         lowdim = torch.rand(batch, n_low) if n_low else None
+        w = model_cfg.wrist_size
+        wrist = torch.rand(batch, 3, w, w) if model_cfg.wrist_camera else None
 
         def run() -> Any:
-            return model(obs, goal, actions, lowdim=lowdim)
+            return model(obs, goal, actions, lowdim=lowdim, wrist=wrist)
 
         return trace_saved_bytes(model, run, (), precision)
 

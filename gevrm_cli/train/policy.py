@@ -60,6 +60,8 @@ class PolicyDataConfig:
 
     camera: str = "rgb_static"
     """Camera the policy sees (GEVRM: the static camera only)."""
+    wrist_camera: str = "rgb_gripper"
+    """The wrist camera a policy with ``model.wrist_camera`` also reads (its current frame only)."""
     action_key: str = "rel_actions"
     """Per-frame action array (CALVIN: rel_actions; Bridge/teleop: actions)."""
     goal: GoalSpec = dataclasses.field(default_factory=GoalSpec)
@@ -130,14 +132,23 @@ class PolicyDataset(torch.utils.data.Dataset):
         resample_goals: bool = True,
         lowdim: list[str] | tuple[str, ...] = (),
         images: bool = True,
+        wrist_size: int = 0,
     ) -> None:
+        cameras = (cfg.camera,) if images else ()  # the state baseline decodes no frames
+        sizes = {cfg.camera: (image_size, image_size)}
+        if wrist_size:
+            if cfg.wrist_camera == cfg.camera:
+                raise ConfigError("dataset.wrist_camera", cfg.wrist_camera, "is the policy's main camera")
+            cameras += (cfg.wrist_camera,)
+            sizes[cfg.wrist_camera] = (wrist_size, wrist_size)
         self.windows = WindowDataset(
             path,
             window=1,
-            cameras=(cfg.camera,) if images else (),  # the state baseline decodes no frames
+            cameras=cameras,
             keys=(),
             goal=cfg.goal,
-            resize=(image_size, image_size),
+            goal_cameras=cameras[:1],
+            resize=sizes,
             lang_only=cfg.lang_only,
             scenes=tuple(cfg.scenes) if cfg.scenes else None,
             episodes=list(range(cfg.max_episodes)) if cfg.max_episodes else None,
@@ -157,7 +168,7 @@ class PolicyDataset(torch.utils.data.Dataset):
             if key in lowdim and not cfg.lang_only:
                 raise ConfigError("model.lowdim", key, f"the {key} input needs dataset.lang_only=true")
         self.path, self.cfg, self.horizon, self.resample_goals = Path(path), cfg, horizon, resample_goals
-        self.lowdim, self.images = list(lowdim), images
+        self.lowdim, self.images, self.wrist = list(lowdim), images, bool(wrist_size)
         self._actions: np.ndarray | None = None
         self._low: dict[str, np.ndarray] | None = None
         self._recon: np.ndarray | None = None  # (N, 3, S, S) uint8 reconstructed goals
@@ -280,6 +291,8 @@ class PolicyDataset(torch.utils.data.Dataset):
             "row": row,
             "goal_offset": int(w["goal_offset"]),
         }
+        if self.wrist:
+            out["wrist"] = w[self.cfg.wrist_camera][0]  # uint8 (3, w, w)
         if self.lowdim:
             li = int(self.windows.row_lang[i])
             start = int(self.windows.lang_start[li]) if li >= 0 else None
@@ -308,12 +321,19 @@ def make_loss(aug: AugmentConfig):
             goal = batch["goal"].float() / 255.0
             if aug.enabled:
                 obs, goal = augment_pair(obs, goal, aug)
+        extra = {}  # the wrist frame only for a model that reads one
+        if "wrist" in batch:
+            wrist = batch["wrist"].float() / 255.0
+            if aug.enabled:  # its own draw: the wrist view and the static one are different images
+                wrist = augment_pair(wrist, wrist, aug)[0]
+            extra["wrist"] = wrist
         lowdim = batch.get("lowdim")
         if lowdim is not None and aug.enabled and aug.lowdim_noise > 0:
             lowdim = lowdim + aug.lowdim_noise * torch.randn_like(lowdim) * lowdim_noise_scale(
                 getattr(model, "module", model).config, lowdim
             )
-        loss, info = model(obs, goal, batch["actions"].float(), lowdim=lowdim)  # forward = J (DDP hooks run)
+        # forward = J (DDP hooks run)
+        loss, info = model(obs, goal, batch["actions"].float(), lowdim=lowdim, **extra)
         return loss, {k: float(v) for k, v in info.items()}
 
     return loss_fn
@@ -389,7 +409,7 @@ def build_policy(
                 "--init", cfg.init, f"weights do not fit: missing {missing[:3]}, unexpected {unexpected[:3]}"
             )
     elif cfg.encoder_weights:
-        for enc in (model.encoder, model.goal_encoder):
+        for enc in (model.encoder, model.goal_encoder, model.wrist_encoder):
             if enc is not None:
                 report = load_torchvision_file(enc, cfg.encoder_weights)
         log.info(
@@ -415,6 +435,7 @@ def _dataset(
         lowdim=cfg.model.lowdim,
         images=cfg.model.uses_images,
         resample_goals=resample_goals,
+        wrist_size=cfg.model.wrist_size if cfg.model.wrist_camera else 0,
     )
 
 

@@ -23,8 +23,9 @@ def heldout_batch(ds: Any, samples: int) -> dict[str, torch.Tensor]:
     idx = evenly_spaced(len(ds), min(samples, len(ds)))
     items = [ds[int(i)] for i in idx]
     batch = {k: torch.stack([it[k] for it in items]) for k in ("obs", "goal", "actions")}
-    if "lowdim" in items[0]:
-        batch["lowdim"] = torch.stack([it["lowdim"] for it in items])
+    for key in ("lowdim", "wrist"):
+        if key in items[0]:
+            batch[key] = torch.stack([it[key] for it in items])
     return batch
 
 
@@ -43,6 +44,8 @@ def action_error(model: Any, batch: dict[str, torch.Tensor], chunk: int = 64) ->
             goal = batch["goal"][sl].to(device).float() / 255.0
         low = batch["lowdim"][sl].to(device) if "lowdim" in batch else None
         kwargs: dict[str, Any] = {"lowdim": low, "generator": torch.Generator(device).manual_seed(0)}
+        if "wrist" in batch:
+            kwargs["wrist"] = batch["wrist"][sl].to(device).float() / 255.0
         if model.config.kind == "diffusion":
             kwargs["temperature"] = 0.0
         firsts.append(model.sample(obs, goal, **kwargs)[:, 0].float().cpu())

@@ -39,6 +39,18 @@ def test_stride_and_resize(calvin_h5: Path) -> None:
     assert len(ds) == (60 - 13 + 1) + (72 - 13 + 1)
 
 
+def test_each_camera_its_own_size_and_goals_only_where_asked(calvin_h5: Path) -> None:
+    cams = ("rgb_static", "rgb_gripper")
+    sizes = {"rgb_static": (32, 32), "rgb_gripper": (16, 16)}
+    ds = WindowDataset(calvin_h5, window=2, cameras=cams, resize=sizes, goal=GoalSpec("fixed", offset=3),
+                       goal_cameras=("rgb_static",))  # fmt: skip
+    s = ds[0]
+    assert s["rgb_static"].shape == (2, 3, 32, 32) and s["rgb_gripper"].shape == (2, 3, 16, 16)
+    assert s["goal.rgb_static"].shape == (3, 32, 32) and "goal.rgb_gripper" not in s
+    with pytest.raises(ConfigError, match="goal_cameras"):
+        WindowDataset(calvin_h5, cameras=("rgb_static",), goal_cameras=("rgb_gripper",))
+
+
 def test_lang_windows_and_goals(calvin_h5: Path) -> None:
     ds = WindowDataset(calvin_h5, window=8, goal=GoalSpec("uniform", 1, 10), lang_only=True)
     with open_dataset(calvin_h5) as f:

@@ -39,6 +39,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
+from gevrm_cli.errors import MissingObservationError
 from gevrm_cli.instructions import TASK_INPUTS
 from gevrm_cli.policies.gevrm.algorithm1 import parse_goal_select
 from gevrm_cli.policies.gevrm.configuration import GevrmPolicyConfig
@@ -189,10 +190,25 @@ def static_image(obs: dict[str, Any]) -> np.ndarray:
     try:
         img = obs["rgb_obs"]["rgb_static"]
     except (KeyError, TypeError):
-        raise ValueError("obs has no rgb_obs.rgb_static (the policy uses the static camera only)") from None
+        raise MissingObservationError("obs has no rgb_obs.rgb_static (the policy's camera)") from None
     img = np.asarray(img)
     if img.ndim != 3 or img.shape[-1] != 3 or img.dtype != np.uint8:
         raise ValueError(f"rgb_static must be uint8 (H, W, 3), got {img.dtype} {img.shape}")
+    return img
+
+
+def wrist_image(obs: dict[str, Any]) -> np.ndarray:
+    """The gripper (wrist) camera's uint8 (h, w, 3) frame, for a policy trained with ``wrist_camera``."""
+    try:
+        img = obs["rgb_obs"]["rgb_gripper"]
+    except (KeyError, TypeError):
+        raise MissingObservationError(
+            "obs has no rgb_obs.rgb_gripper: this policy reads the wrist camera (model.wrist_camera); "
+            "render it (gevrm eval --gripper-size N, N > 0)"
+        ) from None
+    img = np.asarray(img)
+    if img.ndim != 3 or img.shape[-1] != 3 or img.dtype != np.uint8:
+        raise ValueError(f"rgb_gripper must be uint8 (H, W, 3), got {img.dtype} {img.shape}")
     return img
 
 
@@ -293,6 +309,7 @@ class GevrmPolicy:
             "temperature": c.temperature,
             "ensemble": c.ensemble,
             "lowdim": list(self.model.config.lowdim),
+            "wrist_camera": bool(getattr(self.model.config, "wrist_camera", False)),
             "action_chunk": c.action_chunk,
             "sampling_steps": c.sampling_steps,
             "precision": "bf16" if getattr(self.model, "inference_dtype", None) is torch.bfloat16 else "fp32",
@@ -310,8 +327,9 @@ class GevrmPolicy:
         """One control step of Algorithm 1 → a (7,) action (gripper ±1 when the model binarises it)."""
         img = static_image(obs)
         lowdim = self._lowdim(obs, instruction)
+        wrist = self._wrist(obs)
         if self._advance(img, instruction):
-            self._queue.extend(self._query(img, lowdim))
+            self._queue.extend(self._query(img, lowdim, wrist))
         return self._pop()
 
     @classmethod
@@ -328,13 +346,17 @@ class GevrmPolicy:
             raise ValueError("step_batch needs forks of one GevrmPolicy (same model and config)")
         imgs = [static_image(o) for o in obs]  # validate every row before any member's state moves
         lows = [m._lowdim(o, ins) for m, o, ins in zip(members, obs, instructions)]
+        wrists = [members[0]._wrist(o) for o in obs]
         need = [i for i, m in enumerate(members) if m._observe(imgs[i])]
         due = [i for i in need if members[i]._plan_due()]
         if due:
             cls._plan_rows([members[i] for i in due], [instructions[i] for i in due])
         if need:
             chunks = cls._query_rows(
-                [members[i] for i in need], [imgs[i] for i in need], [lows[i] for i in need]
+                [members[i] for i in need],
+                [imgs[i] for i in need],
+                [lows[i] for i in need],
+                [wrists[i] for i in need],
             )
             for i, chunk in zip(need, chunks):
                 members[i]._queue.extend(chunk)
@@ -372,6 +394,18 @@ class GevrmPolicy:
         self._since_plan += 1
         self._t += 1
         return self._queue.popleft()
+
+    def _wrist(self, obs: dict[str, Any]) -> np.ndarray | None:
+        """The wrist camera's frame when the model reads it (validated on every step, used on queries)."""
+        return wrist_image(obs) if getattr(self.model.config, "wrist_camera", False) else None
+
+    def _wrist_kwargs(self, imgs: list[np.ndarray | None]) -> dict[str, torch.Tensor]:
+        """``sample``'s wrist argument, passed only to a model that reads it (so a model wrapper
+        written for the static camera alone keeps working)."""
+        if not getattr(self.model.config, "wrist_camera", False):
+            return {}
+        x = torch.from_numpy(np.stack(imgs))  # type: ignore[arg-type]
+        return {"wrist": preprocess_images(x, self.model.config.wrist_size).to(self.device)}
 
     def _lowdim(self, obs: dict[str, Any], instruction: str) -> torch.Tensor | None:
         """The model's lowdim inputs from the observation, in training order (train.policy.PolicyDataset)."""
@@ -432,7 +466,9 @@ class GevrmPolicy:
         return goal
 
     @torch.no_grad()
-    def _query(self, img: np.ndarray, lowdim: torch.Tensor | None = None) -> list[np.ndarray]:
+    def _query(
+        self, img: np.ndarray, lowdim: torch.Tensor | None = None, wrist: np.ndarray | None = None
+    ) -> list[np.ndarray]:
         """Sample a chunk for (x_t, x_{l,goal}); return the first ``action_chunk`` actions in order."""
         c = self.config
         x = goal = None
@@ -440,7 +476,13 @@ class GevrmPolicy:
             goal = self._goal_for_query()[None]
             x = preprocess_images(torch.from_numpy(img)[None], self.model.config.image_size).to(self.device)
         chunk = self.model.sample(
-            x, goal, steps=c.sampling_steps, temperature=c.temperature, generator=self._gen, lowdim=lowdim
+            x,
+            goal,
+            steps=c.sampling_steps,
+            temperature=c.temperature,
+            generator=self._gen,
+            lowdim=lowdim,
+            **self._wrist_kwargs([wrist]),
         )[0]  # (H, A), un-normalised, gripper not yet binarised
         self.n_queries += 1
         if c.ensemble is None:
@@ -465,7 +507,10 @@ class GevrmPolicy:
     @staticmethod
     @torch.no_grad()
     def _query_rows(
-        members: list[GevrmPolicy], imgs: list[np.ndarray], lows: list[torch.Tensor | None]
+        members: list[GevrmPolicy],
+        imgs: list[np.ndarray],
+        lows: list[torch.Tensor | None],
+        wrists: list[np.ndarray | None] | None = None,
     ) -> list[list[np.ndarray]]:
         """:meth:`_query` for several members in one forward (row i: member i's goal and generator)."""
         first, c = members[0], members[0].config
@@ -477,7 +522,13 @@ class GevrmPolicy:
         lowdim = torch.cat(lows) if lows and lows[0] is not None else None  # type: ignore[arg-type]
         gens = [m._gen for m in members]
         chunk = model.sample(
-            x, goal, steps=c.sampling_steps, temperature=c.temperature, generator=gens, lowdim=lowdim
+            x,
+            goal,
+            steps=c.sampling_steps,
+            temperature=c.temperature,
+            generator=gens,
+            lowdim=lowdim,
+            **first._wrist_kwargs(wrists or [None] * len(members)),
         )
         for m in members:
             m.n_queries += 1
@@ -487,4 +538,4 @@ class GevrmPolicy:
         return [[out[b, i].copy() for i in range(c.action_chunk)] for b in range(len(members))]
 
 
-__all__ = ["GevrmPolicy", "GoalPlanner", "GoalSource", "PlannerGoals", "static_image"]
+__all__ = ["GevrmPolicy", "GoalPlanner", "GoalSource", "PlannerGoals", "static_image", "wrist_image"]

@@ -93,6 +93,13 @@ class PolicyModelConfig:
     """Predicted action chunk length (SuSIE CALVIN act_pred_horizon 4; 1 for Bridge)."""
     image_size: int = 200
     """Square input resolution of the static camera (CALVIN rgb_static 200)."""
+    wrist_camera: bool = False
+    """Also read the gripper (wrist) camera of the current frame through an encoder of its own (the
+    ``encoder`` architecture, not shared), its unit-norm feature joining the head's input. Off: the
+    static camera only, as GEVRM; CALVIN's own baselines (GCBC, HULC) read both. There is no wrist
+    goal: goals, oracle or planned, are static-camera frames."""
+    wrist_size: int = 84
+    """Square input resolution of the wrist camera (CALVIN rgb_gripper 84)."""
     action_norm: Literal["none", "normal"] = "none"
     """none: CALVIN relative actions as they are; normal: (a - mean) / std with the dataset stats."""
     action_mean: list[float] | None = None
@@ -160,6 +167,10 @@ class PolicyModelConfig:
             raise ValueError("goal_fusion=early uses one encoder already: shared_encoder must be false")
         if self.feature_scale <= 0:
             raise ValueError(f"feature_scale={self.feature_scale}: must be > 0")
+        if self.wrist_camera and not self.uses_images:
+            raise ValueError(f"wrist_camera under kind={self.kind}: the state baselines read no images")
+        if self.wrist_size < 8:
+            raise ValueError(f"wrist_size={self.wrist_size}: must be >= 8")
         # action_norm=normal with no stats yet is allowed: training fills them from the dataset.
         if (self.action_mean is None) != (self.action_std is None):
             raise ValueError("action_mean and action_std must be given together")

@@ -107,9 +107,11 @@ class DiffusionPolicy(GoalConditionedPolicy):
         goal: torch.Tensor,
         actions: torch.Tensor,
         lowdim: torch.Tensor | None = None,
+        wrist: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """J = J_φ + λ J_ψ (Eq. 5) for a batch; obs/goal (B, 3, S, S), actions (B, H, A) raw."""
-        cond, sa, info = self.training_condition(obs, goal, actions, lowdim)
+        """J = J_φ + λ J_ψ (Eq. 5) for a batch; obs/goal (B, 3, S, S), actions (B, H, A) raw, wrist
+        (B, 3, w, w) for a policy with ``wrist_camera``."""
+        cond, sa, info = self.training_condition(obs, goal, actions, lowdim, wrist)
         a = self.normalizer.normalize(actions)
         n = self.config.score.noise_samples
         if n > 1:  # n (k, ε) draws per sample on the same features: the encoder runs once

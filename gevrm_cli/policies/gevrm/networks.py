@@ -216,6 +216,7 @@ class GoalConditionedPolicy(nn.Module):
             if self.uses_images and not (config.shared_encoder or self.early)
             else None
         )
+        self.wrist_encoder = ResNetEncoder(config.encoder) if config.wrist_camera else None
         d = config.encoder.out_dim
         self.alignment = (
             StateAlignment(d, config.alignment) if self.uses_images and config.sa_lambda > 0 else None
@@ -235,12 +236,18 @@ class GoalConditionedPolicy(nn.Module):
 
     @property
     def cond_dim(self) -> int:
-        """Width of the head's input: [z, ẑ] (two image features) plus the normalised lowdim vector."""
+        """Width of the head's input: [z, ẑ] (two image features; one under early fusion), the wrist
+        camera's feature when there is one, and the normalised lowdim vector."""
         n_img = 0 if not self.uses_images else (1 if self.early else 2)
+        n_img += int(self.wrist_encoder is not None)
         return n_img * self.feature_dim + lowdim_dim(self.config.lowdim)
 
     def condition(
-        self, obs: torch.Tensor | None, goal: torch.Tensor | None, lowdim: torch.Tensor | None
+        self,
+        obs: torch.Tensor | None,
+        goal: torch.Tensor | None,
+        lowdim: torch.Tensor | None,
+        wrist: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """(cond, z, ẑ): what the action head sees; z, ẑ are None for the state baseline."""
         parts: list[torch.Tensor] = []
@@ -254,6 +261,8 @@ class GoalConditionedPolicy(nn.Module):
             else:
                 z, z_hat = self.encode(obs, goal)
                 parts += [s * z, s * z_hat]
+            if self.wrist_encoder is not None:
+                parts.append(s * F.normalize(self.wrist_encoder(wrist), dim=1))
         if self.config.lowdim:
             want = lowdim_dim(self.config.lowdim)
             if lowdim is None or lowdim.ndim != 2 or lowdim.shape[1] != want:
@@ -285,10 +294,11 @@ class GoalConditionedPolicy(nn.Module):
         goal: torch.Tensor | None,
         actions: torch.Tensor,
         lowdim: torch.Tensor | None,
+        wrist: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """What every head's ``forward`` starts with: check the batch, then (head input, J_ψ, its info)."""
-        self._check(obs, goal, actions, lowdim=lowdim)
-        cond, z, z_hat = self.condition(obs, goal, lowdim)
+        self._check(obs, goal, actions, lowdim=lowdim, wrist=wrist)
+        cond, z, z_hat = self.condition(obs, goal, lowdim, wrist)
         sa, info = self.alignment_loss(z, z_hat)
         return cond, sa, info
 
@@ -314,11 +324,13 @@ class GoalConditionedPolicy(nn.Module):
         temperature: float = 1.0,
         generator: torch.Generator | Sequence[torch.Generator] | None = None,
         lowdim: torch.Tensor | None = None,
+        wrist: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Un-normalised action chunks (B, H, A) for (obs, goal) images (Eq. 6 for the diffusion head)."""
-        self._check(obs, goal, lowdim=lowdim)
+        """Un-normalised action chunks (B, H, A) for (obs, goal) images (Eq. 6 for the diffusion head);
+        ``wrist`` (B, 3, w, w) is the wrist camera's frame for a policy with ``wrist_camera``."""
+        self._check(obs, goal, lowdim=lowdim, wrist=wrist)
         with inference_autocast(self.lowdim_mean.device, self.inference_dtype):
-            cond, _, _ = self.condition(obs, goal, lowdim)
+            cond, _, _ = self.condition(obs, goal, lowdim, wrist)
             return self.sample_from_cond(cond, steps, temperature, generator).float()
 
     def sample_from_cond(
@@ -337,15 +349,21 @@ class GoalConditionedPolicy(nn.Module):
         goal: torch.Tensor | None,
         actions: torch.Tensor | None = None,
         lowdim: torch.Tensor | None = None,
+        wrist: torch.Tensor | None = None,
     ) -> None:
-        s = self.config.image_size
+        s, w = self.config.image_size, self.config.wrist_size
         batch = None
         if self.uses_images:
-            for name, x in (("obs", obs), ("goal", goal)):
-                if x is None or x.ndim != 4 or tuple(x.shape[1:]) != (3, s, s):
+            images = [("obs", obs, s), ("goal", goal, s)]
+            if self.wrist_encoder is not None:
+                images.append(("wrist", wrist, w))
+            for name, x, size in images:
+                if x is None or x.ndim != 4 or tuple(x.shape[1:]) != (3, size, size):
                     got = None if x is None else tuple(x.shape)
-                    raise ValueError(f"{name}: expected (B, 3, {s}, {s}), got {got}")
+                    raise ValueError(f"{name}: expected (B, 3, {size}, {size}), got {got}")
             batch = obs.shape[0]  # type: ignore[union-attr]
+            if self.wrist_encoder is not None and wrist.shape[0] != batch:  # type: ignore[union-attr]
+                raise ValueError(f"wrist: {wrist.shape[0]} rows for {batch} observations")  # type: ignore[union-attr]
         elif lowdim is not None:
             batch = lowdim.shape[0]
         if actions is not None and batch is not None:
@@ -376,8 +394,9 @@ class MLPPolicy(GoalConditionedPolicy):
         goal: torch.Tensor | None,
         actions: torch.Tensor,
         lowdim: torch.Tensor | None = None,
+        wrist: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        cond, sa, info = self.training_condition(obs, goal, actions, lowdim)
+        cond, sa, info = self.training_condition(obs, goal, actions, lowdim, wrist)
         bc = ((self._predict(cond) - self.normalizer.normalize(actions)) ** 2).sum(-1).mean()
         return bc + self.config.sa_lambda * sa, {"bc_loss": bc.detach(), **info}
 

@@ -53,20 +53,30 @@ def _rotate_hue(x: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
 def augment_pair(
     obs: torch.Tensor, goal: torch.Tensor, cfg: AugmentConfig, generator: torch.Generator | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Bridge augmentations on float (B, 3, H, W) in [0, 1]; obs[b] and goal[b] get the same parameters.
+    """Bridge augmentations on float (B, 3, H, W) in [0, 1]; obs[b] and goal[b] get the same parameters
+    (see :func:`augment_views`)."""
+    out = augment_views(obs, goal, cfg=cfg, generator=generator)
+    return out[0], out[1]
+
+
+def augment_views(
+    *views: torch.Tensor, cfg: AugmentConfig, generator: torch.Generator | None = None
+) -> list[torch.Tensor]:
+    """Bridge augmentations on float (B, 3, H, W) views in [0, 1]; row b of every view gets the same
+    parameters (one view: an image augmented alone, such as the wrist camera's).
 
     Order as bridge's augment_order: crop → brightness → contrast → saturation → hue, each followed by
     a clip to [0, 1]. Draws come from ``generator`` (default: torch's global generator, which the
     trainer seeds per rank and restores on resume).
     """
-    b = obs.shape[0]
-    dev = obs.device
+    b, n = views[0].shape[0], len(views)
+    dev = views[0].device
 
     def u(lo: float, hi: float) -> torch.Tensor:
         gdev = generator.device if generator is not None else dev
         return (torch.rand(b, generator=generator, device=gdev) * (hi - lo) + lo).to(dev)
 
-    x = torch.cat([obs, goal], dim=0)  # (2B, 3, H, W): row b and B + b share parameters
+    x = torch.cat(views, dim=0)  # (nB, 3, H, W): rows b, B + b, ... share parameters
     s = u(*cfg.crop_scale)
     r = torch.exp(u(math.log(cfg.crop_ratio[0]), math.log(cfg.crop_ratio[1])))
     h, w = torch.sqrt(s / r).clamp(max=1.0), torch.sqrt(s * r).clamp(max=1.0)
@@ -74,23 +84,23 @@ def augment_pair(
     theta = torch.zeros(b, 2, 3, device=dev, dtype=x.dtype)
     theta[:, 0, 0], theta[:, 0, 2] = w, 2 * x0 + w - 1
     theta[:, 1, 1], theta[:, 1, 2] = h, 2 * y0 + h - 1
-    theta = theta.repeat(2, 1, 1)
+    theta = theta.repeat(n, 1, 1)
     grid = F.affine_grid(theta, list(x.shape), align_corners=False)
     x = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False).clamp(0, 1)
 
     def rep(v: torch.Tensor) -> torch.Tensor:
-        return v.repeat(2).view(-1, 1, 1, 1)
+        return v.repeat(n).view(-1, 1, 1, 1)
 
     x = (x + rep(u(-cfg.brightness, cfg.brightness))).clamp(0, 1)
     mean = x.mean(dim=(2, 3), keepdim=True)
     x = ((x - mean) * rep(u(*cfg.contrast)) + mean).clamp(0, 1)
     gray = _gray(x)
     x = (gray + (x - gray) * rep(u(*cfg.saturation))).clamp(0, 1)
-    x = _rotate_hue(x, u(-cfg.hue, cfg.hue).repeat(2)).clamp(0, 1)
-    return x[:b], x[b:]
+    x = _rotate_hue(x, u(-cfg.hue, cfg.hue).repeat(n)).clamp(0, 1)
+    return list(x.split(b))
 
 
-__all__ = ["AugmentConfig", "augment_pair"]
+__all__ = ["AugmentConfig", "augment_pair", "augment_views"]
 
 
 def lowdim_noise_scale(cfg: PolicyModelConfig, lowdim: torch.Tensor) -> torch.Tensor:

@@ -44,7 +44,7 @@ from gevrm_cli.policies.gevrm.networks import (
     scene_features,
 )
 from gevrm_cli.progress import Progress
-from gevrm_cli.train.augment import AugmentConfig, augment_pair, lowdim_noise_scale
+from gevrm_cli.train.augment import AugmentConfig, augment_pair, augment_views, lowdim_noise_scale
 from gevrm_cli.train.config import TrainConfig, TrainResult
 from gevrm_cli.train.goal_plan import GoalPlanConfig, generate_plan_goals
 from gevrm_cli.train.goal_recon import GoalReconConfig, goal_rows, reconstruct_goals
@@ -325,7 +325,7 @@ def make_loss(aug: AugmentConfig):
         if "wrist" in batch:
             wrist = batch["wrist"].float() / 255.0
             if aug.enabled:  # its own draw: the wrist view and the static one are different images
-                wrist = augment_pair(wrist, wrist, aug)[0]
+                wrist = augment_views(wrist, cfg=aug)[0]
             extra["wrist"] = wrist
         lowdim = batch.get("lowdim")
         if lowdim is not None and aug.enabled and aug.lowdim_noise > 0:

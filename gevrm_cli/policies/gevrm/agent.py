@@ -185,31 +185,27 @@ class PlannerGoals:
         return torch.Generator(device=dev).manual_seed(seed)
 
 
-def static_image(obs: dict[str, Any]) -> np.ndarray:
-    """The static camera's uint8 (H, W, 3) frame of an observation (the only camera GEVRM uses)."""
+def _camera_image(obs: dict[str, Any], camera: str, missing: str) -> np.ndarray:
+    """``obs["rgb_obs"][camera]`` as uint8 (H, W, 3); ``missing`` says why the policy needs it."""
     try:
-        img = obs["rgb_obs"]["rgb_static"]
+        img = obs["rgb_obs"][camera]
     except (KeyError, TypeError):
-        raise MissingObservationError("obs has no rgb_obs.rgb_static (the policy's camera)") from None
+        raise MissingObservationError(f"obs has no rgb_obs.{camera}{missing}") from None
     img = np.asarray(img)
     if img.ndim != 3 or img.shape[-1] != 3 or img.dtype != np.uint8:
-        raise ValueError(f"rgb_static must be uint8 (H, W, 3), got {img.dtype} {img.shape}")
+        raise ValueError(f"{camera} must be uint8 (H, W, 3), got {img.dtype} {img.shape}")
     return img
+
+
+def static_image(obs: dict[str, Any]) -> np.ndarray:
+    """The static camera's uint8 (H, W, 3) frame of an observation (the only camera GEVRM uses)."""
+    return _camera_image(obs, "rgb_static", " (the policy's camera)")
 
 
 def wrist_image(obs: dict[str, Any]) -> np.ndarray:
     """The gripper (wrist) camera's uint8 (h, w, 3) frame, for a policy trained with ``wrist_camera``."""
-    try:
-        img = obs["rgb_obs"]["rgb_gripper"]
-    except (KeyError, TypeError):
-        raise MissingObservationError(
-            "obs has no rgb_obs.rgb_gripper: this policy reads the wrist camera (model.wrist_camera); "
-            "render it (gevrm eval --gripper-size N, N > 0)"
-        ) from None
-    img = np.asarray(img)
-    if img.ndim != 3 or img.shape[-1] != 3 or img.dtype != np.uint8:
-        raise ValueError(f"rgb_gripper must be uint8 (H, W, 3), got {img.dtype} {img.shape}")
-    return img
+    why = ": this policy reads the wrist camera (model.wrist_camera); render it (gevrm eval --gripper-size N, N > 0)"
+    return _camera_image(obs, "rgb_gripper", why)
 
 
 class GevrmPolicy:

@@ -459,6 +459,13 @@ def train_policy(cfg: PolicyTrainConfig, progress: Progress | None = None) -> Tr
             aug.lowdim_noise,
             "needs dataset.augment.enabled=true and model.lowdim inputs",
         )
+    if not cfg.model.wrist_camera:  # wrist settings without the wrist camera would change nothing
+        for key, given, conf in (("model.wrist_size", cfg.model.wrist_size, cfg.model),
+                                 ("dataset.wrist_camera", cfg.dataset.wrist_camera, cfg.dataset)):  # fmt: skip
+            if given != type(conf).__dataclass_fields__[key.split(".")[1]].default:
+                raise ConfigError(
+                    key, given, "needs model.wrist_camera=true (the policy reads no wrist camera)"
+                )
     torch.manual_seed(cfg.train.seed)  # model init is part of the run's seed
     data = _dataset(cfg, cfg.data, cfg.dataset)
     if recon.vae and recon.prob > 0:

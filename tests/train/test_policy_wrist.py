@@ -82,8 +82,7 @@ def _train(data: Path, out: Path, wrist: bool) -> object:
         data=str(data),
         overrides=[
             "model.kind=mlp",
-            f"model.wrist_camera={str(wrist).lower()}",
-            "model.wrist_size=16",
+            *(["model.wrist_camera=true", "model.wrist_size=16"] if wrist else []),
             "model.image_size=16",
             "model.encoder.base_width=8",
             "model.encoder.depths=[1]",
@@ -158,7 +157,15 @@ def test_a_file_without_the_wrist_camera_is_refused_by_name(tmp_path: Path) -> N
         PolicyDataset(data, PolicyDataConfig(lang_only=True), 4, 16, wrist_size=16)
 
 
-def test_wrist_settings_that_cannot_work_are_refused() -> None:
+def test_wrist_settings_that_cannot_work_are_refused(wrist_h5: Path, tmp_path: Path) -> None:
+    from gevrm_cli.errors import ConfigError
+
+    for setting in ("model.wrist_size=32", "dataset.wrist_camera=rgb_static"):  # without wrist_camera
+        cfg = load_config(PolicyTrainConfig, RECIPES / "policy.yaml", [setting, f"train.out={tmp_path}"],
+                          data=str(wrist_h5))  # fmt: skip
+        with pytest.raises(ConfigError, match="needs model.wrist_camera=true"):
+            train_policy(cfg)
+    assert not (tmp_path / "checkpoints").exists()
     with pytest.raises(ValueError, match="state baselines read no images"):
         PolicyModelConfig(kind="state", lowdim=["robot_obs"], wrist_camera=True)
     with pytest.raises(ValueError, match="wrist_size=4"):
